@@ -1,0 +1,173 @@
+"""Frame windows for motion-latent pretraining: past o^{t-w+1..t} and future o^{t+1..t+w} of every frame t.
+
+`FrameWindowDataset` is a map-style dataset over a global index of (episode, t), one entry per
+frame of the chosen episodes. Windows that run over an episode's start or end repeat the edge
+frame and mark it in `pad_past` / `pad_future` (True = a real frame, False = a repeated edge).
+
+Cameras: pass one name (`cameras="front"`) for arrays without a camera axis, (w, 3, H, W); pass a
+list (`cameras=["static", "gripper"]`, or None for all the dataset's cameras) for a camera axis,
+(w, n_cams, 3, H, W), so a model can take one or two views. Cameras of different stored sizes
+need `image_size` (all are resized to it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset as TorchDataset
+from torch.utils.data import default_collate
+
+from geomola.errors import ConfigError
+
+
+def normalize_points(points: np.ndarray, lo: Sequence[float], hi: Sequence[float], clip: bool = True) -> np.ndarray:
+    """World-frame XYZ (..., 3) to [-1, 1] per axis by the box [lo, hi] (clipped unless `clip=False`); NaN stays NaN."""
+    lo_a, hi_a = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+    span = np.maximum(hi_a - lo_a, 1e-6)
+    out = 2.0 * (points - lo_a) / span - 1.0
+    return np.clip(out, -1.0, 1.0) if clip else out
+
+
+def denormalize_points(x: np.ndarray | torch.Tensor, lo: Sequence[float], hi: Sequence[float]) -> Any:
+    """Inverse of `normalize_points` (without the clipping): [-1, 1] (..., 3) back to metres."""
+    lo_a, hi_a = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+    span = np.maximum(hi_a - lo_a, 1e-6)
+    if isinstance(x, torch.Tensor):
+        lo_t, span_t = torch.as_tensor(lo_a, device=x.device), torch.as_tensor(span, device=x.device)
+        return (x + 1.0) * 0.5 * span_t + lo_t
+    return (x + 1.0) * 0.5 * span + lo_a
+
+
+def window_frames(t: int, length: int, window: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Past and future frame indices of anchor t (edge-clamped) and their real-frame masks.
+
+    past = t-(w-1)s, ..., t-s, t; future = t+s, ..., t+ws (s = stride); mask False where clamped.
+    """
+    past = t + stride * np.arange(-(window - 1), 1)
+    future = t + stride * np.arange(1, window + 1)
+    real_past, real_future = past >= 0, future < length
+    return np.clip(past, 0, length - 1), np.clip(future, 0, length - 1), real_past, real_future
+
+
+def _resize(frames: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+    """Resize (F, H, W, C) images to size (H', W'): area/linear for RGB, nearest for pointmaps."""
+    if frames.shape[1:3] == size:
+        return frames
+    shrink = size[0] < frames.shape[1]
+    interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return np.stack([cv2.resize(f, (size[1], size[0]), interpolation=interp) for f in frames])
+
+
+class FrameWindowDataset(TorchDataset):
+    """Past/future RGB and pointmap windows for every frame of `episodes` of a converted dataset.
+
+    Item keys (w = window; shapes for a single camera, a list of cameras adds a camera axis after w):
+      rgb_past, rgb_future            float32 (w, 3, H, W) in [-1, 1]
+      pointmap_past, pointmap_future  float32 (w, 3, H, W), XYZ normalised to [-1, 1] by
+                                      ds.statistics.scene_bounds (clipped), 0 where invalid
+      valid_past, valid_future        bool (w, 1, H, W): the pixel has a valid point
+      pad_past, pad_future            bool (w,): True for a real frame, False for an edge repeat
+      ee_state_past, ee_state_future  float32 (w, n_arms, 8): xyz, quaternion xyzw, gripper
+      instruction (str, paraphrase index % n), task (str), episode (int), frame (int: t),
+      lang_embedding                  float32 (D,), or (0,) when the dataset stores none
+    `rgb=False` / `pointmap=False` skip those arrays (the ablations that switch a branch off).
+    """
+
+    def __init__(
+        self,
+        ds: Any,
+        episodes: Sequence[int] | None = None,
+        window: int = 1,
+        cameras: str | Sequence[str] | None = None,
+        image_size: int | tuple[int, int] | None = None,
+        stride: int = 1,
+        rgb: bool = True,
+        pointmap: bool = True,
+    ):
+        if window < 1 or stride < 1:
+            raise ConfigError(f"window ({window}) and stride ({stride}) must be >= 1")
+        self.ds, self.window, self.stride = ds, int(window), int(stride)
+        self.with_rgb, self.with_pointmap = rgb, pointmap
+        self.episodes = list(range(len(ds))) if episodes is None else [int(e) for e in episodes]
+        bad = [e for e in self.episodes if not 0 <= e < len(ds)]
+        if bad or not self.episodes:
+            raise ConfigError(f"{ds.path}: episode indices {bad or '(none)'} not in 0..{len(ds) - 1}")
+        self.single_camera = isinstance(cameras, str)
+        self.cameras = [cameras] if isinstance(cameras, str) else list(cameras or ds.camera_names)
+        specs = {c.name: (c.height, c.width) for c in ds.manifest.cameras}
+        unknown = [c for c in self.cameras if c not in specs]
+        if unknown:
+            raise ConfigError(f"{ds.path}: no camera {unknown}; the dataset has {list(specs)}")
+        if image_size is None:
+            sizes = {specs[c] for c in self.cameras}
+            if len(sizes) > 1:
+                raise ConfigError(f"{ds.path}: cameras {self.cameras} differ in size {sorted(sizes)}; set image_size")
+            self.size = sizes.pop()
+        else:
+            self.size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        bounds = ds.statistics.scene_bounds
+        self.lo, self.hi = list(bounds.lo), list(bounds.hi)
+        lengths = [ds.episodes[e].length for e in self.episodes]
+        self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        first = ds.episode(self.episodes[0]).lang_embedding
+        self.lang_dim = 0 if first is None else int(np.asarray(first).shape[-1])
+        names = ["ee_state"]
+        for cam in self.cameras:
+            names += [f"{cam}/rgb"] * rgb + [f"{cam}/pointmap"] * pointmap
+        self._names = names
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(dataset episode index, frame t) of global item `index`."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} frame windows")
+        k = int(np.searchsorted(self._starts, index, side="right") - 1)
+        return self.episodes[k], int(index - self._starts[k])
+
+    def _camera_arrays(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Per-frame (F, [n_cams,] 3, H, W) RGB / pointmap / validity arrays for the read frames."""
+        out: dict[str, list[np.ndarray]] = {"rgb": [], "pointmap": [], "valid": []}
+        for cam in self.cameras:
+            if self.with_rgb:
+                img = _resize(arrays[f"{cam}/rgb"], self.size, nearest=False)
+                out["rgb"].append(img.astype(np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0)
+            if self.with_pointmap:
+                pm = _resize(arrays[f"{cam}/pointmap"].astype(np.float32), self.size, nearest=True)
+                valid = np.isfinite(pm).all(-1)
+                pm = np.where(valid[..., None], normalize_points(pm, self.lo, self.hi), 0.0).astype(np.float32)
+                out["pointmap"].append(pm.transpose(0, 3, 1, 2))
+                out["valid"].append(valid[:, None])
+        axis = None if self.single_camera else 1
+        return {k: (v[0] if axis is None else np.stack(v, axis=1)) for k, v in out.items() if v}
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        episode, t = self.locate(int(index))
+        rec = self.ds.episodes[episode]
+        past, future, real_past, real_future = window_frames(t, rec.length, self.window, self.stride)
+        frames, inverse = np.unique(np.concatenate([past, future]), return_inverse=True)
+        arrays = self.ds.read_frames(episode, frames, self._names)
+        per_frame = self._camera_arrays(arrays)
+        per_frame["ee_state"] = np.asarray(arrays["ee_state"], np.float32)
+        w = self.window
+        item: dict[str, Any] = {}
+        for key, value in per_frame.items():
+            item[f"{key}_past"] = torch.from_numpy(np.ascontiguousarray(value[inverse[:w]]))
+            item[f"{key}_future"] = torch.from_numpy(np.ascontiguousarray(value[inverse[w:]]))
+        item["pad_past"], item["pad_future"] = torch.from_numpy(real_past), torch.from_numpy(real_future)
+        instructions = list(rec.instructions)
+        item["instruction"] = instructions[index % len(instructions)] if instructions else rec.task
+        item["task"], item["episode"], item["frame"] = rec.task, episode, t
+        emb = self.ds.episode(episode).lang_embedding if self.lang_dim else None
+        item["lang_embedding"] = torch.zeros(self.lang_dim) if emb is None else torch.as_tensor(np.asarray(emb, np.float32))
+        return item
+
+
+def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch window items: tensors stacked, str fields as lists, ints as int64 tensors (default collate)."""
+    return default_collate(items)

@@ -1,0 +1,283 @@
+"""Stage 2 of pretraining: the motion-latent model (encoder phi + NSVQ + future-prediction branches).
+
+loss = L_pm + L_rgb + L_vq (paper Sec. 3.2): phi encodes the current frame o^t (last past frame)
+and the instruction into n_s vectors, NSVQ quantises them, and each enabled branch denoises the
+next w VAE latents given the last w and the quantised vectors. The VAEs are frozen submodules
+(their latents can come cached in the batch instead). A branch switched off by `branches` has no
+VAE, no denoiser and no loss term.
+
+The batch layout this module reads is fixed in `WindowBatch.from_batch` (one place to align with
+geomola/data/windows.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any, Mapping, Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from geomola.errors import InputError
+from geomola.models.future_diffusion import FutureBranch
+from geomola.models.motion_encoder import MotionEncoder
+from geomola.models.nsvq import NSVQ
+from geomola.models.pretrain_presets import LatentModelConfig, check_branches
+from geomola.models.text import build_text_encoder
+from geomola.models.vae import (KLAutoencoder, PointmapNormalizer, build_vae, chamfer_mm,
+                                input_to_pointmap, input_to_rgb, pointmap_error_mm,
+                                pointmap_to_input, psnr, rgb_to_input)
+
+
+# ----------------------------------------------------------------------------- batch contract
+@dataclass
+class WindowBatch:
+    """One batch of frame windows in model layout; T = 2w frames t-w+1 .. t+w, V views.
+
+    rgb (B, V, T, 3, H, W) in [-1, 1]; pointmap (B, V, T, 3, H, W) normalised, 0 where invalid;
+    valid (B, V, T, 1, H, W) bool; metres (B, V, T, H, W, 3) with NaN invalid; latents: cached
+    standardised VAE latents per branch (B, V, T, C, h, w); frame_mask (B, T) (False = padding);
+    instructions: list of strings; lang: (B, D) stored sentence embeddings.
+    """
+
+    rgb: torch.Tensor
+    pointmap: torch.Tensor
+    valid: torch.Tensor
+    metres: torch.Tensor
+    latents: dict[str, torch.Tensor]
+    frame_mask: torch.Tensor | None
+    instructions: list[str] | None
+    lang: torch.Tensor | None
+
+    @staticmethod
+    def from_batch(batch: Mapping[str, Any], cameras: Sequence[str], window: int,
+                   image_size: tuple[int, int], norm: PointmapNormalizer,
+                   device: torch.device | None = None) -> "WindowBatch":
+        """Read a collated FrameWindowDataset batch.
+
+        Keys read, per camera CAM of `cameras`: "CAM/rgb" uint8 (B, T, H, W, 3), "CAM/pointmap"
+        float (B, T, H, W, 3) metres with NaN invalid, optional "CAM/latents/pointmap" and
+        "CAM/latents/rgb" (B, T, C, h, w); shared: optional "frame_mask" (B, T) bool,
+        "instruction" (list of B strings), "lang_embedding" (B, D) float.
+        Frames of another size are resized to image_size (RGB bilinear, pointmaps nearest).
+        """
+        rgbs, pms = [], []
+        for cam in cameras:
+            for key, out in ((f"{cam}/rgb", rgbs), (f"{cam}/pointmap", pms)):
+                if key not in batch:
+                    raise InputError(None, f"batch has no {key!r} (keys: {sorted(batch)[:12]})")
+                arr = torch.as_tensor(batch[key])
+                if arr.ndim != 5 or arr.shape[1] != 2 * window or arr.shape[-1] != 3:
+                    raise InputError(None, f"batch[{key!r}] must be (B, {2 * window}, H, W, 3), "
+                                     f"got {tuple(arr.shape)}")
+                out.append(arr.to(device) if device is not None else arr)
+        metres = _resize_nearest(torch.stack(pms, 1).float(), image_size)
+        rgb = _resize_bilinear(rgb_to_input(torch.stack(rgbs, 1)), image_size)
+        pm, valid = pointmap_to_input(metres, norm)
+        latents = {}
+        for branch in ("pointmap", "rgb"):
+            keys = [f"{cam}/latents/{branch}" for cam in cameras]
+            if all(k in batch for k in keys):
+                latents[branch] = torch.stack([torch.as_tensor(batch[k]) for k in keys], 1).float().to(rgb.device)
+        fm = batch.get("frame_mask")
+        instr = batch.get("instruction")
+        lang = batch.get("lang_embedding")
+        return WindowBatch(
+            rgb=rgb, pointmap=pm, valid=valid, metres=metres, latents=latents,
+            frame_mask=None if fm is None else torch.as_tensor(fm).bool().to(rgb.device),
+            instructions=None if instr is None else [str(s) for s in instr],
+            lang=None if lang is None else torch.as_tensor(lang).float().to(rgb.device))
+
+
+def _resize_bilinear(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Resize (..., C, H, W) images with antialiased bilinear interpolation when sizes differ."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    y = F.interpolate(x.flatten(0, -4), size=size, mode="bilinear", antialias=True, align_corners=False)
+    return y.reshape(*x.shape[:-2], *size)
+
+
+def _resize_nearest(p: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Resize (..., H, W, 3) pointmaps by nearest pixel (never mixes points or NaNs)."""
+    if tuple(p.shape[-3:-1]) == tuple(size):
+        return p
+    x = p.movedim(-1, -3)
+    y = F.interpolate(x.flatten(0, -4), size=size, mode="nearest")
+    return y.reshape(*x.shape[:-2], *size).movedim(-3, -1)
+
+
+# ----------------------------------------------------------------------------- the model
+class LatentModel(nn.Module):
+    """phi + NSVQ + one FutureBranch per enabled modality, over frozen VAEs."""
+
+    def __init__(self, cfg: LatentModelConfig, vaes: Mapping[str, KLAutoencoder]):
+        super().__init__()
+        cfg = replace(cfg, branches=check_branches(cfg.branches))
+        missing = [b for b in cfg.branches if b not in vaes]
+        if missing:
+            raise ValueError(f"LatentModel needs a VAE for branches {missing}")
+        self.cfg = cfg
+        self.normalizer = PointmapNormalizer(cfg.bounds_lo, cfg.bounds_hi, cfg.bounds_margin)
+        self.text = build_text_encoder(cfg.text)
+        cb = cfg.codebook
+        self.encoder = MotionEncoder(cfg.encoder, cfg.image_size, len(cfg.cameras), cb.code_dim,
+                                     cfg.text.dim if self.text is not None else None)
+        self.nsvq = NSVQ(cb.num_codes, cb.code_dim, cb.beta, cb.replace_schedule)
+        self.vaes = nn.ModuleDict({b: vaes[b] for b in cfg.branches})
+        self.vaes.requires_grad_(False)
+        self.branches = nn.ModuleDict()
+        for b in cfg.branches:
+            vae = self.vaes[b]
+            lat = (cfg.image_size[0] // vae.downsample, cfg.image_size[1] // vae.downsample)
+            self.branches[b] = FutureBranch(cfg.diffusion, vae.latent_channels, lat, cfg.window,
+                                            len(cfg.cameras), cb.code_dim, cfg.encoder.n_queries)
+
+    @classmethod
+    def from_config(cls, cfg: LatentModelConfig, vaes: Mapping[str, KLAutoencoder] | None = None) -> "LatentModel":
+        """Build from a config; VAEs default to fresh ones of shape cfg.vae (load weights after)."""
+        if vaes is None:
+            vaes = {b: build_vae(cfg.vae, cfg.image_size[0]) for b in check_branches(cfg.branches)}
+        return cls(cfg, vaes)
+
+    def train(self, mode: bool = True) -> "LatentModel":
+        """Train mode for everything but the frozen VAEs."""
+        super().train(mode)
+        self.vaes.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Parameters the optimiser updates (everything but the frozen VAEs and CLIP)."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    # --------------------------------------------------------------- pieces
+    def window_batch(self, batch: Mapping[str, Any]) -> WindowBatch:
+        """The batch in model layout on this model's device."""
+        dev = self.nsvq.codebook.device
+        return WindowBatch.from_batch(batch, self.cfg.cameras, self.cfg.window, self.cfg.image_size,
+                                      self.normalizer, dev)
+
+    def _text(self, wb: WindowBatch) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Instruction tokens and padding mask for the encoder (None when text is off)."""
+        if self.text is None:
+            return None, None
+        if self.cfg.text.kind == "stored":
+            if wb.lang is None:
+                raise InputError(None, "text encoder 'stored' needs batch['lang_embedding']")
+            return self.text(wb.lang)
+        if wb.instructions is None:
+            raise InputError(None, f"text encoder {self.cfg.text.kind!r} needs batch['instruction']")
+        return self.text(wb.instructions)
+
+    def features(self, wb: WindowBatch) -> torch.Tensor:
+        """f^t (B, n_s, D): phi on the current frame o^t (index w-1) and the instruction."""
+        t = self.cfg.window - 1
+        tokens, pad = self._text(wb)
+        return self.encoder(wb.rgb[:, :, t], wb.pointmap[:, :, t], wb.valid[:, :, t], tokens, pad)
+
+    def latents(self, wb: WindowBatch, branch: str) -> torch.Tensor:
+        """Standardised VAE latents (B, V, T, C, h, w) of a branch: cached, or encoded now."""
+        if branch in wb.latents:
+            return wb.latents[branch]
+        with torch.no_grad():
+            if branch == "pointmap":
+                return self.vaes[branch].encode_frames(wb.pointmap, wb.valid)
+            return self.vaes[branch].encode_frames(wb.rgb)
+
+    # --------------------------------------------------------------- training
+    def loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
+        """L_pm + L_rgb + L_vq on a batch, and per-term / codebook metrics (floats)."""
+        wb = self.window_batch(batch)
+        q = self.nsvq(self.features(wb), train=self.training)
+        w = self.cfg.window
+        fw = None if wb.frame_mask is None else wb.frame_mask[:, w:]
+        total = q.loss
+        metrics = {"loss_vq": float(q.loss.detach())}
+        for name, branch in self.branches.items():
+            lat = self.latents(wb, name)
+            term = branch.loss(lat[:, :, :w], lat[:, :, w:], q.quantized, fw)
+            metrics[f"loss_{name}"] = float(term.detach())
+            total = total + term
+        metrics["loss"] = float(total.detach())
+        metrics.update(q.metrics())
+        metrics["dead_codes"] = self.nsvq.dead_codes()
+        return total, metrics
+
+    def forward(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
+        """Same as `loss` (so a DistributedDataParallel wrapper syncs gradients)."""
+        return self.loss(batch)
+
+    def on_train_step_end(self, step: int) -> dict:
+        """Call after each optimiser step (step = steps done): dead-code replacement on schedule."""
+        n = self.nsvq.maybe_replace(step)
+        return {"replaced_codes": n} if n else {}
+
+    # --------------------------------------------------------------- inference
+    @torch.no_grad()
+    def encode_codes(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Hard code indices (B, n_s) of each window's current frame and instruction."""
+        return self.nsvq(self.features(self.window_batch(batch)), train=False).indices
+
+    def code_vectors(self, indices: torch.Tensor) -> torch.Tensor:
+        """Codebook rows (B, n_s, D) of code indices (B, n_s)."""
+        return self.nsvq.codebook[indices.to(self.nsvq.codebook.device).long()]
+
+    @torch.no_grad()
+    def predict_future(self, batch: Mapping[str, Any], codes: torch.Tensor | None = None,
+                       steps: int | None = None, generator: torch.Generator | None = None) -> dict:
+        """Sample the next w frames per branch given the past w (and codes, default: encoded).
+
+        Returns "codes" (B, n_s), and per enabled branch "<branch>/latents" (B, V, w, C, h, w);
+        "pointmap" (B, V, w, H, W, 3) in metres; "rgb" (B, V, w, H, W, 3) in [0, 1].
+        """
+        wb = self.window_batch(batch)
+        if codes is None:
+            codes = self.nsvq(self.features(wb), train=False).indices
+        vec = self.code_vectors(codes)
+        out: dict[str, torch.Tensor] = {"codes": codes}
+        w = self.cfg.window
+        for name, branch in self.branches.items():
+            lat = branch.sample(self.latents(wb, name)[:, :, :w], vec, steps, generator)
+            out[f"{name}/latents"] = lat
+            img = self.vaes[name].decode_frames(lat)
+            out[name] = input_to_pointmap(img, self.normalizer) if name == "pointmap" else input_to_rgb(img)
+        return out
+
+    @torch.no_grad()
+    def evaluate_future(self, batch: Mapping[str, Any], steps: int | None = None,
+                        generator: torch.Generator | None = None, chamfer_points: int = 2048) -> dict:
+        """Future-prediction quality against copying the last past frame (raw and through the VAE).
+
+        Pointmaps: Chamfer distance (mm; predicted points taken at target-valid pixels) and
+        per-pixel L1 (mm, mean |dx|,|dy|,|dz| over target-valid pixels); RGB: PSNR (dB).
+        """
+        wb = self.window_batch(batch)
+        pred = self.predict_future(batch, steps=steps, generator=generator)
+        w = self.cfg.window
+        res: dict[str, float] = {}
+        if "pointmap" in self.branches:
+            tgt, tv = wb.metres[:, :, w:], wb.valid[:, :, w:, 0]
+            last = wb.metres[:, :, w - 1: w].expand_as(tgt)
+            last_v = wb.valid[:, :, w - 1: w, 0].expand_as(tv)
+            vae_last = input_to_pointmap(self.vaes["pointmap"].decode_frames(
+                self.latents(wb, "pointmap")[:, :, w - 1: w]), self.normalizer).expand_as(tgt)
+            for tag, p, pv in (("", pred["pointmap"], tv), ("copy_last_", last, last_v),
+                               ("copy_last_vae_", vae_last, tv)):
+                err = pointmap_error_mm(p, tgt, tv & pv)
+                res[f"{tag}pm_l1_mm"], res[f"{tag}pm_median_mm"] = err["l1_mm"], err["median_mm"]
+                res[f"{tag}chamfer_mm"] = _mean_chamfer(p, pv, tgt, tv, chamfer_points)
+        if "rgb" in self.branches:
+            tgt = input_to_rgb(wb.rgb[:, :, w:])
+            res["rgb_psnr"] = psnr(pred["rgb"], tgt)
+            res["copy_last_rgb_psnr"] = psnr(input_to_rgb(wb.rgb[:, :, w - 1: w]).expand_as(tgt), tgt)
+        return res
+
+
+def _mean_chamfer(pred: torch.Tensor, pv: torch.Tensor, tgt: torch.Tensor, tv: torch.Tensor,
+                  max_points: int) -> float:
+    """Chamfer (mm) averaged over all (sample, view, frame) pointmaps of shape (..., H, W, 3)."""
+    p, pvf = pred.reshape(-1, *pred.shape[-3:]), pv.reshape(-1, *pv.shape[-2:])
+    t, tvf = tgt.reshape(-1, *tgt.shape[-3:]), tv.reshape(-1, *tv.shape[-2:])
+    vals = [chamfer_mm(p[i], pvf[i], t[i], tvf[i], max_points, seed=i) for i in range(p.shape[0])]
+    vals = [v for v in vals if v == v]
+    return sum(vals) / len(vals) if vals else float("nan")

@@ -1,0 +1,313 @@
+"""The latent-conditioned 3D denoising transformer (after 3D Diffuser Actor).
+
+Tokens: the noisy trajectory (normalised position + 6D rotation per horizon step and arm), the
+proprioception (current end-effector pose and gripper, and the previous keyposes), and scene
+tokens (backbone features lifted to 3D with the pointmap, subsampled by farthest point
+sampling). All of them attend to each other with the 3D rotary relative encoding, then
+cross-attend to the motion-latent code embeddings and the instruction; the diffusion step enters
+by adaptive layer norm. Heads predict the position and rotation noise and a gripper logit
+(positive = open, the dataset's 1). `no_latents=True` is the instruction-only baseline.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import zlib
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
+
+from geomola.errors import ConfigError, InputError
+from geomola.geometry import (
+    farthest_point_sampling,
+    matrix_to_quat_xyzw_torch,
+    quat_xyzw_to_matrix_torch,
+    rotation_6d_to_matrix_torch,
+)
+from geomola.geometry import matrix_to_6d_torch
+from geomola.models.backbones import SceneBackbone
+from geomola.models.policy_presets import PolicyConfig
+from geomola.models.rotary3d import MultiHeadAttention, Rotary3D
+from geomola.models.trajectory import PositionNormalizer
+
+_WORD = re.compile(r"[a-z0-9]+")
+
+
+def hash_tokens(texts: list[str], max_len: int, buckets: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Word ids (B, max_len) by a stable hash into `buckets` (0 = padding) and their validity mask."""
+    ids = torch.zeros(len(texts), max_len, dtype=torch.long)
+    for i, text in enumerate(texts):
+        words = _WORD.findall(str(text).lower())[:max_len]
+        for j, word in enumerate(words):
+            ids[i, j] = 1 + zlib.crc32(word.encode()) % (buckets - 1)
+    return ids, ids > 0
+
+
+def quat_to_6d(q: torch.Tensor) -> torch.Tensor:
+    """6D rotation (..., 6) of xyzw quaternions (..., 4)."""
+    return matrix_to_6d_torch(quat_xyzw_to_matrix_torch(q))
+
+
+def sixd_to_quat(x: torch.Tensor) -> torch.Tensor:
+    """Canonical xyzw quaternions (..., 4) of 6D rotations (..., 6)."""
+    return matrix_to_quat_xyzw_torch(rotation_6d_to_matrix_torch(x))
+
+
+def timestep_features(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal features (B, dim) of diffusion steps t (B,)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / half)
+    angles = t.float()[:, None] * freqs[None]
+    return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+def mlp(d_in: int, d_out: int, hidden: int) -> nn.Sequential:
+    """Two-layer perceptron with a GELU."""
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, d_out))
+
+
+def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale[:, None]) + shift[:, None]
+
+
+class DenoisingBlock(nn.Module):
+    """Self-attention (3D rotary) over all tokens, cross-attention to the conditions, FFN; AdaLN on the step."""
+
+    def __init__(self, dim: int, heads: int, ffn_mult: int, dropout: float):
+        super().__init__()
+        self.norms = nn.ModuleList([nn.LayerNorm(dim, elementwise_affine=False) for _ in range(3)])
+        self.self_attn = MultiHeadAttention(dim, heads, dropout)
+        self.cross_attn = MultiHeadAttention(dim, heads, dropout)
+        self.ffn = mlp(dim, dim, dim * ffn_mult)
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
+        nn.init.zeros_(self.ada[1].weight)
+        nn.init.zeros_(self.ada[1].bias)
+
+    def forward(self, x, valid, rope, cond, cond_valid, temb):  # noqa: ANN001 - internal block
+        """Update tokens x (B, N, D) given their validity, rotary tables, conditions and step embedding."""
+        mods = self.ada(temb).chunk(9, dim=-1)
+        h = _modulate(self.norms[0](x), mods[0], mods[1])
+        x = x + mods[2][:, None] * self.self_attn(h, key_valid=valid, rope_q=rope, rope_k=rope)
+        h = _modulate(self.norms[1](x), mods[3], mods[4])
+        x = x + mods[5][:, None] * self.cross_attn(h, context=cond, key_valid=cond_valid)
+        h = _modulate(self.norms[2](x), mods[6], mods[7])
+        return x + mods[8][:, None] * self.ffn(h)
+
+
+def make_scheduler(kind: str, steps: int, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
+    """A diffusers DDPM or DDIM scheduler: epsilon prediction, no sample clipping."""
+    common = dict(num_train_timesteps=steps, beta_schedule=beta_schedule, prediction_type="epsilon",
+                  clip_sample=False)
+    if kind == "ddpm":
+        return DDPMScheduler(**common)
+    if kind == "ddim":
+        return DDIMScheduler(**common)
+    raise ConfigError(f"unknown sampler {kind!r}; use 'ddpm' or 'ddim'")
+
+
+class Policy3D(nn.Module):
+    """3D diffusion policy: (RGB-D views, proprioception, history, motion latents, instruction) -> trajectory."""
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        self.config = cfg = config
+        d = cfg.embedding_dim
+        self.normalizer = PositionNormalizer.from_bounds(cfg.workspace_lo, cfg.workspace_hi, cfg.workspace_margin)
+        self.backbone = SceneBackbone(cfg.backbone, d, cfg.feature_stride, cfg.backbone_weights)
+        self.camera_embed = nn.Embedding(cfg.n_cameras, d)
+        self.rotary = Rotary3D(d, scale=cfg.rotary_scale)
+        self.traj_in = mlp(9, d, d)
+        self.step_embed = nn.Embedding(cfg.horizon, d)
+        self.arm_embed = nn.Embedding(cfg.n_arms, d)
+        self.proprio_in = mlp(10, d, d)
+        self.proprio_slot = nn.Embedding(1 + cfg.history, d)
+        self.word_embed = nn.Embedding(cfg.vocab_buckets, d, padding_idx=0)
+        self.word_pos = nn.Embedding(cfg.max_instruction_tokens, d)
+        self.null_cond = nn.Parameter(torch.zeros(1, 1, d))
+        self.lang_proj = nn.Linear(cfg.lang_dim, d) if cfg.lang_dim > 0 else None
+        if not cfg.no_latents:
+            self.latent_proj = nn.Linear(cfg.latent_dim, d)
+            self.latent_slot = nn.Embedding(cfg.n_latents, d)
+        self.time_mlp = mlp(d, d, d)
+        self.blocks = nn.ModuleList(
+            [DenoisingBlock(d, cfg.num_heads, cfg.ffn_mult, cfg.attn_dropout) for _ in range(cfg.num_layers)]
+        )
+        self.out_norm = nn.LayerNorm(d, elementwise_affine=False)
+        self.out_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
+        self.position_head = mlp(d, 3, d)
+        self.rotation_head = mlp(d, 6, d)
+        self.gripper_head = mlp(d, 1, d)
+        self.position_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.position_scheduler)
+        self.rotation_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.rotation_scheduler)
+
+    # ------------------------------------------------------------------ conditioning
+
+    def _device(self) -> torch.device:
+        return self.null_cond.device
+
+    def scene_tokens(self, rgb: torch.Tensor, pointmap: torch.Tensor, valid: torch.Tensor):
+        """Backbone features lifted to 3D (normalised) and FPS-subsampled: (feats, positions, valid)."""
+        b, n_cam, _, h, w = rgb.shape
+        if n_cam != self.config.n_cameras:
+            raise InputError(None, f"policy expects {self.config.n_cameras} camera(s), batch has {n_cam}")
+        feats = self.backbone(rgb.flatten(0, 1))  # (B*n, D, h', w')
+        fh, fw = feats.shape[-2:]
+        if h % fh or w % fw:
+            raise InputError(None, f"image {h}x{w} is not a multiple of the feature map {fh}x{fw}")
+        m = valid.flatten(0, 1).float()[:, None]  # (B*n, 1, H, W)
+        pts = torch.nan_to_num(pointmap.flatten(0, 1).float()) * m
+        count = F.avg_pool2d(m, (h // fh, w // fw))
+        centre = F.avg_pool2d(pts, (h // fh, w // fw)) / count.clamp_min(1e-6)
+        feats = feats + self.camera_embed.weight[:, :, None, None].repeat(b, 1, 1, 1)
+        feats = feats.unflatten(0, (b, n_cam)).permute(0, 1, 3, 4, 2).reshape(b, -1, feats.shape[1])
+        pos = centre.unflatten(0, (b, n_cam)).permute(0, 1, 3, 4, 2).reshape(b, -1, 3)
+        tok_valid = (count > 0).reshape(b, -1)
+        pos = self.normalizer.normalize(pos)
+        k = max(1, round(pos.shape[1] * self.config.fps_ratio))
+        if k < pos.shape[1]:
+            usable = tok_valid | ~tok_valid.any(dim=1, keepdim=True)
+            idx = farthest_point_sampling(pos.detach(), k, valid=usable, seed=0)
+            feats = feats.gather(1, idx[..., None].expand(-1, -1, feats.shape[-1]))
+            pos = pos.gather(1, idx[..., None].expand(-1, -1, 3))
+            tok_valid = tok_valid.gather(1, idx)
+        return feats, pos, tok_valid
+
+    def _pose_features(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(normalised xyz, 6D, gripper) features (..., 10) and normalised positions of (..., 8) states."""
+        pos = self.normalizer.normalize(state[..., :3].float())
+        return torch.cat([pos, quat_to_6d(state[..., 3:7].float()), state[..., 7:8].float()], dim=-1), pos
+
+    def proprio_tokens(self, ee_state: torch.Tensor, history: torch.Tensor | None,
+                       history_valid: torch.Tensor | None):
+        """Tokens of the current pose (B, A, 8) and previous keyposes (B, K, A, 8) with validity."""
+        b, arms = ee_state.shape[:2]
+        k = self.config.history
+        if history is None or k == 0:
+            history = ee_state[:, None].expand(b, k, arms, 8)
+            history_valid = torch.zeros(b, k, dtype=torch.bool, device=ee_state.device)
+        states = torch.cat([ee_state[:, None], history[:, :k]], dim=1)  # (B, 1+K, A, 8)
+        feats, pos = self._pose_features(states)
+        tok = self.proprio_in(feats) + self.proprio_slot.weight[None, :, None] + self.arm_embed.weight[None, None]
+        valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=ee_state.device), history_valid.bool()], 1)
+        valid = valid[:, :, None].expand(b, 1 + k, arms)
+        return tok.flatten(1, 2), pos.flatten(1, 2), valid.flatten(1, 2)
+
+    def condition_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention memory: a null token, the motion-latent embeddings and the instruction."""
+        dev = self._device()
+        b = batch["ee_state"].shape[0]
+        texts = batch.get("instruction") or [""] * b
+        if isinstance(texts, str):
+            texts = [texts]
+        ids, ids_valid = hash_tokens(list(texts), self.config.max_instruction_tokens, self.config.vocab_buckets)
+        ids, ids_valid = ids.to(dev), ids_valid.to(dev)
+        parts = [self.null_cond.expand(b, 1, -1), self.word_embed(ids) + self.word_pos.weight[None, : ids.shape[1]]]
+        valids = [torch.ones(b, 1, dtype=torch.bool, device=dev), ids_valid]
+        if self.lang_proj is not None:
+            emb = batch.get("lang_embedding")
+            if emb is None:
+                raise InputError(None, f"policy built with lang_dim={self.config.lang_dim} needs batch['lang_embedding']")
+            parts.append(self.lang_proj(emb.float().to(dev))[:, None])
+            valids.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
+        if not self.config.no_latents:
+            lat = batch.get("latents")
+            if lat is None:
+                raise InputError(None, "latent-conditioned policy needs batch['latents'] (B, n_s, code_dim)")
+            if lat.shape[1:] != (self.config.n_latents, self.config.latent_dim):
+                raise InputError(
+                    None,
+                    f"latents of shape {tuple(lat.shape[1:])}, policy expects "
+                    f"({self.config.n_latents}, {self.config.latent_dim})",
+                )
+            parts.append(self.latent_proj(lat.float().to(dev)) + self.latent_slot.weight[None])
+            valids.append(torch.ones(b, lat.shape[1], dtype=torch.bool, device=dev))
+        return torch.cat(parts, dim=1), torch.cat(valids, dim=1)
+
+    def encode_context(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """Everything that does not change across denoising steps, computed once per batch."""
+        dev = self._device()
+        get = lambda k: batch[k].to(dev) if batch.get(k) is not None else None  # noqa: E731
+        s_tok, s_pos, s_val = self.scene_tokens(get("rgb").float(), get("pointmap"), get("valid"))
+        p_tok, p_pos, p_val = self.proprio_tokens(get("ee_state").float(), get("history"), get("history_valid"))
+        cond, cond_valid = self.condition_tokens(batch)
+        return dict(
+            ctx_tok=torch.cat([p_tok, s_tok], 1), ctx_pos=torch.cat([p_pos, s_pos], 1),
+            ctx_valid=torch.cat([p_val, s_val], 1), cond=cond, cond_valid=cond_valid,
+        )
+
+    # ------------------------------------------------------------------ denoiser
+
+    def denoise(self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor,
+                t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Noise predictions for position (B, h, A, 3) and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
+        b, h, arms = noisy_pos.shape[:3]
+        traj = self.traj_in(torch.cat([noisy_pos, noisy_rot], -1))
+        traj = traj + self.step_embed.weight[None, :h, None] + self.arm_embed.weight[None, None]
+        n_traj = h * arms
+        x = torch.cat([traj.flatten(1, 2), ctx["ctx_tok"]], 1)
+        pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
+        valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
+        rope = self.rotary(pos)
+        temb = self.time_mlp(timestep_features(t, self.config.embedding_dim))
+        for block in self.blocks:
+            x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
+        shift, scale = self.out_ada(temb).chunk(2, dim=-1)
+        y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale).unflatten(1, (h, arms))
+        return self.position_head(y), self.rotation_head(y), self.gripper_head(y)[..., 0]
+
+    # ------------------------------------------------------------------ training and sampling
+
+    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Weighted λp·L1(ε_p) + λr·L1(ε_r) + λg·BCE(gripper) on one batch, and its parts as floats."""
+        cfg, dev = self.config, self._device()
+        ctx = self.encode_context(batch)
+        pos0 = self.normalizer.normalize(batch["target_position"].to(dev).float())
+        rot0 = quat_to_6d(batch["target_rotation"].to(dev).float())
+        grip = batch["target_gripper"].to(dev).float()
+        b = pos0.shape[0]
+        t = torch.randint(0, cfg.diffusion_steps, (b,), device=dev)
+        noise_p, noise_r = torch.randn_like(pos0), torch.randn_like(rot0)
+        noisy_p = self.position_scheduler.add_noise(pos0, noise_p, t)
+        noisy_r = self.rotation_scheduler.add_noise(rot0, noise_r, t)
+        eps_p, eps_r, logits = self.denoise(ctx, noisy_p, noisy_r, t)
+        l_pos = F.l1_loss(eps_p, noise_p)
+        l_rot = F.l1_loss(eps_r, noise_r)
+        l_grip = F.binary_cross_entropy_with_logits(logits, grip)
+        loss = cfg.weight_position * l_pos + cfg.weight_rotation * l_rot + cfg.weight_gripper * l_grip
+        metrics = {"loss": float(loss.detach()), "loss_position": float(l_pos.detach()),
+                   "loss_rotation": float(l_rot.detach()), "loss_gripper": float(l_grip.detach())}
+        return loss, metrics
+
+    @torch.no_grad()
+    def sample(self, batch: dict[str, Any], sampler: str = "ddpm", steps: int | None = None,
+               generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Denoise a trajectory: position (B, h, A, 3) metres, rotation xyzw (B, h, A, 4), gripper prob (B, h, A)."""
+        cfg, dev = self.config, self._device()
+        if steps is None:
+            steps = cfg.diffusion_steps if sampler == "ddpm" else 10
+        if not 1 <= steps <= cfg.diffusion_steps:
+            raise ConfigError(f"sample steps must be in 1..{cfg.diffusion_steps}, got {steps}")
+        ctx = self.encode_context(batch)
+        b = ctx["cond"].shape[0]
+        sched_p = make_scheduler(sampler, cfg.diffusion_steps, cfg.position_scheduler)
+        sched_r = make_scheduler(sampler, cfg.diffusion_steps, cfg.rotation_scheduler)
+        sched_p.set_timesteps(steps)
+        sched_r.set_timesteps(steps)
+        shape = (b, cfg.horizon, cfg.n_arms)
+        x_p = torch.randn(*shape, 3, generator=generator, device=generator.device if generator else dev).to(dev)
+        x_r = torch.randn(*shape, 6, generator=generator, device=generator.device if generator else dev).to(dev)
+        logits = torch.zeros(shape, device=dev)
+        for t in sched_p.timesteps:
+            tt = torch.full((b,), int(t), device=dev, dtype=torch.long)
+            eps_p, eps_r, logits = self.denoise(ctx, x_p, x_r, tt)
+            x_p = sched_p.step(eps_p, t, x_p, generator=generator).prev_sample
+            x_r = sched_r.step(eps_r, t, x_r, generator=generator).prev_sample
+        return {
+            "position": self.normalizer.unnormalize(x_p),
+            "rotation": sixd_to_quat(x_r),
+            "gripper": torch.sigmoid(logits),
+        }

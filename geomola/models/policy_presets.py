@@ -1,0 +1,123 @@
+"""Configuration of the 3D diffusion policy and its presets (tiny, rlbench, calvin, aloha).
+
+Defaults follow the paper's hyper-parameter table and 3D Diffuser Actor's code: loss weights
+30 / 10 / 1, a `scaled_linear` position schedule and a `squaredcos_cap_v2` rotation schedule,
+both epsilon-predicting without sample clipping, Adam(W) with a constant learning rate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from geomola.errors import ConfigError
+
+
+@dataclass
+class PolicyConfig:
+    """Everything needed to rebuild a policy (architecture, diffusion, targets, optimisation)."""
+
+    # inputs
+    n_cameras: int = 1
+    image_size: int = 256
+    n_arms: int = 1
+    mode: str = "keypose"  # "keypose" (next keypose) or "trajectory" (path to it, resampled)
+    horizon: int = 1
+    history: int = 3
+    # architecture
+    embedding_dim: int = 120
+    num_heads: int = 6
+    num_layers: int = 4
+    ffn_mult: int = 4
+    attn_dropout: float = 0.0
+    backbone: str = "cnn"  # "cnn" (from scratch) or "clip-rn50" (frozen, local weights)
+    backbone_weights: str | None = None
+    feature_stride: int = 8
+    fps_ratio: float = 0.2
+    rotary_scale: float = 1.0
+    # conditioning
+    no_latents: bool = False
+    n_latents: int = 4
+    latent_dim: int = 32
+    lang_dim: int = 0  # > 0: a precomputed sentence embedding of this size is fed as one token
+    vocab_buckets: int = 4096
+    max_instruction_tokens: int = 24
+    # diffusion
+    diffusion_steps: int = 100
+    position_scheduler: str = "scaled_linear"
+    rotation_scheduler: str = "squaredcos_cap_v2"
+    # loss
+    weight_position: float = 30.0
+    weight_rotation: float = 10.0
+    weight_gripper: float = 1.0
+    # normalisation (filled from the dataset's statistics at training time)
+    workspace_lo: list[float] = field(default_factory=lambda: [-1.0, -1.0, -1.0])
+    workspace_hi: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    workspace_margin: float = 0.05
+    # optimisation
+    batch_size: int = 240
+    lr: float = 1e-4
+    weight_decay: float = 5e-4
+
+    def __post_init__(self) -> None:
+        """Check the combinations the model relies on."""
+        if self.mode not in ("keypose", "trajectory"):
+            raise ConfigError(f"policy mode must be 'keypose' or 'trajectory', got {self.mode!r}")
+        if self.mode == "keypose" and self.horizon != 1:
+            raise ConfigError(f"keypose mode predicts one pose: horizon must be 1, got {self.horizon}")
+        if self.embedding_dim % 6 or self.embedding_dim % self.num_heads or (self.embedding_dim // self.num_heads) % 2:
+            raise ConfigError(
+                f"embedding_dim {self.embedding_dim} must be divisible by 6 and split into "
+                f"{self.num_heads} heads of even size (3D rotary encoding)"
+            )
+        if not 0.0 < self.fps_ratio <= 1.0:
+            raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
+        if self.image_size % self.feature_stride:
+            raise ConfigError(f"image_size {self.image_size} must be a multiple of feature_stride {self.feature_stride}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON/YAML-ready) of every field."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """Rebuild from `to_dict` output; unknown keys are an error naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(f"unknown policy config keys: {unknown}")
+        return cls(**data)
+
+    def replace(self, **changes: Any) -> PolicyConfig:
+        """A copy with some fields changed (validated again)."""
+        return self.from_dict({**self.to_dict(), **changes})
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(
+        n_cameras=1, image_size=32, embedding_dim=48, num_heads=4, num_layers=2, feature_stride=4,
+        fps_ratio=0.5, diffusion_steps=20, attn_dropout=0.0, batch_size=8, lr=3e-4, weight_decay=1e-4,
+    ),
+    "rlbench": dict(
+        n_cameras=1, image_size=256, embedding_dim=120, num_heads=6, num_layers=4, fps_ratio=0.2,
+        diffusion_steps=100, mode="keypose", horizon=1, batch_size=240, lr=1e-4, weight_decay=5e-4,
+    ),
+    "calvin": dict(
+        n_cameras=2, image_size=200, embedding_dim=192, num_heads=8, num_layers=4, fps_ratio=0.33,
+        diffusion_steps=25, mode="trajectory", horizon=20, lang_dim=384, batch_size=5400, lr=3e-4,
+        weight_decay=5e-3,
+    ),
+    "aloha": dict(
+        n_cameras=2, image_size=256, n_arms=2, embedding_dim=120, num_heads=6, num_layers=4,
+        fps_ratio=0.2, diffusion_steps=100, mode="keypose", horizon=1, batch_size=240, lr=1e-4,
+        weight_decay=5e-4,
+    ),
+}
+
+
+def preset(name: str, **overrides: Any) -> PolicyConfig:
+    """The named preset's PolicyConfig with optional field overrides."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown policy preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PolicyConfig.from_dict({**PRESETS[name], **overrides})

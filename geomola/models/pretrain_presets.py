@@ -1,0 +1,247 @@
+"""Model hyper-parameters of the pretraining stage (VAEs + motion-latent model), per preset.
+
+Defaults follow the paper's hyper-parameter table where it gives them (patch 16, hidden 768,
+codebook 64 x 32, n_s = 4, image 256 on RLBench / 200 on CALVIN, batch / lr / weight decay);
+the rest (window w, depths, DDPM steps) are choices documented beside each field. `tiny` is
+sized to train in minutes on a 2-core CPU. Every config is a plain dataclass that round-trips
+through `config_to_dict` / `config_from_dict`, so a run folder can rebuild the model from JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from geomola.errors import ConfigError
+
+BRANCHES = ("pointmap", "rgb")
+
+
+@dataclass
+class VAEConfig:
+    """A diffusers AutoencoderKL shape plus its reconstruction-loss weights."""
+
+    block_out_channels: tuple[int, ...] = (128, 256, 512, 512)
+    layers_per_block: int = 2
+    latent_channels: int = 4
+    norm_num_groups: int = 32
+    mid_block_attention: bool = True
+    loss: str = "l1"  # "l1" | "mse", over valid pixels only
+    kl_weight: float = 1e-4  # times the KL per latent element
+
+    @property
+    def downsample(self) -> int:
+        """Spatial factor between image and latent (one halving per extra block)."""
+        return 2 ** (len(self.block_out_channels) - 1)
+
+
+@dataclass
+class EncoderConfig:
+    """The motion encoder phi(o^t, l): RGB-D patches + instruction tokens -> n_s query features."""
+
+    patch_size: int = 16
+    hidden: int = 768
+    depth: int = 12
+    heads: int = 12
+    mlp_ratio: float = 4.0
+    n_queries: int = 4  # n_s
+    dropout: float = 0.0
+
+
+@dataclass
+class CodebookConfig:
+    """NSVQ codebook size and its dead-code replacement schedule."""
+
+    num_codes: int = 64
+    code_dim: int = 32
+    beta: float = 0.25  # commitment coefficient of L_vq
+    # (until_step, every): replace dead codes every `every` steps while step < until_step;
+    # no replacement after the last until_step (LAPA-like shrinking schedule).
+    replace_schedule: tuple[tuple[int, int], ...] = ((1000, 10), (10000, 100), (50000, 500))
+
+
+@dataclass
+class DiffusionConfig:
+    """One future-prediction denoiser (a DiT-style transformer over latent patches) and its DDPM."""
+
+    hidden: int = 512
+    depth: int = 8
+    heads: int = 8
+    mlp_ratio: float = 4.0
+    latent_patch: int = 2
+    train_timesteps: int = 1000
+    inference_steps: int = 50
+    beta_schedule: str = "scaled_linear"
+    beta_start: float = 0.00085
+    beta_end: float = 0.012
+    dropout: float = 0.0
+
+
+@dataclass
+class TextConfig:
+    """How the instruction l reaches the encoder.
+
+    kind: "auto" (stored sentence embedding when the dataset has one, else "builtin"),
+    "builtin" (word vocabulary + small transformer trained from scratch), "stored",
+    "clip" (a CLIP text model from `clip_path`, frozen) or "none".
+    """
+
+    kind: str = "auto"
+    dim: int = 256
+    depth: int = 2
+    heads: int = 4
+    max_len: int = 32
+    stored_dim: int = 0  # size of the dataset's sentence embedding (CALVIN: 384)
+    clip_path: str | None = None
+    vocab: list[str] = field(default_factory=list)  # built-in tokenizer's words, saved with the run
+
+
+@dataclass
+class LatentModelConfig:
+    """Everything that rebuilds the stage-2 model: encoder, NSVQ, branches, data geometry."""
+
+    image_size: tuple[int, int] = (256, 256)
+    vae: VAEConfig = field(default_factory=VAEConfig)  # shape of both VAEs (when built here)
+    window: int = 4  # w: past frames in, future frames out (paper does not state it)
+    cameras: tuple[str, ...] = ("front",)
+    branches: tuple[str, ...] = BRANCHES
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    codebook: CodebookConfig = field(default_factory=CodebookConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    text: TextConfig = field(default_factory=TextConfig)
+    # pointmap normalisation box (metres); filled from the dataset's statistics at run start
+    bounds_lo: tuple[float, float, float] = (-1.0, -1.0, -1.0)
+    bounds_hi: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    bounds_margin: float = 0.05  # fraction of the box added on each side before mapping to [-1, 1]
+
+
+@dataclass
+class TrainConfig:
+    """Optimiser settings of one pretraining stage."""
+
+    batch_size: int = 240
+    lr: float = 1e-4
+    weight_decay: float = 5e-4
+    steps: int = 100000
+    log_every: int = 50
+    eval_every: int = 2000
+
+
+@dataclass
+class PretrainPreset:
+    """A named pretraining preset: model shapes of both stages and their optimiser settings."""
+
+    name: str
+    latent: LatentModelConfig
+    vae_train: TrainConfig
+    latent_train: TrainConfig
+
+
+def _tiny() -> PretrainPreset:
+    """CPU / CI scale: 64x64 frames, 0.7M-parameter VAEs, 2-layer transformers, 100 DDPM steps."""
+    return PretrainPreset(
+        name="tiny",
+        latent=LatentModelConfig(
+            image_size=(64, 64), window=2,
+            vae=VAEConfig(block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4,
+                          norm_num_groups=8, kl_weight=1e-4),
+            encoder=EncoderConfig(patch_size=8, hidden=128, depth=2, heads=4, mlp_ratio=2.0),
+            codebook=CodebookConfig(replace_schedule=((200, 10), (1000, 50), (3000, 200))),
+            diffusion=DiffusionConfig(hidden=128, depth=3, heads=4, mlp_ratio=2.0, latent_patch=2,
+                                      train_timesteps=100, inference_steps=20,
+                                      beta_schedule="linear", beta_start=1e-4, beta_end=0.02),
+            text=TextConfig(dim=64, depth=1, heads=4, max_len=24),
+        ),
+        vae_train=TrainConfig(batch_size=8, lr=1e-3, weight_decay=0.0, steps=600, log_every=20,
+                              eval_every=200),
+        latent_train=TrainConfig(batch_size=8, lr=5e-4, weight_decay=0.0, steps=600, log_every=20,
+                                 eval_every=200),
+    )
+
+
+def _rlbench() -> PretrainPreset:
+    """Paper table, RLBench column: 1 camera at 256x256, batch 240, lr 1e-4, wd 5e-4."""
+    return PretrainPreset(
+        name="rlbench",
+        latent=LatentModelConfig(image_size=(256, 256), window=4, cameras=("front",)),
+        vae_train=TrainConfig(batch_size=32, lr=1e-4, weight_decay=0.0, steps=20000),
+        latent_train=TrainConfig(batch_size=240, lr=1e-4, weight_decay=5e-4, steps=100000),
+    )
+
+
+def _calvin() -> PretrainPreset:
+    """Paper table, CALVIN column: static camera at 200x200, batch 5400, lr 3e-4, wd 5e-3."""
+    return PretrainPreset(
+        name="calvin",
+        latent=LatentModelConfig(image_size=(200, 200), window=4, cameras=("static",),
+                                 text=TextConfig(kind="auto", stored_dim=384)),
+        vae_train=TrainConfig(batch_size=32, lr=1e-4, weight_decay=0.0, steps=20000),
+        latent_train=TrainConfig(batch_size=5400, lr=3e-4, weight_decay=5e-3, steps=100000),
+    )
+
+
+def _aloha() -> PretrainPreset:
+    """ALOHA (not in the paper's table): RLBench's model shapes on the top camera at 256x256."""
+    return PretrainPreset(
+        name="aloha",
+        latent=LatentModelConfig(image_size=(256, 256), window=4, cameras=("top",)),
+        vae_train=TrainConfig(batch_size=32, lr=1e-4, weight_decay=0.0, steps=20000),
+        latent_train=TrainConfig(batch_size=240, lr=1e-4, weight_decay=5e-4, steps=100000),
+    )
+
+
+PRESETS = {"tiny": _tiny, "rlbench": _rlbench, "calvin": _calvin, "aloha": _aloha}
+
+
+def get_preset(name: str) -> PretrainPreset:
+    """A fresh copy of the named preset; ConfigError naming the known ones otherwise."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown pretrain preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+def check_branches(branches: typing.Sequence[str]) -> tuple[str, ...]:
+    """Validate a branch selection ("pointmap", "rgb" or both), returned in canonical order."""
+    bad = [b for b in branches if b not in BRANCHES]
+    if bad or not branches:
+        raise ConfigError(f"branches must be a non-empty subset of {BRANCHES}, got {tuple(branches)}")
+    return tuple(b for b in BRANCHES if b in branches)
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A JSON-ready dict of a (nested) config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    """Turn a JSON value back into the annotated type (nested dataclasses, tuples)."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return config_from_dict(tp, value, where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, where) for v in value)
+        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        return [_coerce(arg, v, where) for v in value]
+    return value
+
+
+def config_from_dict(cls: type, data: dict, where: str = "config") -> Any:
+    """Rebuild a config dataclass from `config_to_dict` output; unknown keys are a ConfigError."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping for {cls.__name__}, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown {cls.__name__} keys {unknown}")
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc

@@ -1,0 +1,308 @@
+"""Pointmap and RGB KL autoencoders (diffusers AutoencoderKL), their losses and image metrics.
+
+Both VAEs see 3-channel images in [-1, 1], channels first: RGB from uint8, pointmaps from
+world-frame metres mapped by a box (`PointmapNormalizer`). Invalid pointmap pixels (NaN) are
+filled with 0 before encoding and masked out of the loss, so their stored values never matter.
+Latents are standardised as (mode - shift) * scale, with shift/scale measured on the data
+(`calibrate_latent_stats`) and kept as buffers so they travel with the weights.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import torch
+import torch.nn as nn
+
+from geomola.errors import InputError
+from geomola.models.pretrain_presets import VAEConfig
+
+LATENT_STATS_FILE = "geomola_latent_stats.json"
+
+
+# ----------------------------------------------------------------------------- normalisation
+@dataclass
+class PointmapNormalizer:
+    """Maps world-frame metres to [-1, 1] per axis by a box (expanded by `margin` of its size)."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+    margin: float = 0.0
+
+    def _box(self, ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Expanded box corners on ref's device and dtype."""
+        lo = torch.as_tensor(self.lo, dtype=ref.dtype, device=ref.device)
+        hi = torch.as_tensor(self.hi, dtype=ref.dtype, device=ref.device)
+        if bool((hi <= lo).any()):
+            raise ValueError(f"pointmap bounds are empty: lo={self.lo} hi={self.hi}")
+        pad = (hi - lo) * self.margin
+        return lo - pad, hi + pad
+
+    def normalize(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., 3) metres with NaN invalid -> ((..., 3) in [-1, 1] with 0 at invalid, valid (...))."""
+        points = points.float()
+        valid = torch.isfinite(points).all(dim=-1)
+        lo, hi = self._box(points)
+        x = 2.0 * (points - lo) / (hi - lo) - 1.0
+        x = torch.where(valid[..., None], x, torch.zeros_like(x))
+        return x, valid
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        """Inverse of `normalize`: (..., 3) normalised -> metres."""
+        lo, hi = self._box(x)
+        return (x + 1.0) * 0.5 * (hi - lo) + lo
+
+
+def rgb_to_input(rgb: torch.Tensor) -> torch.Tensor:
+    """uint8 (..., H, W, 3) or float [0, 1] -> float (..., 3, H, W) in [-1, 1]."""
+    x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
+    return (x * 2.0 - 1.0).movedim(-1, -3)
+
+
+def input_to_rgb(x: torch.Tensor) -> torch.Tensor:
+    """float (..., 3, H, W) in [-1, 1] -> float (..., H, W, 3) in [0, 1] (clamped)."""
+    return ((x.float() + 1.0) * 0.5).clamp(0.0, 1.0).movedim(-3, -1)
+
+
+def pointmap_to_input(points: torch.Tensor, norm: PointmapNormalizer) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., H, W, 3) metres -> ((..., 3, H, W) normalised, (..., 1, H, W) bool valid mask)."""
+    x, valid = norm.normalize(points)
+    return x.movedim(-1, -3), valid.unsqueeze(-3)
+
+
+def input_to_pointmap(x: torch.Tensor, norm: PointmapNormalizer) -> torch.Tensor:
+    """(..., 3, H, W) normalised (a VAE decode) -> (..., H, W, 3) metres."""
+    return norm.denormalize(x.float().movedim(-3, -1))
+
+
+# ----------------------------------------------------------------------------- the VAE wrapper
+def _has_temporal_decoder(vae: nn.Module) -> bool:
+    """Whether `vae` is SVD's AutoencoderKLTemporalDecoder (its decode needs num_frames)."""
+    return type(vae).__name__ == "AutoencoderKLTemporalDecoder"
+
+
+class KLAutoencoder(nn.Module):
+    """A diffusers KL autoencoder with standardised latents and a masked reconstruction loss."""
+
+    def __init__(self, vae: nn.Module, loss: str = "l1", kl_weight: float = 1e-4):
+        super().__init__()
+        if loss not in ("l1", "mse"):
+            raise ValueError(f"VAE loss must be 'l1' or 'mse', got {loss!r}")
+        self.vae = vae
+        self.loss_kind = loss
+        self.kl_weight = float(kl_weight)
+        self.register_buffer("latent_shift", torch.zeros(()))
+        self.register_buffer("latent_scale", torch.ones(()))
+
+    @property
+    def latent_channels(self) -> int:
+        """Channels of the latent."""
+        return int(self.vae.config.latent_channels)
+
+    @property
+    def downsample(self) -> int:
+        """Spatial factor from image to latent."""
+        return 2 ** (len(self.vae.config.block_out_channels) - 1)
+
+    def posterior(self, x: torch.Tensor, valid: torch.Tensor | None = None):
+        """The diagonal-Gaussian posterior of x (B, 3, H, W); invalid pixels are zeroed first."""
+        if valid is not None:
+            x = x * valid.to(x.dtype)
+        return self.vae.encode(x).latent_dist
+
+    def encode(self, x: torch.Tensor, valid: torch.Tensor | None = None, sample: bool = False,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Standardised latents (B, C, h, w): posterior mode (or a sample), shifted and scaled."""
+        post = self.posterior(x, valid)
+        z = post.sample(generator) if sample else post.mode()
+        return (z - self.latent_shift) * self.latent_scale
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Images (B, 3, H, W) in the normalised space from standardised latents (B, C, h, w)."""
+        return self._decode_raw(z / self.latent_scale + self.latent_shift)
+
+    def _decode_raw(self, raw: torch.Tensor) -> torch.Tensor:
+        """Decode unstandardised latents, each frame on its own."""
+        if _has_temporal_decoder(self.vae):
+            return self.vae.decode(raw, num_frames=1).sample
+        return self.vae.decode(raw).sample
+
+    def encode_frames(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Encode any leading shape (..., 3, H, W) -> (..., C, h, w) with the posterior mode."""
+        lead = x.shape[:-3]
+        flat = x.reshape(-1, *x.shape[-3:])
+        fv = None if valid is None else valid.reshape(-1, *valid.shape[-3:])
+        z = self.encode(flat, fv)
+        return z.reshape(*lead, *z.shape[-3:])
+
+    def decode_frames(self, z: torch.Tensor) -> torch.Tensor:
+        """Decode any leading shape (..., C, h, w) -> (..., 3, H, W)."""
+        lead = z.shape[:-3]
+        x = self.decode(z.reshape(-1, *z.shape[-3:]))
+        return x.reshape(*lead, *x.shape[-3:])
+
+    def reconstruction_loss(self, x: torch.Tensor, valid: torch.Tensor | None = None,
+                            generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+        """Masked L1/MSE over valid pixels + kl_weight * KL per latent element; (loss, metrics)."""
+        post = self.posterior(x, valid)
+        recon = self._decode_raw(post.sample(generator))
+        rec = masked_mean(_pixel_error(recon, x, self.loss_kind), valid)
+        kl = post.kl().mean() / post.mean[0].numel()
+        loss = rec + self.kl_weight * kl
+        return loss, {"rec": float(rec.detach()), "kl": float(kl.detach()), "loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def reconstruct(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Deterministic decode(encode(x)) through the standardised latent."""
+        return self.decode(self.encode(x, valid))
+
+
+def _pixel_error(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """Per-pixel error (B, 1, H, W), averaged over channels."""
+    err = (pred - target).abs() if kind == "l1" else (pred - target) ** 2
+    return err.mean(dim=1, keepdim=True)
+
+
+def masked_mean(err: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    """Mean of err (B, 1, H, W) over valid pixels (all pixels when valid is None); 0 if none."""
+    if valid is None:
+        return err.mean()
+    m = valid.to(err.dtype)
+    return (err * m).sum() / m.sum().clamp_min(1.0)
+
+
+def build_vae(cfg: VAEConfig, sample_size: int = 64) -> KLAutoencoder:
+    """A randomly initialised KL autoencoder of the configured shape."""
+    from diffusers import AutoencoderKL
+
+    n = len(cfg.block_out_channels)
+    vae = AutoencoderKL(
+        in_channels=3, out_channels=3,
+        down_block_types=("DownEncoderBlock2D",) * n, up_block_types=("UpDecoderBlock2D",) * n,
+        block_out_channels=tuple(cfg.block_out_channels), layers_per_block=cfg.layers_per_block,
+        latent_channels=cfg.latent_channels, norm_num_groups=cfg.norm_num_groups,
+        sample_size=sample_size, mid_block_add_attention=cfg.mid_block_attention,
+    )
+    return KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight)
+
+
+def _diffusers_folder(path: Path) -> Path:
+    """The folder holding a diffusers VAE config: `path` itself or its `vae/` subfolder."""
+    for cand in (path, path / "vae"):
+        if (cand / "config.json").is_file():
+            return cand
+    raise InputError(path, "no config.json here or in vae/: not a diffusers VAE folder")
+
+
+def load_diffusers_vae(path: str | Path, cfg: VAEConfig | None = None) -> KLAutoencoder:
+    """Pretrained AutoencoderKL (or SVD's AutoencoderKLTemporalDecoder) from a local folder."""
+    import diffusers
+
+    folder = _diffusers_folder(Path(path))
+    try:
+        meta = json.loads((folder / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(folder / "config.json", f"unreadable VAE config: {exc}") from exc
+    name = meta.get("_class_name", "AutoencoderKL")
+    if name not in ("AutoencoderKL", "AutoencoderKLTemporalDecoder"):
+        raise InputError(folder / "config.json", f"unsupported VAE class {name!r} "
+                         "(expected AutoencoderKL or AutoencoderKLTemporalDecoder)")
+    try:
+        vae = getattr(diffusers, name).from_pretrained(folder, local_files_only=True)
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise InputError(folder, f"cannot load VAE weights: {exc}") from exc
+    cfg = cfg or VAEConfig()
+    model = KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight)
+    stats = folder / LATENT_STATS_FILE
+    if stats.is_file():
+        s = json.loads(stats.read_text())
+        model.latent_shift.fill_(float(s["shift"]))
+        model.latent_scale.fill_(float(s["scale"]))
+    return model
+
+
+def save_vae(model: KLAutoencoder, folder: str | Path) -> Path:
+    """Write the VAE in diffusers format (safetensors) plus its latent shift/scale."""
+    folder = Path(folder)
+    model.vae.save_pretrained(folder, safe_serialization=True)
+    stats = {"shift": float(model.latent_shift), "scale": float(model.latent_scale)}
+    (folder / LATENT_STATS_FILE).write_text(json.dumps(stats))
+    return folder
+
+
+def init_pointmap_vae_from_rgb(rgb_vae: KLAutoencoder) -> KLAutoencoder:
+    """A pointmap VAE starting from the RGB VAE's weights (the paper's initialisation)."""
+    pm = copy.deepcopy(rgb_vae)
+    pm.latent_shift.zero_()
+    pm.latent_scale.fill_(1.0)
+    pm.requires_grad_(True)
+    return pm
+
+
+@torch.no_grad()
+def calibrate_latent_stats(model: KLAutoencoder, batches: Iterable[tuple[torch.Tensor, torch.Tensor | None]]) -> tuple[float, float]:
+    """Set shift = mean and scale = 1/std of the raw latents (posterior mode) over `batches`."""
+    total, s1, s2 = 0, 0.0, 0.0
+    for x, valid in batches:
+        z = model.posterior(x, valid).mode().double()
+        total += z.numel()
+        s1 += float(z.sum())
+        s2 += float((z * z).sum())
+    if total == 0:
+        raise ValueError("calibrate_latent_stats needs at least one batch")
+    mean = s1 / total
+    std = max((s2 / total - mean * mean), 1e-12) ** 0.5
+    model.latent_shift.fill_(mean)
+    model.latent_scale.fill_(1.0 / std)
+    return mean, 1.0 / std
+
+
+# ----------------------------------------------------------------------------- metrics
+def pointmap_error_mm(pred_m: torch.Tensor, target_m: torch.Tensor, valid: torch.Tensor) -> dict:
+    """Euclidean error in mm over valid pixels: median, p90, mean, and per-pixel L1 (mean |d|)."""
+    valid = valid.reshape(pred_m.shape[:-1]).bool() & torch.isfinite(target_m).all(-1)
+    if not bool(valid.any()):
+        return {"median_mm": float("nan"), "p90_mm": float("nan"), "mean_mm": float("nan"),
+                "l1_mm": float("nan")}
+    d = (pred_m.float() - target_m.float())[valid] * 1000.0
+    e = d.norm(dim=-1)
+    return {"median_mm": float(e.median()), "p90_mm": float(torch.quantile(e, 0.9)),
+            "mean_mm": float(e.mean()), "l1_mm": float(d.abs().mean())}
+
+
+def chamfer_mm(pred_m: torch.Tensor, pred_valid: torch.Tensor, target_m: torch.Tensor,
+               target_valid: torch.Tensor, max_points: int = 2048, seed: int = 0) -> float:
+    """Symmetric Chamfer distance in mm ((mean nn-dist a->b + b->a) / 2) of two pointmaps' points."""
+    g = torch.Generator().manual_seed(seed)
+
+    def pts(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        q = p.reshape(-1, 3)[v.reshape(-1).bool()].float()
+        if q.shape[0] > max_points:
+            q = q[torch.randperm(q.shape[0], generator=g)[:max_points]]
+        return q
+
+    a, b = pts(pred_m, pred_valid), pts(target_m, target_valid)
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return float("nan")
+    d = torch.cdist(a, b)
+    return float((d.min(1).values.mean() + d.min(0).values.mean()) * 0.5 * 1000.0)
+
+
+def psnr(pred01: torch.Tensor, target01: torch.Tensor) -> float:
+    """Mean per-image PSNR in dB of (..., H, W, 3) images in [0, 1]."""
+    p = pred01.float().reshape(-1, *pred01.shape[-3:])
+    t = target01.float().reshape(-1, *target01.shape[-3:])
+    mse = ((p - t) ** 2).flatten(1).mean(1).clamp_min(1e-10)
+    return float((10.0 * torch.log10(1.0 / mse)).mean())
+
+
+__all__ = [
+    "PointmapNormalizer", "KLAutoencoder", "build_vae", "load_diffusers_vae", "save_vae",
+    "init_pointmap_vae_from_rgb", "calibrate_latent_stats", "rgb_to_input", "input_to_rgb",
+    "pointmap_to_input", "input_to_pointmap", "masked_mean", "pointmap_error_mm", "chamfer_mm",
+    "psnr",
+]

@@ -1,0 +1,66 @@
+"""What a source reader provides to the conversion driver.
+
+A source finds its episode inputs, describes the dataset layout, opens an episode (cheap: reads
+low-dimensional data, checks that every file is there, computes keyposes) and decodes single
+frames. Opened episodes are plain picklable objects so frames can be decoded in worker processes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from geomola.data.frames import EpisodeMeta, Frame
+from geomola.schemas.models import CameraSpec, KeyposeMethod
+
+
+@dataclass(frozen=True)
+class EpisodeInput:
+    """One raw episode to convert: a stable key (for plans and resumes) and where it lives."""
+
+    key: str
+    path: str
+    info: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
+
+
+@dataclass
+class DatasetLayout:
+    """What every episode of a conversion has in common: cameras, arms, joints, extras, rate."""
+
+    cameras: list[CameraSpec]
+    n_arms: int
+    joint_dim: int
+    fps: float
+    extras: dict[str, tuple[int, ...]]
+    keypose_method: KeyposeMethod
+
+
+@dataclass
+class OpenedEpisode:
+    """An episode whose low-dim data is read and checked; `context` is what decode_frame needs."""
+
+    meta: EpisodeMeta
+    context: Any
+
+
+class Source(Protocol):
+    """The interface every source module (rlbench, calvin, aloha) implements."""
+
+    name: str
+
+    def discover(self, raw: Path) -> list[EpisodeInput]:
+        """All episode inputs under `raw`, in a stable order; InputError when there are none."""
+
+    def layout(self, first: OpenedEpisode) -> DatasetLayout:
+        """The dataset layout, decided from the first episode that opens."""
+
+    def open_episode(self, item: EpisodeInput) -> OpenedEpisode:
+        """Read low-dim data and check the episode's files; InputError naming file and problem."""
+
+    def decode_frames(self, context: Any, frames: Sequence[int]) -> list[Frame]:
+        """Decode frames of an opened episode into the dataset contract."""
+
+    def options(self) -> dict[str, Any]:
+        """The conversion options to record in the manifest (and compare on resume)."""

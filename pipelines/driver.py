@@ -1,0 +1,249 @@
+"""The conversion driver shared by every source: plan, shard, decode in parallel, finish atomically.
+
+OUT holds a plan file while a conversion runs; each shard is renamed into place when complete; the
+manifest is written last. A run that is killed resumes from its completed shards when started
+again with the same inputs and options. A run that fails on bad input removes what it wrote.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+import geomola
+from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
+from geomola.data.frames import Frame
+from geomola.data.stats import compute_statistics
+from geomola.data.store import ShardReader, ShardWriter, shard_name
+from geomola.errors import GeomolaError, InputError
+from geomola.schemas.models import Manifest, ShardInfo, SkippedInput
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, Source
+
+PLAN_NAME = ".convert-plan.json"
+FRAMES_PER_TASK = 8
+
+
+@dataclass
+class ConvertOptions:
+    """How to run a conversion (not what to convert: that is the source's own options)."""
+
+    jobs: int = 1
+    on_error: str = "fail"
+    overwrite: bool = False
+    episodes_per_shard: int = 16
+    show_progress: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.on_error not in ("fail", "skip"):
+            raise GeomolaError(f"--on-error must be 'fail' or 'skip', not {self.on_error!r}")
+        if self.jobs < 1 or self.episodes_per_shard < 1:
+            raise GeomolaError("--jobs and --episodes-per-shard must be at least 1")
+
+
+@dataclass
+class _Run:
+    """State of one conversion run."""
+
+    source: Source
+    out: Path
+    opts: ConvertOptions
+    layout: DatasetLayout | None = None
+    pool: object | None = None
+    skipped: list[SkippedInput] = field(default_factory=list)
+
+
+def _decode_task(args: tuple[Source, object, list[int]]) -> list[Frame]:
+    """Worker entry point: decode a chunk of frames."""
+    source, context, frames = args
+    return source.decode_frames(context, frames)
+
+
+def _frames(run: _Run, opened: OpenedEpisode) -> Iterator[Frame]:
+    """Yield an episode's frames in order, decoded inline or by the worker pool."""
+    chunks = [list(range(i, min(i + FRAMES_PER_TASK, opened.meta.length))) for i in range(0, opened.meta.length, FRAMES_PER_TASK)]
+    if run.pool is None:
+        for chunk in chunks:
+            yield from run.source.decode_frames(opened.context, chunk)
+    else:
+        for frames in run.pool.imap(_decode_task, [(run.source, opened.context, c) for c in chunks]):
+            yield from frames
+
+
+def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> dict:
+    """The conversion plan: inputs grouped into shards, plus everything that changes the output."""
+    keys = [it.key for it in items]
+    groups = [keys[i : i + opts.episodes_per_shard] for i in range(0, len(keys), opts.episodes_per_shard)]
+    return {"source": source.name, "options": source.options(), "seed": opts.seed, "shards": groups, "version": geomola.__version__}
+
+
+def _prepare_out(out: Path, plan: dict, overwrite: bool) -> bool:
+    """Make OUT ready; returns True when resuming a killed run with the same plan."""
+    plan_path = out / PLAN_NAME
+    if out.exists() and any(out.iterdir()):
+        is_ours = (out / MANIFEST_NAME).exists() or plan_path.exists()
+        if plan_path.exists() and not (out / MANIFEST_NAME).exists() and json.loads(plan_path.read_text()) == plan:
+            return True
+        if not overwrite:
+            what = "a finished dataset" if (out / MANIFEST_NAME).exists() else "an unfinished conversion with other inputs or options" if is_ours else "other files"
+            raise InputError(out, f"already holds {what}; pass --overwrite to replace it")
+        if not is_ours:
+            raise InputError(out, "is not a GeoMoLa dataset folder; refusing to delete it with --overwrite")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write_json(plan_path, plan)
+    return False
+
+
+def _atomic_write_json(path: Path, payload: dict) -> None:
+    """Write JSON under a temporary name and rename it into place."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    os.replace(tmp, path)
+
+
+def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
+    """Open an episode; under --on-error skip a bad one is recorded and None returned."""
+    try:
+        return run.source.open_episode(item)
+    except InputError as exc:
+        if run.opts.on_error == "fail":
+            raise
+        run.skipped.append(SkippedInput(path=item.path, reason=exc.problem))
+        return None
+
+
+def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progress: Progress, task) -> None:
+    """Convert the episodes of one shard and rename it into place."""
+    layout = run.layout
+    writer = ShardWriter(
+        run.out / "shards" / shard_name(shard_index),
+        shard_index,
+        layout.cameras,
+        layout.n_arms,
+        layout.joint_dim,
+        layout.extras,
+        seed=run.opts.seed,
+    )
+    shard_skipped: list[SkippedInput] = []
+    try:
+        for item in items:
+            before = len(run.skipped)
+            opened = _open(run, item)
+            if opened is not None:
+                mark = writer.mark()
+                try:
+                    writer.add_episode(opened.meta, _frames(run, opened))
+                except InputError as exc:
+                    if run.opts.on_error == "fail":
+                        raise
+                    writer.rollback(mark)
+                    run.skipped.append(SkippedInput(path=item.path, reason=exc.problem))
+            shard_skipped.extend(run.skipped[before:])
+            progress.advance(task)
+        writer.close(skipped=shard_skipped)
+    except BaseException:
+        writer.abort()
+        raise
+
+
+def _finish(run: _Run, plan: dict) -> Manifest:
+    """Gather the shards into the manifest with statistics, written last and atomically."""
+    shards, skipped, lows, scene = [], [], {name: [] for name in (*LOW_DIM_ARRAYS, *(f"extras/{e}" for e in run.layout.extras))}, []
+    start = 0
+    for i in range(len(plan["shards"])):
+        rel = f"shards/{shard_name(i)}"
+        reader = ShardReader(run.out / rel)
+        skipped.extend(reader.meta.skipped)
+        n_ep = len(reader.meta.episodes)
+        if n_ep == 0:
+            shutil.rmtree(run.out / rel)
+            continue
+        shards.append(ShardInfo(path=rel, episode_start=start, episode_end=start + n_ep, num_frames=reader.meta.num_frames))
+        start += n_ep
+        for name in lows:
+            lows[name].append(np.asarray(reader.array(name)[:]))
+        scene.append(np.asarray(reader.array("scene_sample")[:]))
+    if not shards:
+        raise InputError(run.out, "no episode could be converted: " + "; ".join(f"{s.path}: {s.reason}" for s in skipped[:5]))
+    arrays = {name.removeprefix("extras/"): np.concatenate(v) for name, v in lows.items()}
+    layout = run.layout
+    manifest = Manifest(
+        source=run.source.name,
+        created_by=f"geomola {geomola.__version__}",
+        fps=layout.fps,
+        n_arms=layout.n_arms,
+        joint_dim=layout.joint_dim,
+        cameras=layout.cameras,
+        num_episodes=start,
+        num_frames=int(sum(s.num_frames for s in shards)),
+        keypose_method=layout.keypose_method,
+        conversion={"options": run.source.options(), "episodes_per_shard": run.opts.episodes_per_shard, "seed": run.opts.seed},
+        extras={k: list(v) for k, v in layout.extras.items()},
+        statistics=compute_statistics(arrays, np.concatenate(scene)),
+        shards=shards,
+        skipped=skipped,
+    )
+    _atomic_write_json(run.out / MANIFEST_NAME, manifest.model_dump(mode="json"))
+    (run.out / PLAN_NAME).unlink()
+    return manifest
+
+
+def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = None) -> Manifest:
+    """Convert every episode under `raw` into the dataset folder `out`; returns its manifest."""
+    opts = opts or ConvertOptions()
+    raw, out = Path(raw), Path(out)
+    if not raw.exists():
+        raise InputError(raw, "does not exist")
+    items = source.discover(raw)
+    if not items:
+        raise InputError(raw, f"holds no {source.name} episodes")
+    plan = _plan(source, items, opts)
+    resuming = _prepare_out(out, plan, opts.overwrite)
+    run = _Run(source=source, out=out, opts=opts)
+    by_key = {it.key: it for it in items}
+    try:
+        for item in items:  # the layout comes from the first episode that opens
+            first = _open(run, item)
+            if first is not None:
+                run.layout = source.layout(first)
+                break
+        if run.layout is None:
+            raise InputError(raw, "no episode could be opened: " + "; ".join(f"{s.path}: {s.reason}" for s in run.skipped[:5]))
+        run.skipped.clear()
+        (out / "shards").mkdir(exist_ok=True)
+        if opts.jobs > 1:
+            run.pool = mp.get_context("fork").Pool(opts.jobs)
+        with Progress(
+            TextColumn(f"convert {source.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            disable=not (opts.show_progress and _is_terminal()),
+        ) as progress:
+            task = progress.add_task("episodes", total=len(items))
+            for index, keys in enumerate(plan["shards"]):
+                final = out / "shards" / shard_name(index)
+                if resuming and final.exists():
+                    progress.advance(task, len(keys))
+                    continue
+                _write_shard(run, index, [by_key[k] for k in keys], progress, task)
+        return _finish(run, plan)
+    except GeomolaError:
+        shutil.rmtree(out, ignore_errors=True)  # OUT is ours from here on: leave nothing half-made
+        raise
+    finally:
+        if run.pool is not None:
+            run.pool.terminate()
+
+
+def _is_terminal() -> bool:
+    """Whether stdout is an interactive terminal (progress bars only there)."""
+    import sys
+
+    return sys.stdout.isatty()

@@ -1,0 +1,160 @@
+"""The 3D diffusion policy: 6D round trip, overfitting, gripper sign, no-latents baseline, sampling."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from geomola.errors import InputError
+from geomola.models.policy import Policy3D, quat_to_6d, sixd_to_quat
+from geomola.models.policy_presets import preset
+
+LO, HI = [-0.5, -0.5, 0.0], [0.5, 0.5, 1.0]
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    torch.set_num_threads(2)
+
+
+def _zquat(angle: torch.Tensor) -> torch.Tensor:
+    return torch.stack([torch.zeros_like(angle), torch.zeros_like(angle), (angle / 2).sin(), (angle / 2).cos()], -1)
+
+
+def make_batch(b: int = 4, horizon: int = 1, n_arms: int = 1, size: int = 32, seed: int = 0) -> dict:
+    """A toy batch: each item's target is a fixed function of its current pose (learnable)."""
+    g = torch.Generator().manual_seed(seed)
+    cur = torch.rand(b, n_arms, 3, generator=g) * 0.6 - 0.3 + torch.tensor([0.0, 0.0, 0.5])
+    angle = torch.rand(b, n_arms, generator=g) * math.pi
+    grip = (torch.arange(b) % 2).float()[:, None].expand(b, n_arms)
+    ee = torch.cat([cur, _zquat(angle), grip[..., None]], -1)
+    steps = torch.linspace(0, 1, horizon)[None, :, None, None]
+    tgt_pos = cur[:, None] + steps * torch.tensor([0.1, -0.1, 0.05])
+    tgt_rot = _zquat(angle[:, None] + 0.5 * steps[..., 0]).expand(b, horizon, n_arms, 4)
+    yy, xx = torch.meshgrid(torch.linspace(-0.5, 0.5, size), torch.linspace(-0.5, 0.5, size), indexing="ij")
+    pm = torch.stack([xx, yy, torch.full_like(xx, 0.2)], 0).expand(b, 1, 3, size, size).clone()
+    return dict(
+        rgb=torch.rand(b, 1, 3, size, size, generator=g),
+        pointmap=pm,
+        valid=torch.ones(b, 1, size, size, dtype=torch.bool),
+        ee_state=ee,
+        history=ee[:, None].repeat(1, 3, 1, 1),
+        history_valid=torch.tensor([[False, True, True]]).expand(b, 3),
+        target_position=tgt_pos,
+        target_rotation=tgt_rot,
+        target_gripper=1.0 - grip[:, None].expand(b, horizon, n_arms),  # toggle the gripper
+        instruction=["open the drawer", "close the jar"] * (b // 2),
+        latents=torch.randn(b, 4, 32, generator=g),
+    )
+
+
+def tiny(**kw):
+    return preset("tiny", workspace_lo=LO, workspace_hi=HI, **kw)
+
+
+def fixed_loss(model: Policy3D, batch: dict, seed: int = 123) -> float:
+    """The training loss at fixed noise and steps (so before/after values compare)."""
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        return float(model.loss(batch)[0])
+
+
+def train(model: Policy3D, batch: dict, steps: int, lr: float = 1e-3) -> None:
+    opt = torch.optim.AdamW(model.parameters(), lr=lr)
+    model.train()
+    torch.manual_seed(0)
+    for _ in range(steps):
+        loss, _ = model.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A tiny policy (20 DDPM steps) overfit on one toy batch; shared by the checks below."""
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    batch = make_batch()
+    model = Policy3D(tiny())
+    before = fixed_loss(model, batch)
+    train(model, batch, 150)
+    return model, batch, before
+
+
+def test_6d_round_trip():
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(50, 4, generator=g)
+    q = q / q.norm(dim=-1, keepdim=True)
+    back = sixd_to_quat(quat_to_6d(q))
+    torch.testing.assert_close((back * q).sum(-1).abs(), torch.ones(50), atol=1e-5, rtol=0)
+    torch.testing.assert_close(quat_to_6d(torch.tensor([0.0, 0.0, 0.0, 1.0])),
+                               torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+
+
+def test_loss_falls_when_overfitting_one_batch(trained):
+    model, batch, before = trained
+    after = fixed_loss(model, batch)
+    assert after < 0.5 * before, (before, after)
+
+
+def test_overfit_policy_samples_the_targets(trained):
+    model, batch, _ = trained
+    out = model.sample(batch, sampler="ddim", steps=10, generator=torch.Generator().manual_seed(0))
+    err = (out["position"] - batch["target_position"]).norm(dim=-1)
+    assert err.mean() < 0.05, err  # metres, workspace 1 m wide
+
+
+def test_gripper_logit_sign_matches_the_dataset_convention(trained):
+    model, batch, _ = trained
+    out = model.sample(batch, sampler="ddpm", generator=torch.Generator().manual_seed(0))
+    is_open = batch["target_gripper"] > 0.5
+    assert is_open.any() and (~is_open).any()
+    assert bool((out["gripper"][is_open] > 0.5).all()) and bool((out["gripper"][~is_open] < 0.5).all())
+    # positive logit <-> open (target 1): BCE-with-logits is small for (logit +4, target 1)
+    small = torch.nn.functional.binary_cross_entropy_with_logits(torch.tensor(4.0), torch.tensor(1.0))
+    assert float(small) < 0.02
+
+
+def test_ddim_sampling_shapes_and_units():
+    model = Policy3D(tiny(mode="trajectory", horizon=5, n_arms=2)).eval()
+    batch = make_batch(b=2, horizon=5, n_arms=2)
+    out = model.sample(batch, sampler="ddim", steps=10)
+    assert out["position"].shape == (2, 5, 2, 3)
+    assert out["rotation"].shape == (2, 5, 2, 4)
+    assert out["gripper"].shape == (2, 5, 2)
+    torch.testing.assert_close(out["rotation"].norm(dim=-1), torch.ones(2, 5, 2))
+    assert bool(((out["gripper"] >= 0) & (out["gripper"] <= 1)).all())
+    # metres: normalised samples of an untrained net stay within a few workspace widths
+    assert float(out["position"].abs().max()) < 10.0
+    loss, metrics = model.loss(batch)
+    assert torch.isfinite(loss) and set(metrics) >= {"loss_position", "loss_rotation", "loss_gripper"}
+
+
+def test_no_latents_baseline_has_no_latent_parameters():
+    base = Policy3D(tiny(no_latents=True))
+    full = Policy3D(tiny())
+    assert not [n for n, _ in base.named_parameters() if "latent" in n]
+    assert [n for n, _ in full.named_parameters() if "latent" in n]
+    batch = make_batch(b=2)
+    del batch["latents"]
+    loss, _ = base.loss(batch)
+    assert torch.isfinite(loss)
+    with pytest.raises(InputError, match="latents"):
+        full.loss(batch)
+
+
+def test_scene_tokens_drop_invalid_points_and_follow_fps_ratio():
+    model = Policy3D(tiny(fps_ratio=0.5))
+    batch = make_batch(b=2)
+    batch["valid"][0, 0, :16] = False  # top half of item 0 has no depth
+    feats, pos, valid = model.scene_tokens(batch["rgb"], batch["pointmap"], batch["valid"])
+    n_all = (32 // 4) ** 2
+    assert feats.shape == (2, n_all // 2, 48) and pos.shape == (2, n_all // 2, 3)
+    assert bool(valid[0].all())  # exactly half the cells are valid: FPS picks all of them
+    # lifted positions are the normalised averages of each 4x4 patch's points (z = 0.2 m everywhere)
+    torch.testing.assert_close(pos[..., 2], torch.full_like(pos[..., 2], 0.2 * 2 - 1), atol=1e-5, rtol=0)
+    assert float(pos[0, :, 1].min()) > -0.01  # item 0 kept only the bottom (y > 0) half

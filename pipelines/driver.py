@@ -20,9 +20,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 import geomola
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
-from geomola.data.frames import Frame
 from geomola.data.stats import compute_statistics
-from geomola.data.store import ShardReader, ShardWriter, shard_name
+from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
 from geomola.schemas.models import Manifest, ShardInfo, SkippedInput
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, Source
@@ -57,25 +56,25 @@ class _Run:
     out: Path
     opts: ConvertOptions
     layout: DatasetLayout | None = None
+    encoder: FrameEncoder | None = None
     pool: object | None = None
     skipped: list[SkippedInput] = field(default_factory=list)
 
 
-def _decode_task(args: tuple[Source, object, list[int]]) -> list[Frame]:
-    """Worker entry point: decode a chunk of frames."""
-    source, context, frames = args
-    return source.decode_frames(context, frames)
+def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int]]) -> list[EncodedFrame]:
+    """Decode a chunk of frames and compress them (runs in a worker process when --jobs > 1)."""
+    source, encoder, opened, frames = args
+    decoded = source.decode_frames(opened.context, frames)
+    return [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
 
 
-def _frames(run: _Run, opened: OpenedEpisode) -> Iterator[Frame]:
-    """Yield an episode's frames in order, decoded inline or by the worker pool."""
-    chunks = [list(range(i, min(i + FRAMES_PER_TASK, opened.meta.length))) for i in range(0, opened.meta.length, FRAMES_PER_TASK)]
-    if run.pool is None:
-        for chunk in chunks:
-            yield from run.source.decode_frames(opened.context, chunk)
-    else:
-        for frames in run.pool.imap(_decode_task, [(run.source, opened.context, c) for c in chunks]):
-            yield from frames
+def _frames(run: _Run, opened: OpenedEpisode) -> Iterator[EncodedFrame]:
+    """Yield an episode's encoded frames in order, made inline or by the worker pool."""
+    n = opened.meta.length
+    tasks = [(run.source, run.encoder, opened, list(range(i, min(i + FRAMES_PER_TASK, n)))) for i in range(0, n, FRAMES_PER_TASK)]
+    results = map(_decode_task, tasks) if run.pool is None else run.pool.imap(_decode_task, tasks)
+    for frames in results:
+        yield from frames
 
 
 def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> dict:
@@ -91,6 +90,8 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> bool:
     if out.exists() and any(out.iterdir()):
         is_ours = (out / MANIFEST_NAME).exists() or plan_path.exists()
         if plan_path.exists() and not (out / MANIFEST_NAME).exists() and json.loads(plan_path.read_text()) == plan:
+            for stale in (out / "shards").glob("*.tmp-*"):  # half-written by the killed run
+                shutil.rmtree(stale, ignore_errors=True)
             return True
         if not overwrite:
             what = "a finished dataset" if (out / MANIFEST_NAME).exists() else "an unfinished conversion with other inputs or options" if is_ours else "other files"
@@ -123,16 +124,7 @@ def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
 
 def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progress: Progress, task) -> None:
     """Convert the episodes of one shard and rename it into place."""
-    layout = run.layout
-    writer = ShardWriter(
-        run.out / "shards" / shard_name(shard_index),
-        shard_index,
-        layout.cameras,
-        layout.n_arms,
-        layout.joint_dim,
-        layout.extras,
-        seed=run.opts.seed,
-    )
+    writer = ShardWriter(run.out / "shards" / shard_name(shard_index), shard_index, run.encoder)
     shard_skipped: list[SkippedInput] = []
     try:
         for item in items:
@@ -215,6 +207,8 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
             first = _open(run, item)
             if first is not None:
                 run.layout = source.layout(first)
+                lay = run.layout
+                run.encoder = FrameEncoder(lay.cameras, lay.n_arms, lay.joint_dim, lay.extras, seed=opts.seed)
                 break
         if run.layout is None:
             raise InputError(raw, "no episode could be opened: " + "; ".join(f"{s.path}: {s.reason}" for s in run.skipped[:5]))

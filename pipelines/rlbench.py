@@ -18,7 +18,7 @@ import numpy as np
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import InputError
-from geomola.geometry import backproject_np, decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
+from geomola.geometry import RayCache, decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode
 from geomola.pipelines.images import read_image, resize_camera_frame
 from geomola.pipelines.keyposes import peract_keyposes
@@ -201,6 +201,7 @@ class RLBenchSource:
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
         """Decode RGB and depth PNGs of `frames` into RGB, pointmaps and cameras."""
         ep = Path(context.episode_dir)
+        rays = RayCache()
         out = []
         for t in frames:
             cams = {}
@@ -212,7 +213,7 @@ class RLBenchSource:
                     raise InputError(depth_png, f"is {d01.shape[1]}x{d01.shape[0]} but the RGB frame is {rgb.shape[1]}x{rgb.shape[0]}")
                 metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
                 # A pixel at the far plane saw nothing: it has no valid point.
-                pm = backproject_np(metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0)
+                pm = rays.backproject(metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0)
                 frame = CameraFrame(rgb=rgb, intrinsics=context.intrinsics[cam][t], extrinsics=context.extrinsics[cam][t], pointmap=pm)
                 cams[cam] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
             out.append(

@@ -13,6 +13,11 @@ import shutil
 from collections.abc import Iterable
 from pathlib import Path
 
+import zlib
+from dataclasses import dataclass
+
+import google_crc32c
+import numcodecs
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
@@ -23,8 +28,9 @@ from geomola.schemas.models import CameraSpec, EpisodeRecord, ShardMeta
 
 BLOCK_FRAMES = 32
 SCENE_SAMPLES_PER_FRAME = 256
-_IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
-_FLOAT_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+IMAGE_BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
+LOWDIM_BLOSC = {"cname": "zstd", "clevel": 3, "shuffle": "shuffle"}
+_EMPTY = np.iinfo(np.uint64).max
 
 
 def shard_name(index: int) -> str:
@@ -32,83 +38,159 @@ def shard_name(index: int) -> str:
     return f"shard-{index:05d}.zarr"
 
 
-def camera_array_names(cam: CameraSpec) -> list[str]:
-    """Names of the per-camera arrays stored for `cam`."""
-    names = [f"cameras/{cam.name}/rgb", f"cameras/{cam.name}/intrinsics", f"cameras/{cam.name}/extrinsics"]
-    if cam.has_depth:
-        names.append(f"cameras/{cam.name}/pointmap")
-    return names
+def frame_layout(cameras: list[CameraSpec], n_arms: int, joint_dim: int, extras: dict[str, tuple[int, ...]]) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Every per-frame array of a dataset: name -> (frame shape, dtype)."""
+    shapes: dict[str, tuple[tuple[int, ...], str]] = {
+        "ee_pose": ((n_arms, 7), "float32"),
+        "gripper": ((n_arms,), "float32"),
+        "gripper_raw": ((n_arms,), "float32"),
+        "joints": ((joint_dim,), "float32"),
+    }
+    for name, shape in extras.items():
+        shapes[f"extras/{name}"] = (tuple(shape), "float32")
+    for cam in cameras:
+        h, w = cam.height, cam.width
+        shapes[f"cameras/{cam.name}/rgb"] = ((h, w, 3), "uint8")
+        shapes[f"cameras/{cam.name}/intrinsics"] = ((3, 3), "float32")
+        shapes[f"cameras/{cam.name}/extrinsics"] = ((4, 4), "float32")
+        if cam.has_depth:
+            shapes[f"cameras/{cam.name}/pointmap"] = ((h, w, 3), "float16")
+    return shapes
+
+
+def is_image_array(name: str) -> bool:
+    """Images and pointmaps get one inner chunk per frame; everything else is low-dim."""
+    return name.endswith("/rgb") or name.endswith("/pointmap")
+
+
+@dataclass
+class EncodedFrame:
+    """A frame checked against the layout, images already compressed (done in worker processes)."""
+
+    images: dict[str, bytes]
+    low_dim: dict[str, np.ndarray]
+    scene_sample: np.ndarray
+
+
+class FrameEncoder:
+    """Checks frames against the dataset layout and compresses their images; picklable."""
+
+    def __init__(self, cameras: list[CameraSpec], n_arms: int, joint_dim: int, extras: dict[str, tuple[int, ...]], seed: int = 0):
+        self.cameras = cameras
+        self.shapes = frame_layout(cameras, n_arms, joint_dim, extras)
+        self.seed = seed
+        self._blosc = numcodecs.Blosc(cname=IMAGE_BLOSC["cname"], clevel=IMAGE_BLOSC["clevel"], shuffle=numcodecs.Blosc.SHUFFLE)
+
+    def _flatten(self, frame: Frame, source: str) -> dict[str, np.ndarray]:
+        """A Frame as the store's array names."""
+        out = {"ee_pose": frame.ee_pose, "gripper": frame.gripper, "gripper_raw": frame.gripper_raw, "joints": frame.joints}
+        out.update({f"extras/{k}": v for k, v in frame.extras.items()})
+        for cam in self.cameras:
+            cf = frame.cameras.get(cam.name)
+            if cf is None:
+                raise InputError(source, f"camera {cam.name!r} missing from frame")
+            out[f"cameras/{cam.name}/rgb"] = cf.rgb
+            out[f"cameras/{cam.name}/intrinsics"] = cf.intrinsics
+            out[f"cameras/{cam.name}/extrinsics"] = cf.extrinsics
+            if cam.has_depth:
+                out[f"cameras/{cam.name}/pointmap"] = cf.pointmap
+        return out
+
+    def encode(self, frame: Frame, source: str, index: int) -> EncodedFrame:
+        """Check shapes (InputError naming `source` and the frame), compress images, sample points."""
+        values = self._flatten(frame, source)
+        if set(values) != set(self.shapes):
+            missing, unknown = sorted(set(self.shapes) - set(values)), sorted(set(values) - set(self.shapes))
+            raise InputError(source, f"frame {index}: arrays differ from the dataset layout: missing {missing}, unknown {unknown}")
+        images, low_dim, samples = {}, {}, []
+        for name, value in values.items():
+            shape, dtype = self.shapes[name]
+            value = np.asarray(value)
+            if value.shape != shape:
+                raise InputError(source, f"frame {index}: {name} has shape {value.shape}, expected {shape}")
+            value = np.ascontiguousarray(value, dtype=dtype)
+            if is_image_array(name):
+                images[name] = self._blosc.encode(value)
+                if name.endswith("/pointmap"):
+                    samples.append(self._sample(value, source, index))
+            else:
+                low_dim[name] = value
+        scene = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
+        return EncodedFrame(images=images, low_dim=low_dim, scene_sample=scene)
+
+    def _sample(self, pointmap: np.ndarray, source: str, index: int) -> np.ndarray:
+        """A seeded random subset of valid points, for the dataset's scene statistics."""
+        pts = pointmap.reshape(-1, 3)
+        valid = np.flatnonzero(np.isfinite(pts[:, 0]))
+        if not valid.size:
+            return np.zeros((0, 3), np.float32)
+        rng = np.random.default_rng([self.seed, zlib.crc32(source.encode()), index])
+        return pts[valid[rng.integers(0, valid.size, SCENE_SAMPLES_PER_FRAME)]].astype(np.float32)
 
 
 class ShardWriter:
-    """Streams episodes into one shard; frames are buffered per block and never held whole."""
+    """Streams encoded frames into one shard; only the current block of each image is in memory.
 
-    def __init__(
-        self,
-        path: Path,
-        shard_index: int,
-        cameras: list[CameraSpec],
-        n_arms: int,
-        joint_dim: int,
-        extras: dict[str, tuple[int, ...]],
-        block: int = BLOCK_FRAMES,
-        seed: int = 0,
-    ):
+    Image arrays are written as zarr v3 `sharding_indexed` shard files directly (one per block
+    of frames, one blosc-compressed inner chunk per frame): zarr's own write path costs 5x the
+    compression itself at these image sizes (benchmarks/convert.py). zarr reads them natively.
+    """
+
+    def __init__(self, path: Path, shard_index: int, encoder: FrameEncoder, block: int = BLOCK_FRAMES):
         self.final_path = Path(path)
         self.tmp_path = self.final_path.with_name(self.final_path.name + f".tmp-{os.getpid()}")
         if self.tmp_path.exists():
             shutil.rmtree(self.tmp_path)
+        self.tmp_path.mkdir(parents=True)
         self.shard_index = shard_index
-        self.cameras = cameras
+        self.encoder = encoder
         self.block = block
-        self.rng = np.random.default_rng(seed + 7919 * shard_index)
-        self.group = zarr.open_group(str(self.tmp_path), mode="w", zarr_format=3)
-        self.frame_shapes: dict[str, tuple[tuple[int, ...], str]] = {
-            "ee_pose": ((n_arms, 7), "float32"),
-            "gripper": ((n_arms,), "float32"),
-            "gripper_raw": ((n_arms,), "float32"),
-            "joints": ((joint_dim,), "float32"),
-        }
-        for name, shape in extras.items():
-            self.frame_shapes[f"extras/{name}"] = (tuple(shape), "float32")
-        for cam in cameras:
-            h, w = cam.height, cam.width
-            self.frame_shapes[f"cameras/{cam.name}/rgb"] = ((h, w, 3), "uint8")
-            self.frame_shapes[f"cameras/{cam.name}/intrinsics"] = ((3, 3), "float32")
-            self.frame_shapes[f"cameras/{cam.name}/extrinsics"] = ((4, 4), "float32")
-            if cam.has_depth:
-                self.frame_shapes[f"cameras/{cam.name}/pointmap"] = ((h, w, 3), "float16")
-        self.arrays = {name: self._create(name, shape, dtype) for name, (shape, dtype) in self.frame_shapes.items()}
-        self.buffers: dict[str, list[np.ndarray]] = {name: [] for name in self.arrays}
-        self.flushed = 0
+        self.image_names = [n for n in encoder.shapes if is_image_array(n)]
+        self.pending: dict[str, list[bytes]] = {n: [] for n in self.image_names}
+        self.low_dim: dict[str, list[np.ndarray]] = {n: [] for n in encoder.shapes if not is_image_array(n)}
+        self.blocks_written = 0
         self.num_frames = 0
         self.records: list[EpisodeRecord] = []
         self.lang_embeddings: list[np.ndarray | None] = []
         self.scene_samples: list[np.ndarray] = []
 
-    def _create(self, name: str, frame_shape: tuple[int, ...], dtype: str):
-        """Create an empty growable array; images get one inner chunk per frame."""
-        is_image = len(frame_shape) == 3
-        chunks = (1, *frame_shape) if is_image else (self.block, *frame_shape)
-        return self.group.create_array(
-            name,
-            shape=(0, *frame_shape),
-            dtype=dtype,
-            chunks=chunks,
-            shards=(self.block, *frame_shape) if is_image else None,
-            compressors=_IMAGE_CODEC if dtype == "uint8" else _FLOAT_CODEC,
-            fill_value=0,
-        )
+    def _block_file(self, name: str, block: int) -> Path:
+        """Path of the shard file of `block` for image array `name` (zarr's default chunk keys)."""
+        return self.tmp_path / name / "c" / str(block) / "0" / "0" / "0"
 
-    def add_episode(self, meta: EpisodeMeta, frames: Iterable[Frame]) -> EpisodeRecord:
-        """Append one episode; raises InputError (naming the source) on any shape mismatch."""
+    def _write_block(self, name: str, block: int, chunks: list[bytes]) -> None:
+        """One zarr v3 shard file: inner chunks back to back, then the (offset, nbytes) index."""
+        index = np.full((self.block, 2), _EMPTY, dtype="<u8")
+        offset = 0
+        for i, c in enumerate(chunks):
+            index[i] = (offset, len(c))
+            offset += len(c)
+        index_bytes = index.tobytes()
+        path = self._block_file(name, block)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as f:
+            f.write(b"".join(chunks))
+            f.write(index_bytes)
+            f.write(np.uint32(google_crc32c.value(index_bytes)).astype("<u4").tobytes())
+
+    def _read_block(self, name: str, block: int, count: int) -> list[bytes]:
+        """The first `count` inner chunks of a written block (to roll back into its middle)."""
+        data = self._block_file(name, block).read_bytes()
+        index = np.frombuffer(data[-16 * self.block - 4 : -4], dtype="<u8").reshape(self.block, 2)
+        return [data[int(o) : int(o) + int(n)] for o, n in index[:count]]
+
+    def add_episode(self, meta: EpisodeMeta, frames: Iterable[EncodedFrame]) -> EpisodeRecord:
+        """Append one episode; raises InputError (naming the source) on a bad or short episode."""
         start = self.num_frames
         count = 0
         for frame in frames:
-            self._append_frame(frame, meta.source_path)
+            self._append(frame)
             count += 1
         if count != meta.length:
             raise InputError(meta.source_path, f"expected {meta.length} frames, the reader produced {count}")
+        for k in meta.keyposes:
+            if not 0 <= k < count:
+                raise InputError(meta.source_path, f"keypose {k} outside the episode's {count} frames")
         record = EpisodeRecord(
             index=len(self.records),
             shard=self.shard_index,
@@ -122,109 +204,78 @@ class ShardWriter:
             has_lang_embedding=meta.lang_embedding is not None,
             extra=meta.extra,
         )
-        for k in record.keyposes:
-            if not 0 <= k < count:
-                raise InputError(meta.source_path, f"keypose {k} outside the episode's {count} frames")
         self.records.append(record)
         self.lang_embeddings.append(meta.lang_embedding)
         return record
 
-    def _frame_arrays(self, frame: Frame) -> dict[str, np.ndarray]:
-        """Flatten a Frame into the store's array names."""
-        out = {
-            "ee_pose": frame.ee_pose,
-            "gripper": frame.gripper,
-            "gripper_raw": frame.gripper_raw,
-            "joints": frame.joints,
-        }
-        for name, value in frame.extras.items():
-            out[f"extras/{name}"] = value
-        for cam in self.cameras:
-            if cam.name not in frame.cameras:
-                raise KeyError(f"camera {cam.name!r} missing from frame")
-            cf = frame.cameras[cam.name]
-            out[f"cameras/{cam.name}/rgb"] = cf.rgb
-            out[f"cameras/{cam.name}/intrinsics"] = cf.intrinsics
-            out[f"cameras/{cam.name}/extrinsics"] = cf.extrinsics
-            if cam.has_depth:
-                out[f"cameras/{cam.name}/pointmap"] = cf.pointmap
-        return out
-
-    def _append_frame(self, frame: Frame, source: str) -> None:
-        """Check one frame's shapes against the shard's layout and buffer it."""
-        try:
-            values = self._frame_arrays(frame)
-        except KeyError as exc:
-            raise InputError(source, str(exc.args[0])) from None
-        if set(values) != set(self.frame_shapes):
-            missing = sorted(set(self.frame_shapes) - set(values))
-            unknown = sorted(set(values) - set(self.frame_shapes))
-            raise InputError(source, f"frame arrays differ from the dataset layout: missing {missing}, unknown {unknown}")
-        for name, value in values.items():
-            shape, dtype = self.frame_shapes[name]
-            value = np.asarray(value)
-            if value.shape != shape:
-                raise InputError(source, f"{name} has shape {value.shape}, expected {shape} (frame {self.num_frames})")
-            self.buffers[name].append(value.astype(dtype, copy=False))
-        for cam in self.cameras:
-            if cam.has_depth:
-                self._sample_scene(values[f"cameras/{cam.name}/pointmap"])
+    def _append(self, frame: EncodedFrame) -> None:
+        """Buffer one encoded frame; write every image block as soon as it is full."""
+        for name, value in frame.low_dim.items():
+            self.low_dim[name].append(value)
+        for name, data in frame.images.items():
+            self.pending[name].append(data)
+        self.scene_samples.append(frame.scene_sample)
         self.num_frames += 1
-        if self.num_frames - self.flushed >= self.block:
-            self._flush()
+        if self.num_frames % self.block == 0:
+            for name in self.image_names:
+                self._write_block(name, self.blocks_written, self.pending[name])
+                self.pending[name] = []
+            self.blocks_written += 1
 
-    def _sample_scene(self, pointmap: np.ndarray) -> None:
-        """Keep a seeded random subset of valid points for the dataset's scene statistics."""
-        pts = pointmap.reshape(-1, 3)
-        valid = np.flatnonzero(np.isfinite(pts).all(axis=1))
-        if valid.size:
-            pick = self.rng.choice(valid, size=min(SCENE_SAMPLES_PER_FRAME, valid.size), replace=False)
-            self.scene_samples.append(pts[pick].astype(np.float32))
-
-    def _flush(self) -> None:
-        """Write the buffered frames as one block-aligned slab per array."""
-        n = self.num_frames - self.flushed
-        if n == 0:
-            return
-        for name, arr in self.arrays.items():
-            slab = np.stack(self.buffers[name])
-            arr.resize((self.num_frames, *arr.shape[1:]))
-            arr[self.flushed : self.num_frames] = slab
-            self.buffers[name].clear()
-        self.flushed = self.num_frames
-
-    def mark(self) -> tuple[int, int, int]:
+    def mark(self) -> tuple[int, int]:
         """A point to roll back to if the next episode turns out to be bad."""
-        return self.num_frames, len(self.records), len(self.scene_samples)
+        return self.num_frames, len(self.records)
 
-    def rollback(self, mark: tuple[int, int, int]) -> None:
+    def rollback(self, mark: tuple[int, int]) -> None:
         """Forget every frame and record added after `mark` (a failed episode)."""
-        frames, records, samples = mark
-        keep = max(0, frames - self.flushed)
-        for buf in self.buffers.values():
-            del buf[keep:]
-        if self.flushed > frames:
-            for arr in self.arrays.values():
-                arr.resize((frames, *arr.shape[1:]))
-            self.flushed = frames
+        frames, records = mark
+        block, within = divmod(frames, self.block)
+        for name in self.image_names:
+            if block < self.blocks_written:
+                self.pending[name] = self._read_block(name, block, within)
+                for b in range(block, self.blocks_written):
+                    self._block_file(name, b).unlink()
+            else:
+                del self.pending[name][within:]
+        self.blocks_written = min(self.blocks_written, block)
+        for values in self.low_dim.values():
+            del values[frames:]
+        del self.scene_samples[frames:]
         self.num_frames = frames
-        del self.records[records:], self.lang_embeddings[records:], self.scene_samples[samples:]
+        del self.records[records:], self.lang_embeddings[records:]
 
     def close(self, skipped: list | None = None) -> ShardMeta:
-        """Flush, write the episode records and rename the shard into place."""
-        self._flush()
+        """Write the last block, the array metadata and the episode records; rename into place."""
+        if self.num_frames % self.block:
+            for name in self.image_names:
+                self._write_block(name, self.blocks_written, self.pending[name])
+        group = zarr.open_group(str(self.tmp_path), mode="a", zarr_format=3)
+        lowdim_codec = BloscCodec(**LOWDIM_BLOSC)
+        for name, (shape, dtype) in self.encoder.shapes.items():
+            if is_image_array(name):
+                group.create_array(
+                    name,
+                    shape=(self.num_frames, *shape),
+                    dtype=dtype,
+                    chunks=(1, *shape),
+                    shards=(self.block, *shape),
+                    compressors=BloscCodec(**IMAGE_BLOSC),
+                    fill_value=0,
+                )
+            else:
+                data = np.stack(self.low_dim[name]) if self.num_frames else np.zeros((0, *shape), dtype)
+                group.create_array(name, data=data.astype(dtype), chunks=(max(1, min(4096, self.num_frames)), *shape), compressors=lowdim_codec)
         embeddings = [e for e in self.lang_embeddings if e is not None]
         if embeddings:
-            dim = embeddings[0].reshape(-1).shape[0]
-            table = np.zeros((len(self.records), dim), np.float32)
+            table = np.zeros((len(self.records), np.asarray(embeddings[0]).size), np.float32)
             for i, e in enumerate(self.lang_embeddings):
                 if e is not None:
                     table[i] = np.asarray(e, np.float32).reshape(-1)
-            self.group.create_array("lang_embedding", data=table, compressors=_FLOAT_CODEC)
+            group.create_array("lang_embedding", data=table, compressors=lowdim_codec)
         samples = np.concatenate(self.scene_samples) if self.scene_samples else np.zeros((0, 3), np.float32)
-        self.group.create_array("scene_sample", data=samples, compressors=_FLOAT_CODEC)
+        group.create_array("scene_sample", data=samples, compressors=lowdim_codec)
         meta = ShardMeta(episodes=self.records, num_frames=self.num_frames, skipped=skipped or [])
-        self.group.attrs["geomola"] = meta.model_dump(mode="json")
+        group.attrs["geomola"] = meta.model_dump(mode="json")
         if self.final_path.exists():
             shutil.rmtree(self.final_path)
         os.replace(self.tmp_path, self.final_path)

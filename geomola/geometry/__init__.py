@@ -1,6 +1,7 @@
 """Geometry: OpenCV cameras, back-projection, rotations (xyzw quaternions, Euler, 6D), FPS, crops."""
 
 from geomola.geometry.backproject import (
+    RayCache,
     backproject_np,
     backproject_torch,
     calvin_deproject_reference,
@@ -64,7 +65,7 @@ __all__ = [
     "opencv_c2w_from_opengl_view", "rlbench_to_opencv", "scale_intrinsics", "is_rigid",
     "project_points", "invert_rigid",
     # back-projection and depth encodings
-    "backproject_np", "backproject_torch", "rlbench_depth_to_metres", "decode_rlbench_depth_png",
+    "RayCache", "backproject_np", "backproject_torch", "rlbench_depth_to_metres", "decode_rlbench_depth_png",
     "encode_rlbench_depth_png", "calvin_deproject_reference",
     # rotations
     "quat_normalize", "quat_canonical", "quat_conjugate_xyzw", "quat_wxyz_to_xyzw",

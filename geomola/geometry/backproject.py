@@ -145,3 +145,41 @@ def calvin_deproject_reference(depth: Any, fov_y_deg: float, view_matrix: Any) -
     cam = np.stack([x, y, -depth, np.ones_like(depth)], axis=0).reshape(4, -1)
     world = np.linalg.inv(np.asarray(view_matrix, dtype=np.float64)) @ cam
     return world[:3].T.reshape(H, W, 3)
+
+
+class RayCache:
+    """World-frame ray directions per (K, c2w, size), reused across frames of a static camera.
+
+    Back-projection then costs one multiply-add per coordinate: points = depth * rays + origin.
+    Gives the same points as backproject_np up to float32 rounding.
+    """
+
+    def __init__(self, max_entries: int = 8):
+        self.max_entries = max_entries
+        self._cache: dict[bytes, np.ndarray] = {}
+
+    def rays(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int) -> np.ndarray:
+        """(H, W, 3) float32 world directions with unit camera-z component."""
+        K64, E64 = np.asarray(K, np.float64), np.asarray(c2w, np.float64)
+        key = K64.tobytes() + E64[:3, :3].tobytes() + bytes(f"{height}x{width}", "ascii")
+        rays = self._cache.get(key)
+        if rays is None:
+            v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+            grid = np.stack([u, v, np.ones_like(u)], axis=-1)
+            rays = (grid @ (E64[:3, :3] @ _inverse_intrinsics(NP, K64)).T).astype(np.float32)
+            if len(self._cache) >= self.max_entries:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[key] = rays
+        return rays
+
+    def backproject(self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+        """Pointmap (H, W, 3) float32 of one depth image; NaN where invalid (as backproject_np)."""
+        depth = np.asarray(depth, np.float32)
+        rays = self.rays(K, c2w, *depth.shape)
+        ok = np.isfinite(depth) & (depth > 0)
+        if valid is not None:
+            ok &= valid
+        points = depth[..., None] * rays
+        points += np.asarray(c2w, np.float32)[:3, 3]
+        points[~ok] = np.nan
+        return points

@@ -17,7 +17,6 @@ from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from geomola.errors import InputError
 from geomola.models.future_diffusion import FutureBranch
@@ -26,8 +25,7 @@ from geomola.models.nsvq import NSVQ
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.text import build_text_encoder
 from geomola.models.vae import (KLAutoencoder, PointmapNormalizer, build_vae, chamfer_mm,
-                                input_to_pointmap, input_to_rgb, pointmap_error_mm,
-                                pointmap_to_input, psnr, rgb_to_input)
+                                input_to_pointmap, input_to_rgb, pointmap_error_mm, psnr)
 
 
 # ----------------------------------------------------------------------------- batch contract
@@ -37,8 +35,8 @@ class WindowBatch:
 
     rgb (B, V, T, 3, H, W) in [-1, 1]; pointmap (B, V, T, 3, H, W) normalised, 0 where invalid;
     valid (B, V, T, 1, H, W) bool; metres (B, V, T, H, W, 3) with NaN invalid; latents: cached
-    standardised VAE latents per branch (B, V, T, C, h, w); frame_mask (B, T) (False = padding);
-    instructions: list of strings; lang: (B, D) stored sentence embeddings.
+    standardised VAE latents per branch (B, V, T, C, h, w); frame_mask (B, T) (False = an edge
+    repeat); instructions: list of strings; lang: (B, D) stored sentence embeddings or None.
     """
 
     rgb: torch.Tensor
@@ -51,60 +49,53 @@ class WindowBatch:
     lang: torch.Tensor | None
 
     @staticmethod
-    def from_batch(batch: Mapping[str, Any], cameras: Sequence[str], window: int,
-                   image_size: tuple[int, int], norm: PointmapNormalizer,
-                   device: torch.device | None = None) -> "WindowBatch":
-        """Read a collated FrameWindowDataset batch.
+    def from_batch(batch: Mapping[str, Any], window: int, image_size: tuple[int, int],
+                   norm: PointmapNormalizer, device: torch.device | None = None) -> "WindowBatch":
+        """Read a collated `geomola.data.windows.FrameWindowDataset` batch.
 
-        Keys read, per camera CAM of `cameras`: "CAM/rgb" uint8 (B, T, H, W, 3), "CAM/pointmap"
-        float (B, T, H, W, 3) metres with NaN invalid, optional "CAM/latents/pointmap" and
-        "CAM/latents/rgb" (B, T, C, h, w); shared: optional "frame_mask" (B, T) bool,
-        "instruction" (list of B strings), "lang_embedding" (B, D) float.
-        Frames of another size are resized to image_size (RGB bilinear, pointmaps nearest).
+        Keys (w = window; a camera axis V after w when the dataset was given a camera list):
+        "rgb_past"/"rgb_future" (B, w, [V,] 3, H, W) in [-1, 1]; "pointmap_past"/"pointmap_future"
+        (B, w, [V,] 3, H, W) normalised by the scene bounds, 0 invalid; "valid_past"/"valid_future"
+        (B, w, [V,] 1, H, W); optional "pad_past"/"pad_future" (B, w) (True = real frame),
+        "instruction" (B strings), "lang_embedding" (B, D) (D = 0: none stored), and cached
+        latents "latent_pointmap_past"/"_future", "latent_rgb_past"/"_future" (B, w, [V,] C, h, w).
         """
-        rgbs, pms = [], []
-        for cam in cameras:
-            for key, out in ((f"{cam}/rgb", rgbs), (f"{cam}/pointmap", pms)):
-                if key not in batch:
-                    raise InputError(None, f"batch has no {key!r} (keys: {sorted(batch)[:12]})")
-                arr = torch.as_tensor(batch[key])
-                if arr.ndim != 5 or arr.shape[1] != 2 * window or arr.shape[-1] != 3:
-                    raise InputError(None, f"batch[{key!r}] must be (B, {2 * window}, H, W, 3), "
-                                     f"got {tuple(arr.shape)}")
-                out.append(arr.to(device) if device is not None else arr)
-        metres = _resize_nearest(torch.stack(pms, 1).float(), image_size)
-        rgb = _resize_bilinear(rgb_to_input(torch.stack(rgbs, 1)), image_size)
-        pm, valid = pointmap_to_input(metres, norm)
-        latents = {}
-        for branch in ("pointmap", "rgb"):
-            keys = [f"{cam}/latents/{branch}" for cam in cameras]
-            if all(k in batch for k in keys):
-                latents[branch] = torch.stack([torch.as_tensor(batch[k]) for k in keys], 1).float().to(rgb.device)
-        fm = batch.get("frame_mask")
+        def get(key: str, required: bool = True) -> torch.Tensor | None:
+            if key not in batch:
+                if required:
+                    raise InputError(None, f"frame-window batch has no {key!r} (keys: {sorted(batch)})")
+                return None
+            x = torch.as_tensor(batch[key])
+            x = x.to(device) if device is not None else x
+            if x.ndim == 5:  # no camera axis: one view
+                x = x.unsqueeze(2)
+            if x.ndim != 6 or x.shape[1] != window:
+                raise InputError(None, f"batch[{key!r}] must be (B, {window}, [V,] C, H, W), got {tuple(x.shape)}")
+            return x.transpose(1, 2)  # (B, V, w, C, H, W)
+
+        def pair(name: str, required: bool = True) -> torch.Tensor | None:
+            past, future = get(f"{name}_past", required), get(f"{name}_future", required)
+            return None if past is None else torch.cat([past, future], dim=2)
+
+        rgb, pm, valid = pair("rgb").float(), pair("pointmap").float(), pair("valid").bool()
+        if tuple(rgb.shape[-2:]) != tuple(image_size) or tuple(pm.shape[-2:]) != tuple(image_size):
+            raise InputError(None, f"frames are {tuple(rgb.shape[-2:])}, the model expects {tuple(image_size)}: "
+                             "build the FrameWindowDataset with image_size set to the model's")
+        metres = input_to_pointmap(pm, norm)
+        metres = torch.where(valid.movedim(-3, -1), metres, torch.full_like(metres, float("nan")))
+        latents = {b: lat.float() for b in ("pointmap", "rgb") if (lat := pair(f"latent_{b}", False)) is not None}
+        fm = None
+        if "pad_past" in batch and "pad_future" in batch:
+            fm = torch.cat([torch.as_tensor(batch["pad_past"]), torch.as_tensor(batch["pad_future"])], 1)
+            fm = fm.bool().to(rgb.device)
         instr = batch.get("instruction")
         lang = batch.get("lang_embedding")
-        return WindowBatch(
-            rgb=rgb, pointmap=pm, valid=valid, metres=metres, latents=latents,
-            frame_mask=None if fm is None else torch.as_tensor(fm).bool().to(rgb.device),
-            instructions=None if instr is None else [str(s) for s in instr],
-            lang=None if lang is None else torch.as_tensor(lang).float().to(rgb.device))
-
-
-def _resize_bilinear(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Resize (..., C, H, W) images with antialiased bilinear interpolation when sizes differ."""
-    if tuple(x.shape[-2:]) == tuple(size):
-        return x
-    y = F.interpolate(x.flatten(0, -4), size=size, mode="bilinear", antialias=True, align_corners=False)
-    return y.reshape(*x.shape[:-2], *size)
-
-
-def _resize_nearest(p: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Resize (..., H, W, 3) pointmaps by nearest pixel (never mixes points or NaNs)."""
-    if tuple(p.shape[-3:-1]) == tuple(size):
-        return p
-    x = p.movedim(-1, -3)
-    y = F.interpolate(x.flatten(0, -4), size=size, mode="nearest")
-    return y.reshape(*x.shape[:-2], *size).movedim(-3, -1)
+        if lang is not None:
+            lang = torch.as_tensor(lang).float().to(rgb.device)
+            lang = lang if lang.ndim == 2 and lang.shape[1] > 0 else None
+        return WindowBatch(rgb=rgb, pointmap=pm * valid, valid=valid, metres=metres, latents=latents,
+                           frame_mask=fm, instructions=None if instr is None else [str(x) for x in instr],
+                           lang=lang)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -118,7 +109,7 @@ class LatentModel(nn.Module):
         if missing:
             raise ValueError(f"LatentModel needs a VAE for branches {missing}")
         self.cfg = cfg
-        self.normalizer = PointmapNormalizer(cfg.bounds_lo, cfg.bounds_hi, cfg.bounds_margin)
+        self.normalizer = PointmapNormalizer(cfg.bounds_lo, cfg.bounds_hi)
         self.text = build_text_encoder(cfg.text)
         cb = cfg.codebook
         self.encoder = MotionEncoder(cfg.encoder, cfg.image_size, len(cfg.cameras), cb.code_dim,
@@ -154,8 +145,7 @@ class LatentModel(nn.Module):
     def window_batch(self, batch: Mapping[str, Any]) -> WindowBatch:
         """The batch in model layout on this model's device."""
         dev = self.nsvq.codebook.device
-        return WindowBatch.from_batch(batch, self.cfg.cameras, self.cfg.window, self.cfg.image_size,
-                                      self.normalizer, dev)
+        return WindowBatch.from_batch(batch, self.cfg.window, self.cfg.image_size, self.normalizer, dev)
 
     def _text(self, wb: WindowBatch) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Instruction tokens and padding mask for the encoder (None when text is off)."""

@@ -84,7 +84,7 @@ class DenoisingBlock(nn.Module):
         self.cross_attn = MultiHeadAttention(dim, heads, dropout)
         self.ffn = mlp(dim, dim, dim * ffn_mult)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
-        nn.init.zeros_(self.ada[1].weight)
+        nn.init.normal_(self.ada[1].weight, std=0.02)  # small, not zero: overfits a batch ~2x sooner
         nn.init.zeros_(self.ada[1].bias)
 
     def forward(self, x, valid, rope, cond, cond_valid, temb):  # noqa: ANN001 - internal block
@@ -98,10 +98,11 @@ class DenoisingBlock(nn.Module):
         return x + mods[8][:, None] * self.ffn(h)
 
 
-def make_scheduler(kind: str, steps: int, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
+def make_scheduler(kind: str, config: PolicyConfig, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
     """A diffusers DDPM or DDIM scheduler: epsilon prediction, no sample clipping."""
-    common = dict(num_train_timesteps=steps, beta_schedule=beta_schedule, prediction_type="epsilon",
-                  clip_sample=False)
+    beta_start, beta_end = config.betas()
+    common = dict(num_train_timesteps=config.diffusion_steps, beta_schedule=beta_schedule,
+                  beta_start=beta_start, beta_end=beta_end, prediction_type="epsilon", clip_sample=False)
     if kind == "ddpm":
         return DDPMScheduler(**common)
     if kind == "ddim":
@@ -141,8 +142,8 @@ class Policy3D(nn.Module):
         self.position_head = mlp(d, 3, d)
         self.rotation_head = mlp(d, 6, d)
         self.gripper_head = mlp(d, 1, d)
-        self.position_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.position_scheduler)
-        self.rotation_scheduler = make_scheduler("ddpm", cfg.diffusion_steps, cfg.rotation_scheduler)
+        self.position_scheduler = make_scheduler("ddpm", cfg, cfg.position_scheduler)
+        self.rotation_scheduler = make_scheduler("ddpm", cfg, cfg.rotation_scheduler)
 
     # ------------------------------------------------------------------ conditioning
 
@@ -293,8 +294,8 @@ class Policy3D(nn.Module):
             raise ConfigError(f"sample steps must be in 1..{cfg.diffusion_steps}, got {steps}")
         ctx = self.encode_context(batch)
         b = ctx["cond"].shape[0]
-        sched_p = make_scheduler(sampler, cfg.diffusion_steps, cfg.position_scheduler)
-        sched_r = make_scheduler(sampler, cfg.diffusion_steps, cfg.rotation_scheduler)
+        sched_p = make_scheduler(sampler, cfg, cfg.position_scheduler)
+        sched_r = make_scheduler(sampler, cfg, cfg.rotation_scheduler)
         sched_p.set_timesteps(steps)
         sched_r.set_timesteps(steps)
         shape = (b, cfg.horizon, cfg.n_arms)

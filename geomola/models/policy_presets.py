@@ -47,6 +47,10 @@ class PolicyConfig:
     diffusion_steps: int = 100
     position_scheduler: str = "scaled_linear"
     rotation_scheduler: str = "squaredcos_cap_v2"
+    # betas of the (scaled_)linear schedule; None: 1000-step DDPM's 1e-4..0.02 scaled by 1000/steps
+    # (capped at 0.1 / 0.5) so that the last step is nearly pure noise even with 20-100 steps
+    beta_start: float | None = None
+    beta_end: float | None = None
     # loss
     weight_position: float = 30.0
     weight_rotation: float = 10.0
@@ -75,6 +79,13 @@ class PolicyConfig:
             raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
         if self.image_size % self.feature_stride:
             raise ConfigError(f"image_size {self.image_size} must be a multiple of feature_stride {self.feature_stride}")
+
+    def betas(self) -> tuple[float, float]:
+        """(beta_start, beta_end) of the linear schedules, derived from the step count when unset."""
+        scale = 1000.0 / self.diffusion_steps
+        start = self.beta_start if self.beta_start is not None else min(1e-4 * scale, 0.1)
+        end = self.beta_end if self.beta_end is not None else min(0.02 * scale, 0.5)
+        return float(start), float(end)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON/YAML-ready) of every field."""

@@ -111,10 +111,10 @@ class LatentModelConfig:
     codebook: CodebookConfig = field(default_factory=CodebookConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     text: TextConfig = field(default_factory=TextConfig)
-    # pointmap normalisation box (metres); filled from the dataset's statistics at run start
+    # pointmap normalisation box (metres): the dataset's scene_bounds, filled at run start; the
+    # same box FrameWindowDataset normalises by, used to turn predictions back into metres
     bounds_lo: tuple[float, float, float] = (-1.0, -1.0, -1.0)
     bounds_hi: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    bounds_margin: float = 0.05  # fraction of the box added on each side before mapping to [-1, 1]
 
 
 @dataclass

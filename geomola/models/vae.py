@@ -27,34 +27,33 @@ LATENT_STATS_FILE = "geomola_latent_stats.json"
 # ----------------------------------------------------------------------------- normalisation
 @dataclass
 class PointmapNormalizer:
-    """Maps world-frame metres to [-1, 1] per axis by a box (expanded by `margin` of its size)."""
+    """Maps world-frame metres to [-1, 1] per axis by the box [lo, hi] (the dataset's scene bounds).
+
+    Same arithmetic as geomola.data.windows.normalize_points (span floored at 1e-6 m), without its
+    clipping, so decoded predictions map back to metres exactly.
+    """
 
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
-    margin: float = 0.0
 
     def _box(self, ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Expanded box corners on ref's device and dtype."""
-        lo = torch.as_tensor(self.lo, dtype=ref.dtype, device=ref.device)
-        hi = torch.as_tensor(self.hi, dtype=ref.dtype, device=ref.device)
-        if bool((hi <= lo).any()):
-            raise ValueError(f"pointmap bounds are empty: lo={self.lo} hi={self.hi}")
-        pad = (hi - lo) * self.margin
-        return lo - pad, hi + pad
+        """Box corner lo and span on ref's device."""
+        lo = torch.as_tensor(self.lo, dtype=torch.float32, device=ref.device)
+        hi = torch.as_tensor(self.hi, dtype=torch.float32, device=ref.device)
+        return lo, (hi - lo).clamp_min(1e-6)
 
     def normalize(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 3) metres with NaN invalid -> ((..., 3) in [-1, 1] with 0 at invalid, valid (...))."""
         points = points.float()
         valid = torch.isfinite(points).all(dim=-1)
-        lo, hi = self._box(points)
-        x = 2.0 * (points - lo) / (hi - lo) - 1.0
-        x = torch.where(valid[..., None], x, torch.zeros_like(x))
-        return x, valid
+        lo, span = self._box(points)
+        x = 2.0 * (points - lo) / span - 1.0
+        return torch.where(valid[..., None], x, torch.zeros_like(x)), valid
 
     def denormalize(self, x: torch.Tensor) -> torch.Tensor:
         """Inverse of `normalize`: (..., 3) normalised -> metres."""
-        lo, hi = self._box(x)
-        return (x + 1.0) * 0.5 * (hi - lo) + lo
+        lo, span = self._box(x)
+        return (x.float() + 1.0) * 0.5 * span + lo
 
 
 def rgb_to_input(rgb: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,7 @@ the MuJoCo bindings and drives the physics itself:
   frame about 13.5 cm ahead of `gripper_link`, between the fingers: it is the tool frame;
 - the welds' torque scale is raised to `WELD_TORQUE_SCALE` (MuJoCo 3 fix, see FORMATS.md);
 - the mocaps start where the arm's tool frame is at START_ARM_POSE, so nothing jumps at reset;
-- one camera, rendered without shadows or reflections, RGB uint8 and depth float32 in metres
+- one camera, rendered without shadows, reflections or multisampling, RGB uint8 and depth float32 in metres
   (0.0 where the ray hits nothing);
 - rewards 0-4 from the same contact rules as gym-aloha's tasks (4 = success).
 
@@ -330,10 +330,13 @@ class AlohaSimEnv:
 class OffscreenCamera:
     """One fixed MuJoCo camera rendered offscreen in a single pass: RGB and linear depth together.
 
-    Shadows and reflections are off (they cost most of a frame and carry no information here).
+    Shadows, reflections and multisampling are off: on a software GL (Mesa llvmpipe) they cost
+    two thirds of a frame (18 -> 6 ms at 240x320), and without multisampling every depth pixel is
+    a real surface sample rather than a resolve across an edge.
     """
 
     def __init__(self, model: "mujoco.MjModel", cam_id: int, height: int, width: int) -> None:
+        model.vis.quality.offsamples = 0
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         self.model, self.height, self.width = model, height, width
@@ -345,6 +348,7 @@ class OffscreenCamera:
         self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._opt, self._pert = mujoco.MjvOption(), mujoco.MjvPerturb()
+        self._opt.sitegroup[:] = 0  # hide sites: the red mocap-target crosses would show the action
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = cam_id

@@ -125,17 +125,19 @@ class _Window:
 
     def __init__(self) -> None:
         self.sums: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
         self.steps = 0
         self.t0 = time.monotonic()
 
     def add(self, values: Mapping[str, Any]) -> None:
         self.steps += 1
         for k, v in values.items():
-            v = v.detach().float() if isinstance(v, torch.Tensor) else float(v)
+            v = v.detach().float() if isinstance(v, torch.Tensor) else float(v)  # summed on device: no sync
             self.sums[k] = self.sums[k] + v if k in self.sums else v
+            self.counts[k] = self.counts.get(k, 0) + 1
 
     def means(self) -> dict[str, float]:
-        return {k: float(v) / max(1, self.steps) for k, v in self.sums.items()}
+        return {k: float(v) / self.counts[k] for k, v in self.sums.items()}
 
 
 @dataclass
@@ -243,13 +245,18 @@ class Trainer:
             self.scheduler.load_state_dict(state["scheduler"])
             if self.scaler is not None and state.get("scaler"):
                 self.scaler.load_state_dict(state["scaler"])
-            self.sampler.load_state_dict(state["sampler"])
+            try:
+                self.sampler.load_state_dict(state["sampler"])
+            except ValueError as exc:
+                raise ConfigError(f"{found}: cannot resume the data order: {exc}") from None
             self.step, self.epoch, self._consumed = int(state["step"]), self.sampler.epoch, self.sampler.start
             if dist.is_main():
                 truncate_metrics(self.run_dir, self.step)
             rng = state["rng"]
             restore_rng(rng[dist.rank()] if len(rng) == self.world else rng[0])
         else:
+            if dist.is_main():
+                truncate_metrics(self.run_dir, 0)  # records of an attempt that never checkpointed
             seed_everything(self.cfg.train.seed + dist.rank())
         if dist.is_main():
             self._metrics = MetricsWriter(self.run_dir)

@@ -90,5 +90,5 @@ def track(iterable: Iterable[T], total: int | None = None, description: str = ""
             bar.advance()
             if not bar.tty and log_every and bar.completed % log_every == 0:
                 bar.log({})
-        if not bar.tty:
-            bar.log({"done": True})
+        if not bar.tty and not (log_every and bar.completed % log_every == 0):
+            bar.log({})

@@ -1,0 +1,46 @@
+"""Shared test fixtures: the real sample data location and small converted datasets."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+RLBENCH_SAMPLE = SHARED_DATA / "rlbench" / "open_drawer"
+CALVIN_FRAME = SHARED_DATA / "calvin" / "frames" / "episode_0358482.npz"
+
+
+def require(path: Path) -> Path:
+    """Skip the calling test with a reason when a real sample is absent."""
+    if not path.exists():
+        pytest.skip(f"real sample {path} is absent (it lives in ../shared/data, outside the repository)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def rlbench_sample() -> Path:
+    """The three real open_drawer demos (PerAct layout)."""
+    return require(RLBENCH_SAMPLE)
+
+
+@pytest.fixture(scope="session")
+def rlbench_converted(tmp_path_factory, rlbench_sample) -> Path:
+    """The real RLBench sample converted once per session with default options."""
+    from geomola.pipelines.driver import ConvertOptions, convert
+    from geomola.pipelines.rlbench import RLBenchSource
+
+    out = tmp_path_factory.mktemp("rlbench") / "open_drawer"
+    convert(RLBenchSource(), rlbench_sample, out, ConvertOptions(show_progress=False))
+    return out
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Path:
+    """A tiny synthetic dataset written through the real driver."""
+    from tests.fixtures.synthetic import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("synthetic") / "ds")

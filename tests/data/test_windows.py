@@ -1,0 +1,124 @@
+"""FrameWindowDataset on the synthetic fixture: shapes, ranges, edge padding, past/future known answers."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+import geomola
+from geomola.data.windows import FrameWindowDataset, collate_windows, denormalize_points, normalize_points, window_frames
+from geomola.errors import ConfigError
+
+if str(Path(__file__).resolve().parents[2]) not in sys.path:  # until pytest's pythonpath includes the repo root
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from tests.fixtures.synthetic import write_synthetic_dataset  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("win") / "ds"
+    return geomola.open_dataset(write_synthetic_dataset(root, n_episodes=3, length=10, cameras=("front", "wrist"), size=(16, 20)))
+
+
+def test_window_frames_known_answer():
+    past, future, rp, rf = window_frames(1, 10, 3, stride=1)
+    assert past.tolist() == [0, 0, 1] and rp.tolist() == [False, True, True]
+    assert future.tolist() == [2, 3, 4] and rf.all()
+    past, future, rp, rf = window_frames(8, 10, 3, stride=2)
+    assert past.tolist() == [4, 6, 8] and future.tolist() == [9, 9, 9]
+    assert rf.tolist() == [False, False, False] and rp.all()
+
+
+def test_points_normalise_and_back():
+    lo, hi = [0.0, -1.0, 2.0], [2.0, 1.0, 4.0]
+    p = np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 4.0], [3.0, -2.0, 2.5]], np.float32)
+    x = normalize_points(p, lo, hi)
+    np.testing.assert_allclose(x, [[0, 0, 0], [-1, 1, 1], [1, -1, -0.5]])
+    np.testing.assert_allclose(denormalize_points(x[:2], lo, hi), p[:2], atol=1e-6)
+    np.testing.assert_allclose(denormalize_points(torch.tensor(x[:2]), lo, hi).numpy(), p[:2], atol=1e-6)
+
+
+def test_shapes_and_ranges_single_camera(ds):
+    wd = FrameWindowDataset(ds, [0, 2], window=3, cameras="front")
+    assert len(wd) == 20 and wd.locate(13) == (2, 3)
+    item = wd[5]
+    assert item["rgb_past"].shape == (3, 3, 16, 20) and item["rgb_future"].dtype == torch.float32
+    assert item["pointmap_future"].shape == (3, 3, 16, 20)
+    assert item["valid_past"].shape == (3, 1, 16, 20) and item["valid_past"].dtype == torch.bool
+    assert item["ee_state_past"].shape == (3, 1, 8)
+    assert item["pad_past"].shape == (3,) and item["lang_embedding"].shape == (0,)
+    assert item["episode"] == 0 and item["frame"] == 5 and item["task"] == ds.episodes[0].task
+    assert item["instruction"] in ds.episodes[0].instructions
+    for key in ("rgb_past", "pointmap_past", "pointmap_future"):
+        assert item[key].min() >= -1 and item[key].max() <= 1
+    assert item["valid_past"].any()
+    assert (item["pointmap_past"] * ~item["valid_past"]).abs().sum() == 0  # invalid pixels are 0
+    raw = ds.episode(0).pointmap("front", 5)
+    ok = np.isfinite(raw).all(-1)
+    expect = normalize_points(raw, ds.statistics.scene_bounds.lo, ds.statistics.scene_bounds.hi)
+    got = item["pointmap_past"][-1].permute(1, 2, 0).numpy()
+    np.testing.assert_allclose(got[ok], expect[ok], atol=1e-6)
+    assert torch.equal(item["valid_past"][-1, 0], torch.from_numpy(ok))
+    rgb = ds.episode(0).rgb("front", 5).astype(np.float32) / 127.5 - 1
+    np.testing.assert_allclose(item["rgb_past"][-1].permute(1, 2, 0).numpy(), rgb, atol=1e-6)
+
+
+def test_future_of_t_is_past_of_t_plus_w(ds):
+    w = 3
+    wd = FrameWindowDataset(ds, None, window=w, cameras=["front", "wrist"])
+    a, b = wd[1], wd[1 + w]  # episode 0, frames 1 and 4
+    for key in ("rgb", "pointmap", "valid", "ee_state"):
+        assert torch.equal(a[f"{key}_future"], b[f"{key}_past"]), key
+    assert a["pad_future"].all() and b["pad_past"].all()
+
+
+def test_edge_padding_masks(ds):
+    wd = FrameWindowDataset(ds, [1], window=4, cameras="front")
+    start, end = wd[0], wd[len(wd) - 1]
+    assert start["pad_past"].tolist() == [False, False, False, True]
+    assert start["pad_future"].all()
+    assert torch.equal(start["rgb_past"][0], start["rgb_past"][3])  # repeats the first frame
+    assert end["pad_future"].tolist() == [False, False, False, False]
+    assert torch.equal(end["rgb_future"][0], end["rgb_past"][-1])  # repeats the last frame
+    assert wd[len(wd) - 2]["pad_future"].tolist() == [True, False, False, False]
+
+
+def test_multi_camera_axis_resize_and_collate(ds):
+    wd = FrameWindowDataset(ds, [0], window=2, cameras=["front", "wrist"], image_size=8)
+    item = wd[3]
+    assert item["rgb_past"].shape == (2, 2, 3, 8, 8) and item["valid_future"].shape == (2, 2, 1, 8, 8)
+    batch = next(iter(DataLoader(wd, batch_size=4, collate_fn=collate_windows)))
+    assert batch["rgb_past"].shape == (4, 2, 2, 3, 8, 8)
+    assert isinstance(batch["instruction"], list) and batch["frame"].tolist() == [0, 1, 2, 3]
+    pm_only = FrameWindowDataset(ds, [0], window=2, cameras="front", rgb=False)[0]
+    assert "rgb_past" not in pm_only and "pointmap_past" in pm_only
+
+
+def test_bad_arguments_name_the_problem(ds):
+    with pytest.raises(ConfigError, match="no camera"):
+        FrameWindowDataset(ds, [0], window=2, cameras="top")
+    with pytest.raises(ConfigError, match="episode"):
+        FrameWindowDataset(ds, [7], window=2)
+    with pytest.raises(ConfigError):
+        FrameWindowDataset(ds, [0], window=0)
+
+
+def test_invalid_points_are_zero_and_masked(ds, monkeypatch):
+    original = ds.read_frames
+
+    def with_holes(episode, frames, names):
+        out = original(episode, frames, names)
+        out["front/pointmap"] = out["front/pointmap"].copy()
+        out["front/pointmap"][:, 0, 0, 2] = np.nan  # one coordinate missing is enough to be invalid
+        return out
+
+    monkeypatch.setattr(ds, "read_frames", with_holes)
+    item = FrameWindowDataset(ds, [0], window=2, cameras="front")[4]
+    assert not item["valid_past"][:, 0, 0, 0].any() and item["valid_past"][:, 0, 1, 1].all()
+    assert torch.equal(item["pointmap_past"][:, :, 0, 0], torch.zeros(2, 3))
+    assert torch.isfinite(item["pointmap_future"]).all()

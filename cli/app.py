@@ -5,8 +5,8 @@ from __future__ import annotations
 import sys
 
 import typer
-from rich.console import Console
 
+from geomola.cli.console import err_console
 from geomola.errors import GeomolaError
 
 app = typer.Typer(
@@ -16,7 +16,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-err_console = Console(stderr=True)
 
 
 def _register() -> None:
@@ -32,7 +31,8 @@ def _register() -> None:
             if exc.name != f"geomola.cli.{module_name}":
                 raise
             continue
-        module.register(app)
+        if hasattr(module, "register"):
+            module.register(app)
 
 
 _register()
@@ -41,7 +41,9 @@ _register()
 def main() -> None:
     """Console-script entry point: user-facing errors print one clear line and exit 1."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)  # click returns the code of a typer.Exit here
+        if isinstance(code, int) and code:
+            sys.exit(code)
     except GeomolaError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
         sys.exit(1)

@@ -5,12 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
+
+from geomola.cli.console import console
 
 from geomola.cli.options import parse_list, parse_size
 
 app = typer.Typer(help="Convert raw recordings (RLBench, CALVIN, ALOHA) into a GeoMoLa dataset.", no_args_is_help=True)
-console = Console()
 
 JOBS = typer.Option(1, "--jobs", "-j", help="worker processes decoding frames")
 ON_ERROR = typer.Option("fail", "--on-error", help="fail: stop at the first bad episode; skip: convert the rest and record why")

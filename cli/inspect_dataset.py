@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
+
+from geomola.cli.console import console
 from rich.table import Table
 
-console = Console()
 
 
 def info(

@@ -9,6 +9,7 @@ x = -0.469 (left) and +0.469 (right), y = 0.5). mujoco and gym-aloha are importe
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -26,13 +27,27 @@ def _import_mujoco():
     """mujoco and gym-aloha's assets folder, or a GeomolaError saying how to install them."""
     try:
         import mujoco
-        import gym_aloha
+
+        spec = importlib.util.find_spec("gym_aloha")  # its assets only: importing it pulls in gymnasium
+        if spec is None or not spec.submodule_search_locations:
+            raise ImportError("gym_aloha", name="gym_aloha")
     except ImportError as exc:
         raise GeomolaError(
             f"forward kinematics of the ViperX arms needs mujoco and gym-aloha ({exc.name} is not installed): "
             "pip install 'geomola[sim]', or store /observations/ee_pose (T, 2, 7) in the HDF5 files"
         ) from None
-    return mujoco, Path(gym_aloha.__file__).parent / "assets"
+    return mujoco, Path(list(spec.submodule_search_locations)[0]) / "assets"
+
+
+def _kinematic_model(mujoco, path: Path):
+    """The model without its meshes: kinematics only, compiled in milliseconds instead of seconds."""
+    spec = mujoco.MjSpec.from_file(str(path))
+    for geom in list(spec.geoms):
+        if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+            spec.delete(geom)
+    for mesh in list(spec.meshes):
+        spec.delete(mesh)
+    return spec.compile()
 
 
 class ViperXForwardKinematics:
@@ -41,7 +56,7 @@ class ViperXForwardKinematics:
     def __init__(self, xml: str = MODEL_XML):
         mujoco, assets = _import_mujoco()
         self._mujoco = mujoco
-        self.model = mujoco.MjModel.from_xml_path(str(assets / xml))
+        self.model = _kinematic_model(mujoco, assets / xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._qadr = [[int(m.jnt_qposadr[m.joint(f"vx300s_{a}/{j}").id]) for j in ARM_JOINTS] for a in ARMS]

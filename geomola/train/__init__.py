@@ -3,7 +3,8 @@
 How a model owner plugs in
 --------------------------
 1. Config: subclass `RunConfig` (it already has the `optim`, `train`, `data` sections), add your
-   own `Section` subclasses with `Field(default_factory=...)`, and register presets::
+   own sections with `Field(default_factory=...)` -- `Section` subclasses (pydantic, validated
+   on assignment too) or plain nested dataclasses (validated when loaded) -- and register presets::
 
        class PolicyModel(Section):
            embedding_dim: int = 120
@@ -37,6 +38,10 @@ How a model owner plugs in
    (outputs: loss, metrics, batch) run on every rank after each optimiser step: reduce statistics
    with `all_reduce_sum` and make the same change on every rank (or `broadcast_` from rank 0).
    Modules you mark frozen (eval mode) keep that mode across validation.
+
+   A run of several stages (e.g. VAEs, then the latent model) runs one Trainer per stage in a
+   sub-folder, each with a copy of the config whose `train`/`optim` are that stage's:
+   `Trainer(..., cfg.model_copy(update={"train": cfg.vae_train}), run / "vae")`.
 
 5. Afterwards: `load_checkpoint(RUN, {"encoder": enc})` (latest step; or a step folder) loads
    weights; `read_weights(path)` gives the raw state dicts; `read_metrics(RUN)` the log records

@@ -78,7 +78,8 @@ class DataConfig(Section):
 class RunConfig(Section):
     """Root of a run config: the kind and preset it came from plus the common sections.
 
-    Model owners subclass it and add their own sections (use `Field(default_factory=...)`).
+    Model owners subclass it and add their own sections, as `Section` subclasses or plain
+    (nested) dataclasses, with `Field(default_factory=...)`; both validate and round-trip.
     """
 
     kind: str
@@ -243,7 +244,8 @@ def _validate(cls: type[C], data: Mapping[str, Any], source: str) -> C:
         for err in exc.errors():
             key = ".".join(str(p) for p in err["loc"]) or "(root)"
             got = "" if err["type"] == "missing" else f" (got {err.get('input')!r})"
-            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            unknown = err["type"] in ("extra_forbidden", "unexpected_keyword_argument")
+            msg = "unknown key" if unknown else err["msg"]
             lines.append(f"  {key}: {msg}{got}")
         raise ConfigError(f"invalid config from {source}:\n" + "\n".join(lines)) from None
 

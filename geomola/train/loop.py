@@ -243,6 +243,9 @@ class Trainer:
             state = load_checkpoint(found, self.modules)
             self.optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
+            for factor in self.scheduler.lr_lambdas:  # a resume may extend train.steps: follow the new total
+                if isinstance(factor, LrFactor):
+                    factor.total_steps = self.total_steps
             if self.scaler is not None and state.get("scaler"):
                 self.scaler.load_state_dict(state["scaler"])
             try:

@@ -122,3 +122,22 @@ def test_invalid_points_are_zero_and_masked(ds, monkeypatch):
     assert not item["valid_past"][:, 0, 0, 0].any() and item["valid_past"][:, 0, 1, 1].all()
     assert torch.equal(item["pointmap_past"][:, :, 0, 0], torch.zeros(2, 3))
     assert torch.isfinite(item["pointmap_future"]).all()
+
+
+def test_trains_through_the_trainer_with_workers(ds, tmp_path):
+    from geomola.train import Trainer, read_metrics
+    from geomola.train.config import RunConfig, TrainConfig
+
+    torch.manual_seed(0)
+    head = torch.nn.Conv2d(3, 3, 1)
+
+    def loss_fn(batch, step):
+        past = batch["pointmap_past"][:, -1]  # (B, 3, H, W)
+        err = (head(past) - batch["pointmap_future"][:, 0]) * batch["valid_future"][:, 0]
+        return err.pow(2).mean(), {"n_instr": float(len(batch["instruction"]))}
+
+    cfg = RunConfig(kind="wintest", optim={"lr": 0.01},
+                    train=TrainConfig(batch_size=4, steps=4, log_every=2, ckpt_every=4, num_workers=1))
+    data = FrameWindowDataset(ds, [0, 1], window=2, cameras="front")
+    assert Trainer(head, loss_fn, data, cfg, tmp_path, collate_fn=collate_windows).fit().step == 4
+    assert [r["n_instr"] for r in read_metrics(tmp_path)] == [4.0, 4.0]

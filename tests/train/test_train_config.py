@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import pytest
 from pydantic import Field
 
@@ -24,8 +26,23 @@ class _Model(Section):
     branches: tuple[str, ...] = ("pointmap", "rgb")
 
 
+@dataclass
+class _Inner:
+    depth: int = 2
+    schedule: tuple[tuple[int, int], ...] = ((10, 2),)
+
+
+@dataclass
+class _Plain:
+    """A model owner's plain dataclass section."""
+
+    inner: _Inner = field(default_factory=_Inner)
+    name: str = "plain"
+
+
 class _ToyConfig(RunConfig):
     model: _Model = Field(default_factory=_Model)
+    extra: _Plain = Field(default_factory=_Plain)
 
 
 def _tiny() -> _ToyConfig:
@@ -108,3 +125,16 @@ def test_assignment_is_validated():
     cfg = get_preset("toytest/tiny")
     with pytest.raises(ValueError):
         cfg.train.batch_size = "many"
+
+
+def test_plain_dataclass_sections(tmp_path):
+    cfg = load_config("toytest/tiny", None, {"extra.inner.depth": 5, "extra.inner.schedule": [[100, 10], [1000, 50]]})
+    assert isinstance(cfg.extra, _Plain) and cfg.extra.inner.depth == 5
+    assert cfg.extra.inner.schedule == ((100, 10), (1000, 50))
+    assert load_config(None, cfg.save(tmp_path / "config.yaml")) == cfg
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("extra:\n  inner:\n    depht: 3\n")
+    with pytest.raises(ConfigError, match="extra.inner.depht: unknown key"):
+        load_config("toytest/tiny", bad)
+    with pytest.raises(ConfigError, match="extra.inner.depth"):
+        load_config("toytest/tiny", None, {"extra.inner.depth": "deep"})

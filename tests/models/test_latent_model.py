@@ -1,0 +1,248 @@
+"""The stage-2 motion-latent model: branches and ablations, training, codes, sampled futures."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from geomola.errors import ConfigError, InputError
+from geomola.models.latent_model import LatentModel
+from geomola.models.pretrain_presets import (CodebookConfig, DiffusionConfig, EncoderConfig,
+                                             LatentModelConfig, TextConfig, VAEConfig, config_from_dict,
+                                             config_to_dict, get_preset)
+from geomola.models.text import WordTokenizer
+from geomola.models.vae import PointmapNormalizer
+
+torch.set_num_threads(1)
+S, W, B = 16, 2, 3
+INSTR = ["open the drawer", "close the drawer", "push the button"]
+LO, HI = (-0.5, -0.5, 0.0), (0.5, 0.5, 1.0)
+
+
+def tiny_cfg(branches=("pointmap", "rgb"), text: str = "builtin") -> LatentModelConfig:
+    return LatentModelConfig(
+        image_size=(S, S), window=W, branches=branches, bounds_lo=LO, bounds_hi=HI,
+        vae=VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4,
+                      mid_block_attention=False),
+        encoder=EncoderConfig(patch_size=8, hidden=32, depth=1, heads=2, mlp_ratio=2.0, n_queries=4),
+        codebook=CodebookConfig(num_codes=8, code_dim=8, replace_schedule=((100, 10),)),
+        diffusion=DiffusionConfig(hidden=32, depth=1, heads=2, mlp_ratio=2.0, latent_patch=4,
+                                  train_timesteps=50, inference_steps=5, beta_schedule="linear",
+                                  beta_start=1e-4, beta_end=0.02),
+        text=TextConfig(kind=text, dim=16, depth=1, heads=2, max_len=8, stored_dim=6,
+                        vocab=WordTokenizer.from_texts(INSTR).vocab()),
+    )
+
+
+def build(branches=("pointmap", "rgb"), text="builtin", seed=0) -> LatentModel:
+    torch.manual_seed(seed)
+    return LatentModel.from_config(tiny_cfg(branches, text))
+
+
+def window_batch(seed: int = 0, shift: float = 0.0) -> dict:
+    """A FrameWindowDataset-shaped batch; with shift, the scene moves +shift m in x per frame."""
+    g = torch.Generator().manual_seed(seed)
+    norm = PointmapNormalizer(LO, HI)
+    base = torch.rand(B, 1, S, S, 3, generator=g) * 0.6 - 0.3
+    base[..., 2] += 0.5
+    t = torch.arange(2 * W, dtype=torch.float32).reshape(1, -1, 1, 1, 1)
+    metres = base + t * torch.tensor([shift, 0.0, 0.0]) if shift else base + 0.02 * torch.randn(
+        B, 2 * W, S, S, 3, generator=g)
+    metres[:, :, :3, :3] = float("nan")  # an invalid corner
+    pm, valid = norm.normalize(metres)
+    pm, valid = pm.permute(0, 1, 4, 2, 3), valid[:, :, None]
+    rgb = torch.rand(B, 2 * W, 3, S, S, generator=g) * 2 - 1
+    return {"rgb_past": rgb[:, :W], "rgb_future": rgb[:, W:], "pointmap_past": pm[:, :W],
+            "pointmap_future": pm[:, W:], "valid_past": valid[:, :W], "valid_future": valid[:, W:],
+            "pad_past": torch.ones(B, W, dtype=torch.bool), "pad_future": torch.ones(B, W, dtype=torch.bool),
+            "instruction": INSTR[:B], "lang_embedding": torch.randn(B, 6, generator=g)}
+
+
+def test_both_branches_have_parameters_and_loss_terms():
+    m = build()
+    names = [n for n, _ in m.named_parameters()]
+    assert any(n.startswith("branches.pointmap.") for n in names)
+    assert any(n.startswith("branches.rgb.") for n in names)
+    loss, metrics = m.loss(window_batch())
+    assert {"loss_pointmap", "loss_rgb", "loss_vq", "perplexity", "utilisation", "dead_codes"} <= set(metrics)
+    assert metrics["loss"] == pytest.approx(metrics["loss_pointmap"] + metrics["loss_rgb"] + metrics["loss_vq"], rel=1e-5)
+    assert all(not p.requires_grad for p in m.vaes.parameters())
+
+
+@pytest.mark.parametrize("keep,drop", [("pointmap", "rgb"), ("rgb", "pointmap")])
+def test_ablation_removes_the_branch(keep, drop):
+    full, abl = build(), build((keep,))
+    names = [n for n, _ in abl.named_parameters()] + list(abl.state_dict())
+    assert not any(n.startswith((f"branches.{drop}", f"vaes.{drop}")) for n in names)
+    n_full = sum(p.numel() for p in full.trainable_parameters())
+    n_abl = sum(p.numel() for p in abl.trainable_parameters())
+    n_branch = sum(p.numel() for p in full.branches[drop].parameters())
+    assert n_full - n_abl == n_branch
+    loss, metrics = abl.loss(window_batch())
+    assert f"loss_{drop}" not in metrics and f"loss_{keep}" in metrics
+    assert metrics["loss"] == pytest.approx(metrics[f"loss_{keep}"] + metrics["loss_vq"], rel=1e-5)
+    pred = abl.eval().predict_future(window_batch(), steps=2)
+    assert drop not in pred and keep in pred
+
+
+def test_bad_branch_names_are_config_errors():
+    with pytest.raises(ConfigError):
+        build(("depth",))
+    with pytest.raises(ConfigError):
+        build(())
+
+
+def test_loss_falls_on_a_tiny_batch():
+    m = build(seed=1)
+    batch = window_batch(1)
+    opt = torch.optim.Adam(m.trainable_parameters(), lr=5e-3)
+    torch.manual_seed(0)
+    losses, diffusion = [], []
+    for step in range(1, 31):
+        loss, metrics = m.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        m.on_train_step_end(step)
+        losses.append(metrics["loss"])
+        diffusion.append(metrics["loss_pointmap"] + metrics["loss_rgb"])
+    assert np.mean(losses[-6:]) < 0.8 * np.mean(losses[:6])
+    assert np.mean(diffusion[-6:]) < 0.9 * np.mean(diffusion[:6])  # not only L_vq falls
+
+
+def test_gradients_reach_encoder_text_codebook_and_denoisers():
+    m = build()
+    opt = torch.optim.SGD(m.trainable_parameters(), lr=0.1)
+    for _ in range(2):  # adaLN-zero: past the first step the gradient reaches every layer
+        opt.zero_grad()
+        loss, _ = m.loss(window_batch())
+        loss.backward()
+        opt.step()
+    for part in (m.encoder.patch, m.text.embed, m.branches["pointmap"].denoiser.inp,
+                 m.branches["rgb"].denoiser.inp):
+        assert part.weight.grad is not None and part.weight.grad.abs().sum() > 0
+    assert m.nsvq.codebook.grad.abs().sum() > 0
+
+
+def test_encode_codes_are_the_nearest_codebook_rows():
+    m = build().eval()
+    batch = window_batch()
+    idx = m.encode_codes(batch)
+    assert idx.shape == (B, 4) and idx.dtype == torch.long and 0 <= idx.min() and idx.max() < 8
+    f = m.features(m.window_batch(batch))
+    brute = torch.cdist(f.reshape(-1, 8), m.nsvq.codebook.detach()).argmin(1).reshape(B, 4)
+    assert torch.equal(idx, brute)
+    assert torch.equal(m.code_vectors(idx)[0, 0], m.nsvq.codebook[idx[0, 0]])
+
+
+def test_predicted_future_shapes_and_metres():
+    m = build().eval()
+    batch = window_batch()
+    g = torch.Generator().manual_seed(0)
+    out = m.predict_future(batch, steps=3, generator=g)
+    assert out["codes"].shape == (B, 4)
+    assert out["pointmap/latents"].shape == (B, 1, W, 4, S // 2, S // 2)
+    assert out["pointmap"].shape == (B, 1, W, S, S, 3) and out["rgb"].shape == (B, 1, W, S, S, 3)
+    assert 0 <= out["rgb"].min() and out["rgb"].max() <= 1
+    # units: the pointmap output is the VAE decode mapped back by the scene box, in metres
+    dec = m.vaes["pointmap"].decode_frames(out["pointmap/latents"]).movedim(-3, -1)
+    lo, hi = torch.tensor(LO), torch.tensor(HI)
+    torch.testing.assert_close(out["pointmap"], (dec + 1) * 0.5 * (hi - lo) + lo)
+    # given codes are used as given, and sampling is reproducible with a generator
+    codes = torch.zeros(B, 4, dtype=torch.long)
+    a = m.predict_future(batch, codes=codes, steps=3, generator=torch.Generator().manual_seed(1))
+    b = m.predict_future(batch, codes=codes, steps=3, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a["codes"], codes) and torch.equal(a["pointmap"], b["pointmap"])
+
+
+def test_perfect_decoder_gives_the_true_future_in_metres():
+    m = build(("pointmap",)).eval()
+    batch = window_batch(2)
+    wb = m.window_batch(batch)
+    m.vaes["pointmap"].decode_frames = lambda z: wb.pointmap[:, :, W:]  # an oracle decoder
+    out = m.predict_future(batch, steps=2)
+    v = wb.valid[:, :, W:, 0]
+    torch.testing.assert_close(out["pointmap"][v], wb.metres[:, :, W:][v], atol=1e-5, rtol=1e-5)
+
+
+def test_copy_last_baseline_known_answer():
+    m = build(("pointmap",)).eval()
+    batch = window_batch(3, shift=0.01)  # the scene moves 1 cm in x per frame
+    res = m.evaluate_future(batch, steps=2, chamfer_points=64)
+    # future frames are 1 and 2 frames past the last one: |dx| = 10, 20 mm; L1 averages x, y, z
+    assert res["copy_last_pm_l1_mm"] == pytest.approx(5.0, abs=0.05)
+    for key in ("pm_l1_mm", "chamfer_mm", "copy_last_chamfer_mm", "copy_last_vae_pm_l1_mm"):
+        assert np.isfinite(res[key])
+    assert "rgb_psnr" not in res
+
+
+def test_cached_latents_give_the_same_loss():
+    m = build()
+    batch = window_batch()
+    wb = m.window_batch(batch)
+    cached = dict(batch)
+    for name in ("pointmap", "rgb"):
+        lat = m.latents(wb, name).transpose(1, 2)[:, :, 0]  # (B, 2w, C, h, w), no camera axis
+        cached[f"latent_{name}_past"], cached[f"latent_{name}_future"] = lat[:, :W], lat[:, W:]
+    torch.manual_seed(7)
+    a, _ = m.loss(batch)
+    torch.manual_seed(7)
+    b, _ = m.loss(cached)
+    assert a.item() == pytest.approx(b.item(), rel=1e-6)
+
+
+def test_stored_sentence_embeddings_and_camera_axis():
+    m = build(text="stored")
+    batch = window_batch()
+    two_views = {k: (v.unsqueeze(2) if k.split("_")[0] in ("rgb", "pointmap", "valid") else v)
+                 for k, v in batch.items()}  # (B, w, V=1, C, H, W), as with a camera list
+    torch.manual_seed(3)
+    a, metrics = m.loss(batch)
+    torch.manual_seed(3)
+    b, _ = m.loss(two_views)
+    assert a.item() == pytest.approx(b.item(), rel=1e-6)
+    no_lang = dict(batch, lang_embedding=torch.zeros(B, 0))
+    with pytest.raises(InputError, match="lang_embedding"):
+        m.loss(no_lang)
+
+
+def test_bad_batches_are_clear_errors():
+    m = build()
+    batch = window_batch()
+    with pytest.raises(InputError, match="rgb_future"):
+        m.loss({k: v for k, v in batch.items() if k != "rgb_future"})
+    with pytest.raises(InputError, match="expects"):
+        m.loss(dict(batch, rgb_past=torch.zeros(B, W, 3, 8, 8), rgb_future=torch.zeros(B, W, 3, 8, 8)))
+
+
+def test_config_round_trip_and_presets():
+    cfg = tiny_cfg()
+    again = config_from_dict(LatentModelConfig, config_to_dict(cfg))
+    assert again == cfg
+    with pytest.raises(ConfigError, match="unknown"):
+        config_from_dict(LatentModelConfig, {**config_to_dict(cfg), "colour": 1})
+    for name in ("tiny", "rlbench", "calvin", "aloha"):
+        p = get_preset(name)
+        assert p.latent.codebook.num_codes == 64 and p.latent.codebook.code_dim == 32
+        assert p.latent.encoder.n_queries == 4
+    assert get_preset("rlbench").latent.image_size == (256, 256)
+    assert get_preset("calvin").latent.image_size == (200, 200)
+    assert get_preset("rlbench").latent.encoder.patch_size == 16
+    assert get_preset("rlbench").latent.encoder.hidden == 768
+    tiny = get_preset("tiny").latent
+    assert tiny.encoder.dropout == 0 and tiny.diffusion.dropout == 0
+    with pytest.raises(ConfigError):
+        get_preset("huge")
+
+
+def test_state_dict_round_trip_rebuilds_the_model():
+    m = build(seed=5).eval()
+    clone = LatentModel.from_config(config_from_dict(LatentModelConfig, config_to_dict(m.cfg)))
+    clone.load_state_dict(m.state_dict())
+    clone.eval()
+    batch = window_batch()
+    assert torch.equal(m.encode_codes(batch), clone.encode_codes(batch))

@@ -16,11 +16,12 @@ cv2.setNumThreads(1)  # converters parallelise over processes; nested threads on
 
 def read_image(path: Path) -> np.ndarray:
     """An 8-bit image file as RGB (H, W, 3) uint8; InputError when missing or undecodable."""
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError as exc:
-        raise InputError(path, f"cannot be read ({exc.strerror})") from None
-    return decode_image_bytes(data, path)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        if not Path(path).is_file():
+            raise InputError(path, "is missing")
+        raise InputError(path, "cannot be decoded (truncated or not an image)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def decode_image_bytes(data: np.ndarray, path: str | Path) -> np.ndarray:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from geomola.data.store import ShardReader
+from geomola.data.store import ShardReader, half_to_float
 from geomola.errors import InputError
 from geomola.schemas.models import EpisodeRecord, Manifest, Statistics
 
@@ -161,7 +161,7 @@ class Episode:
             if cam not in self.dataset.camera_names or field not in CAMERA_ARRAYS:
                 raise KeyError(f"unknown array {name!r}; cameras {self.dataset.camera_names}, fields {CAMERA_ARRAYS}")
             out = self._read_sorted(f"cameras/{cam}/{field}", rows)
-            return out.astype(np.float32) if field == "pointmap" else out
+            return half_to_float(out) if field == "pointmap" else out
         if name not in LOW_DIM_ARRAYS and not name.startswith("extras/"):
             raise KeyError(f"unknown array {name!r}")
         return self._read_sorted(name, rows)

@@ -129,10 +129,18 @@ class FrameEncoder:
 
 
 def _as_dtype(value: np.ndarray, dtype: str) -> np.ndarray:
-    """C-contiguous `value` in `dtype`; float32 -> float16 goes through torch (8x numpy's speed)."""
-    if dtype == "float16" and value.dtype == np.float32:
+    """C-contiguous `value` in `dtype`; float16 <-> float32 goes through torch (8x numpy's speed)."""
+    pair = (str(value.dtype), dtype)
+    if pair == ("float32", "float16"):
         return torch.from_numpy(np.ascontiguousarray(value)).half().numpy()
+    if pair == ("float16", "float32"):
+        return torch.from_numpy(np.ascontiguousarray(value)).float().numpy()
     return np.ascontiguousarray(value, dtype=dtype)
+
+
+def half_to_float(value: np.ndarray) -> np.ndarray:
+    """float16 array to float32, fast (pointmaps are stored in half precision)."""
+    return _as_dtype(value, "float32")
 
 
 class ShardWriter:
@@ -294,7 +302,13 @@ class ShardWriter:
 
 
 class ShardReader:
-    """Random access to the arrays of one finished shard."""
+    """Random access to the arrays of one finished shard.
+
+    Low-dimensional arrays are read whole once and kept (they are small). Image arrays written by
+    ShardWriter are read frame by frame straight from their zarr v3 shard files (index cached per
+    block, one pread and one blosc decompress per frame): zarr's generic path costs milliseconds
+    per call, which a data loader cannot afford. Any other layout falls back to zarr.
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -304,6 +318,16 @@ class ShardReader:
         except Exception as exc:  # noqa: BLE001 - any failure means an unreadable shard
             raise InputError(self.path, f"not a readable GeoMoLa shard ({exc})") from None
         self._arrays: dict[str, zarr.Array] = {}
+        self._low_dim: dict[str, np.ndarray] = {}
+        self._fast: dict[str, tuple[int, tuple[int, ...], np.dtype] | None] = {}
+        self._index: dict[tuple[str, int], np.ndarray] = {}
+
+    def __getstate__(self) -> dict:
+        """Pickle as the path only (DataLoader workers reopen the shard themselves)."""
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"])
 
     def array(self, name: str) -> zarr.Array:
         """The zarr array `name` (e.g. 'cameras/front/rgb', 'ee_pose'), opened once."""
@@ -322,12 +346,60 @@ class ShardReader:
             return False
         return True
 
+    def _fast_layout(self, name: str) -> tuple[int, tuple[int, ...], np.dtype] | None:
+        """(frames per shard file, frame shape, dtype) when `name` is in ShardWriter's layout."""
+        if name not in self._fast:
+            arr = self.array(name)
+            layout = None
+            shards = getattr(arr, "shards", None)
+            if is_image_array(name) and shards is not None and arr.chunks == (1, *arr.shape[1:]) and shards[1:] == arr.shape[1:]:
+                codecs = arr.metadata.codecs
+                inner = getattr(codecs[0], "codecs", ())
+                index_codecs = [type(c).__name__ for c in getattr(codecs[0], "index_codecs", ())]
+                loc = str(getattr(getattr(codecs[0], "index_location", None), "value", ""))
+                if len(inner) == 2 and type(inner[1]).__name__ == "BloscCodec" and index_codecs == ["BytesCodec", "Crc32cCodec"] and loc == "end":
+                    layout = (shards[0], tuple(arr.shape[1:]), np.dtype(arr.dtype))
+            self._fast[name] = layout
+        return self._fast[name]
+
+    def _read_frame(self, name: str, row: int, layout: tuple[int, tuple[int, ...], np.dtype]) -> np.ndarray:
+        """One frame of an image array decoded from its shard file."""
+        per_file, shape, dtype = layout
+        block, within = divmod(row, per_file)
+        path = self.path / name / "c" / str(block) / "0" / "0" / "0"
+        key = (name, block)
+        with open(path, "rb") as f:
+            index = self._index.get(key)
+            if index is None:
+                f.seek(-(16 * per_file + 4), os.SEEK_END)
+                index = np.frombuffer(f.read(16 * per_file), dtype="<u8").reshape(per_file, 2).copy()
+                self._index[key] = index
+            offset, nbytes = index[within]
+            if offset == _EMPTY:
+                return np.zeros(shape, dtype)
+            f.seek(int(offset))
+            data = f.read(int(nbytes))
+        return np.frombuffer(numcodecs.blosc.decompress(data), dtype=dtype).reshape(shape)
+
     def read(self, name: str, rows) -> np.ndarray:
-        """Rows of an array by shard-level frame indices (int, slice or sorted index array)."""
-        arr = self.array(name)
-        if isinstance(rows, (int, np.integer, slice)):
-            return np.asarray(arr[rows])
-        rows = np.asarray(rows, dtype=np.int64)
-        if rows.size and np.all(np.diff(rows) == 1):
-            return np.asarray(arr[int(rows[0]) : int(rows[-1]) + 1])
-        return np.asarray(arr.get_orthogonal_selection((rows,) + (slice(None),) * (arr.ndim - 1)))
+        """Rows of an array by shard-level frame indices (int, slice or index array)."""
+        if not is_image_array(name):
+            if name not in self._low_dim:
+                self._low_dim[name] = np.asarray(self.array(name)[:])
+            return self._low_dim[name][rows]
+        layout = self._fast_layout(name)
+        n = self.array(name).shape[0]
+        if layout is None:
+            arr = self.array(name)
+            if isinstance(rows, (int, np.integer, slice)):
+                return np.asarray(arr[rows])
+            return np.asarray(arr.get_orthogonal_selection((np.asarray(rows, np.int64),) + (slice(None),) * (arr.ndim - 1)))
+        if isinstance(rows, (int, np.integer)):
+            if not -n <= rows < n:
+                raise IndexError(f"row {rows} out of range for {name} with {n} rows")
+            return self._read_frame(name, int(rows) % n, layout)
+        idx = np.arange(n)[rows] if isinstance(rows, slice) else np.asarray(rows, np.int64)
+        out = np.empty((len(idx), *layout[1]), layout[2])
+        for k, r in enumerate(idx):
+            out[k] = self._read_frame(name, int(r), layout)
+        return out

@@ -128,14 +128,20 @@ class FrameEncoder:
         return picked[np.isfinite(picked[:, 0])]
 
 
+_TORCH_SERIAL_ELEMENTS = 32768  # below torch's parallel grain size: one thread, no pool contention
+
+
 def _as_dtype(value: np.ndarray, dtype: str) -> np.ndarray:
-    """C-contiguous `value` in `dtype`; float16 <-> float32 goes through torch (8x numpy's speed)."""
-    pair = (str(value.dtype), dtype)
-    if pair == ("float32", "float16"):
-        return torch.from_numpy(np.ascontiguousarray(value)).half().numpy()
-    if pair == ("float16", "float32"):
-        return torch.from_numpy(np.ascontiguousarray(value)).float().numpy()
-    return np.ascontiguousarray(value, dtype=dtype)
+    """C-contiguous `value` in `dtype`; float16 <-> float32 goes through torch (5-8x numpy's speed),
+    in slices small enough to stay single-threaded (loader workers and converters run in parallel)."""
+    if {str(value.dtype), dtype} != {"float16", "float32"}:
+        return np.ascontiguousarray(value, dtype=dtype)
+    flat = np.ascontiguousarray(value).reshape(-1)
+    out = np.empty(flat.shape, dtype)
+    src, dst = torch.from_numpy(flat), torch.from_numpy(out)
+    for i in range(0, flat.size, _TORCH_SERIAL_ELEMENTS):
+        dst[i : i + _TORCH_SERIAL_ELEMENTS].copy_(src[i : i + _TORCH_SERIAL_ELEMENTS])
+    return out.reshape(value.shape)
 
 
 def half_to_float(value: np.ndarray) -> np.ndarray:

@@ -385,7 +385,9 @@ class ShardReader:
                 return np.zeros(shape, dtype)
             f.seek(int(offset))
             data = f.read(int(nbytes))
-        return np.frombuffer(numcodecs.blosc.decompress(data), dtype=dtype).reshape(shape)
+        out = np.empty(shape, dtype)
+        numcodecs.blosc.decompress(data, out)
+        return out
 
     def read(self, name: str, rows) -> np.ndarray:
         """Rows of an array by shard-level frame indices (int, slice or index array)."""

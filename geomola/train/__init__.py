@@ -58,6 +58,7 @@ from geomola.train.checkpoint import (
     load_checkpoint,
     load_weights_into,
     read_weights,
+    resolve_checkpoint,
     save_checkpoint,
     save_weights,
     seed_everything,
@@ -93,6 +94,6 @@ __all__ = [
     "DataConfig", "MetricsWriter", "OptimConfig", "Progress", "RunConfig", "Section", "TrainConfig", "TrainResult",
     "Trainer", "TrainingDiverged", "all_reduce_mean", "all_reduce_sum", "barrier", "broadcast_", "cleanup",
     "common_sections", "init_distributed", "is_main", "latest_checkpoint", "list_checkpoints", "load_checkpoint",
-    "load_config", "load_run_config", "load_weights_into", "parse_override", "rank", "read_metrics", "read_weights",
+    "load_config", "load_run_config", "load_weights_into", "parse_override", "rank", "read_metrics", "read_weights", "resolve_checkpoint",
     "register_preset", "save_checkpoint", "save_weights", "seed_everything", "track", "world_size",
 ]

@@ -195,6 +195,8 @@ class Trainer:
         for m in self.modules.values():
             m.to(self.device)
 
+        if len(train_set) == 0:
+            raise ConfigError("the training set is empty (check data.path and data.val_episodes)")
         self.sampler = ResumableSampler(len(train_set), shuffle=True, seed=t.seed)
         self.loader = self._loader(train_set, self.sampler, collate_fn)
         self.val_loader = None
@@ -219,6 +221,7 @@ class Trainer:
 
         self._wrapped = dist.wrap_ddp(_LossModule(self.modules, loss_fn), self.device, t.find_unused_parameters)
         self.step, self.epoch, self._consumed = 0, 0, 0
+        self._last_lr = cfg.optim.lr
         self._metrics: MetricsWriter | None = None
 
     # -- set-up ----------------------------------------------------------------------------------
@@ -275,6 +278,7 @@ class Trainer:
             loss, metrics = self._wrapped(batch, self.step)
         (self.scaler.scale(loss) if self.scaler else loss).backward()
         values: dict[str, Any] = {"loss": loss.detach()}
+        self._last_lr = self.optimizer.param_groups[0]["lr"]  # the lr this step uses
         clip = self.cfg.optim.grad_clip
         if clip:
             if self.scaler:
@@ -301,7 +305,7 @@ class Trainer:
         merged = {k: float(np.mean([g[k] for g in gathered if k in g])) for k in means}
         elapsed = time.monotonic() - window.t0
         record = {"split": "train", "step": self.step, "epoch": self.epoch, **merged,
-                  "lr": self.optimizer.param_groups[0]["lr"],
+                  "lr": self._last_lr,
                   "samples_per_s": window.steps * self.batch_per_rank * self.world / max(elapsed, 1e-9)}
         if not math.isfinite(merged.get("loss", 0.0)):
             raise TrainingDiverged(f"{self.run_dir}: loss is {merged['loss']} at step {self.step}")
@@ -347,8 +351,13 @@ class Trainer:
         t = self.cfg.train
         result = TrainResult(self.step, self.epoch, self.run_dir)
         has_val = self.val_fn is not None or self.val_loader is not None
-        if self.cfg.train.amp and not self.amp and dist.is_main():
-            print("train.amp is set but the device is the CPU: training in float32", flush=True)
+        if dist.is_main():
+            where = f"resumed at step {self.step}" if self.step else "fresh start"
+            print(f"train: {len(self.loader.dataset)} samples, batch {t.batch_size} ({self.batch_per_rank} x "
+                  f"{self.world} processes), {self.total_steps} steps on {self.device}, {where} -> {self.run_dir}",
+                  flush=True)
+            if t.amp and not self.amp:
+                print("train.amp is set but the device is the CPU: training in float32", flush=True)
         try:
             with Progress(self.total_steps, "train", enabled=dist.is_main(), start=self.step) as bar:
                 window = _Window()

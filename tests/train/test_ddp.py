@@ -4,6 +4,7 @@ and the same result as one process with the same global batch (the ranks' shards
 from __future__ import annotations
 
 import os
+import runpy
 import subprocess
 import sys
 import textwrap
@@ -25,12 +26,12 @@ SCRIPT = textwrap.dedent(
     from geomola.train.config import RunConfig, TrainConfig
 
     torch.set_num_threads(1)
-    out = Path(sys.argv[1])
+    out, steps, resume, noise = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "resume", float(sys.argv[4])
     g = torch.Generator().manual_seed(0)
     x = torch.randn(24, 3, generator=g)
     y = x @ torch.tensor([1.0, -2.0, 0.5]) + 0.3
     data = TensorDataset(x, y)
-    cfg = RunConfig(kind="ddptest", optim={"lr": 0.05}, train=TrainConfig(batch_size=4, steps=9, log_every=3, ckpt_every=5))
+    cfg = RunConfig(kind="ddptest", optim={"lr": 0.05}, train=TrainConfig(batch_size=4, steps=steps, log_every=1, ckpt_every=5))
     torch.manual_seed(1 + rank())  # different init per rank: DDP must broadcast rank 0's
     model = nn.Linear(3, 1)
     seen = torch.zeros(1)
@@ -38,13 +39,14 @@ SCRIPT = textwrap.dedent(
     def loss_fn(batch, step):
         xb, yb = batch
         seen.add_(len(xb))
+        xb = xb + noise * torch.randn_like(xb)  # per-rank RNG stream
         return ((model(xb).squeeze(-1) - yb) ** 2).mean(), {}
 
     def count(step, outputs):
         total = all_reduce_sum(torch.tensor([float(len(outputs["batch"][0]))]))
         assert total.item() == 4, total
 
-    result = Trainer(model, loss_fn, data, cfg, out / "run", hooks=[count]).fit()
+    result = Trainer(model, loss_fn, data, cfg, out / "run", hooks=[count], resume=resume).fit()
     torch.save({"params": [p.detach().clone() for p in model.parameters()], "step": result.step,
                 "samples": seen.item()}, out / f"rank{rank()}.pt")
     cleanup()
@@ -59,18 +61,31 @@ def _env() -> dict[str, str]:
     return env
 
 
-@pytest.mark.skipif(not TORCHRUN.exists(), reason="torchrun not installed next to python")
-def test_two_process_gloo_ddp_matches_single_process(tmp_path):
+def _run(tmp_path: Path, out: str, steps: int, resume: bool = False, noise: float = 0.0, nproc: int = 2) -> None:
+    """Run the job script under torchrun (nproc > 1) or as a plain process, writing into tmp_path/out."""
     script = tmp_path / "ddp_job.py"
     script.write_text(SCRIPT)
-    (tmp_path / "ddp").mkdir()
-    (tmp_path / "one").mkdir()
-    cmd = [str(TORCHRUN), "--standalone", "--nproc_per_node", "2", str(script), str(tmp_path / "ddp")]
-    ddp = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
-    assert ddp.returncode == 0, ddp.stdout[-3000:] + ddp.stderr[-3000:]
-    single = subprocess.run([sys.executable, str(script), str(tmp_path / "one")], env=_env(),
-                            capture_output=True, text=True, timeout=120)
-    assert single.returncode == 0, single.stderr[-3000:]
+    (tmp_path / out).mkdir(exist_ok=True)
+    args = [str(script), str(tmp_path / out), str(steps), "resume" if resume else "fresh", str(noise)]
+    if nproc == 1:  # in this process: saves a Python start-up
+        old_argv, sys.argv = sys.argv, args
+        try:
+            runpy.run_path(str(script), run_name="__main__")
+        finally:
+            sys.argv = old_argv
+        return
+    launcher = [str(TORCHRUN), "--standalone", "--nproc_per_node", str(nproc)]
+    proc = subprocess.run(launcher + args, env=_env(), capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+
+needs_torchrun = pytest.mark.skipif(not TORCHRUN.exists(), reason="torchrun not installed next to python")
+
+
+@needs_torchrun
+def test_two_process_gloo_ddp_matches_single_process(tmp_path):
+    _run(tmp_path, "ddp", 9)
+    _run(tmp_path, "one", 9, nproc=1)
 
     r0, r1 = (torch.load(tmp_path / "ddp" / f"rank{r}.pt") for r in (0, 1))
     ref = torch.load(tmp_path / "one" / "rank0.pt")
@@ -83,3 +98,18 @@ def test_two_process_gloo_ddp_matches_single_process(tmp_path):
     assert ckpts == ["latest", "step-000005", "step-000009"]
     state = torch.load(tmp_path / "ddp" / "run" / "checkpoints" / "step-000009" / "state.pt", weights_only=True)
     assert len(state["rng"]) == 2 and state["world_size"] == 2
+
+
+@needs_torchrun
+@pytest.mark.slow
+def test_ddp_resume_matches_uninterrupted(tmp_path):
+    from geomola.train import read_metrics
+
+    _run(tmp_path, "full", 9, noise=0.1)
+    _run(tmp_path, "cut", 6, noise=0.1)  # 24 samples / 4 = 6 steps per epoch: checkpoint 5 and 6
+    _run(tmp_path, "cut", 9, resume=True, noise=0.1)
+    for r in (0, 1):
+        a, b = (torch.load(tmp_path / run / f"rank{r}.pt") for run in ("full", "cut"))
+        assert all(torch.equal(x, y) for x, y in zip(a["params"], b["params"], strict=True))
+    full, cut = ([(m["step"], m["loss"]) for m in read_metrics(tmp_path / run / "run")] for run in ("full", "cut"))
+    assert full == cut and [s for s, _ in cut] == list(range(1, 10))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from pydantic import Field
@@ -125,11 +127,11 @@ def test_hooks_see_every_step_and_epochs_mode(tmp_path):
     assert result.epoch == 1 and result.step == 6
 
 
-def test_cosine_schedule_reaches_zero(tmp_path):
+def test_warmup_then_cosine_schedule(tmp_path):
     cfg = _cfg(steps=10, ckpt_every=100)
     cfg.optim.schedule, cfg.optim.warmup_steps = "cosine", 2
     _train(tmp_path, cfg, _Regression(8))
     lrs = [r["lr"] for r in read_metrics(tmp_path)]
-    # lr logged after step k is the lr for step k+1: warm-up 0.5, 1.0 then cosine down to 0 at the end
-    assert lrs[0] == pytest.approx(0.05) and lrs[-1] == pytest.approx(0.0, abs=1e-12)
-    assert all(a >= b for a, b in zip(lrs[1:], lrs[2:]))
+    # the lr used by step s: warm-up 1/2, 2/2, then 0.5 (1 + cos(pi (s - 3) / 8)) for s = 3..10
+    expected = [0.5, 1.0] + [0.5 * (1 + math.cos(math.pi * (s - 3) / 8)) for s in range(3, 11)]
+    assert lrs == pytest.approx([0.05 * f for f in expected])

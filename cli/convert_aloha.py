@@ -19,7 +19,7 @@ def convert_aloha(
     depth_scale: float = typer.Option(None, "--depth-scale", help="metres per stored depth unit for every camera; default: the calibration's, else 0.001 for uint16 (mm), 1.0 for float (m)"),
     fps: float = typer.Option(None, "--fps", help="recording rate; default: the file's fps attribute, else 50"),
     instruction: str = typer.Option(None, "--instruction", help="instruction of every episode"),
-    instructions: Path = typer.Option(None, "--instructions", help='JSON map {"episode_0.hdf5": "instruction", ...} (file name or path relative to RAW)'),
+    instructions: Path = typer.Option(None, "--instructions", help='JSON map {"episode_0.hdf5": "instruction", ...} (file name or path relative to RAW); default RAW/instructions.json when present'),
     image_size: str = typer.Option(None, "--image-size", help="N or HxW for every camera; default: as recorded"),
     ee_pose: str = typer.Option("auto", "--ee-pose", help="auto: /observations/ee_pose when present, else forward kinematics; file; fk"),
     jobs: int = JOBS,

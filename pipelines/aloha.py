@@ -26,7 +26,7 @@ import numpy as np
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import ConfigError, InputError
-from geomola.geometry import backproject_np, matrix_to_quat_xyzw, quat_normalize, quat_xyzw_to_matrix
+from geomola.geometry import RayCache, matrix_to_quat_xyzw, quat_normalize, quat_xyzw_to_matrix
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode
 from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import gripper_stop_keyposes
@@ -125,9 +125,10 @@ class AlohaSource:
         self._layout: DatasetLayout | None = None
 
     def options(self) -> dict[str, Any]:
-        """Options recorded in the manifest."""
+        """Options recorded in the manifest (the calibration's content too, so a changed file never resumes)."""
         return {
             "calibration": str(self.calibration_path) if self.calibration_path else None,
+            "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True) if self.calibration else None,
             "cameras": list(self.cameras) if self.cameras else None,
             "rgb_only": self.rgb_only,
             "depth_scale": self.depth_scale,
@@ -140,9 +141,15 @@ class AlohaSource:
 
     # ------------------------------------------------------------------ discover
     def discover(self, raw: Path) -> list[EpisodeInput]:
-        """Every *.hdf5 under RAW (or RAW itself), naturally sorted; loads calibration and instructions."""
+        """Every *.hdf5 under RAW (or RAW itself), naturally sorted; loads calibration and instructions.
+
+        Without --instruction / --instructions, RAW/instructions.json is used when present.
+        """
         raw = Path(raw)
         self._load_calibration(raw)
+        default_map = (raw if raw.is_dir() else raw.parent) / "instructions.json"
+        if self.instructions_file is None and self.instruction is None and default_map.is_file():
+            self.instructions_file = default_map  # what the sim recorder writes beside its episodes
         if self.instructions_file is not None:
             self.instruction_map = _load_instruction_map(self.instructions_file)
         files = [raw] if raw.is_file() else sorted((p for p in raw.rglob("*.hdf5") if p.is_file()), key=lambda p: _natural(p.relative_to(raw)))
@@ -331,6 +338,7 @@ class AlohaSource:
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
         """Decode RGB (JPEG or plain) and depth of `frames` into RGB, world pointmaps and cameras."""
         path = Path(context.path)
+        rays = RayCache()
         out = []
         try:
             f = h5py.File(path, "r")
@@ -354,7 +362,7 @@ class AlohaSource:
                         metres = np.asarray(d, dtype=np.float64) * cam.depth_scale
                         if metres.shape != rgb.shape[:2]:
                             raise InputError(path, f"{cam.depth}[{t}] is {metres.shape}, the RGB frame {rgb.shape[:2]}")
-                        pm = backproject_np(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
+                        pm = rays.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
                     frame = CameraFrame(rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, pointmap=pm)
                     cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
                 out.append(Frame(

@@ -26,7 +26,7 @@ import yaml
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import (
-    backproject_np,
+    RayCache,
     euler_xyz_to_matrix,
     euler_xyz_to_quat_xyzw,
     intrinsics_from_fov,
@@ -411,7 +411,7 @@ class CalvinSource:
         for t, path in enumerate(paths):
             for k, v in _read_npz(path, tuple(LOW_DIM), f"frame {ids[t]} of episode {info['start']}-{info['end']}").items():
                 if v.shape != LOW_DIM[k]:
-                    raise InputError(path, f"{k} has shape {v.shape}, expected {LOW_DIM[k]}")
+                    raise InputError(split, f"{path.name}: {k} has shape {v.shape}, expected {LOW_DIM[k]}")
                 lows[k][t] = v
         robot = lows["robot_obs"]
         cams = read_camera_config(split)
@@ -470,6 +470,7 @@ class CalvinSource:
     # ------------------------------------------------------------------ decode
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
         """Read RGB and depth of `frames`, deproject to world pointmaps with each frame's camera."""
+        rays = RayCache()
         out = []
         for t in frames:
             path = Path(context.paths[t])
@@ -479,12 +480,12 @@ class CalvinSource:
             for name, cam in context.cameras.items():
                 rgb, depth = data[f"rgb_{name}"], data[f"depth_{name}"]
                 if rgb.shape != (cam.height, cam.width, 3) or rgb.dtype != np.uint8:
-                    raise InputError(path, f"rgb_{name} is {rgb.dtype} {rgb.shape}, expected uint8 {(cam.height, cam.width, 3)} (camera config)")
+                    raise InputError(path.parent, f"{path.name}: rgb_{name} is {rgb.dtype} {rgb.shape}, expected uint8 {(cam.height, cam.width, 3)} (camera config)")
                 if depth.shape != (cam.height, cam.width):
-                    raise InputError(path, f"depth_{name} has shape {depth.shape}, expected {(cam.height, cam.width)} (camera config)")
+                    raise InputError(path.parent, f"{path.name}: depth_{name} has shape {depth.shape}, expected {(cam.height, cam.width)} (camera config)")
                 K, c2w = context.intrinsics[name], context.extrinsics[name][t]
                 # Depth at (or beyond) the far plane means the ray hit nothing.
-                pm = backproject_np(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
+                pm = rays.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
                 frame = CameraFrame(rgb=rgb, intrinsics=K, extrinsics=c2w, pointmap=pm)
                 cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
             out.append(Frame(
@@ -499,14 +500,19 @@ class CalvinSource:
 
 
 def _read_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndarray]:
-    """Arrays `keys` of one frame npz; InputError when the file is missing, unreadable or lacks a key."""
+    """Arrays `keys` of one frame npz; InputError when the file is missing, unreadable or lacks a key.
+
+    Errors name the split folder as the path and begin with the file name, so a skipped
+    episode's recorded reason (the problem only) still names the frame file.
+    """
+    split, name = path.parent, path.name
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in keys if k not in z.files]
             if missing:
-                raise InputError(path, f"lacks {missing} (has {sorted(z.files)})")
+                raise InputError(split, f"{name} lacks {missing} (has {sorted(z.files)})")
             return {k: z[k] for k in keys}
     except FileNotFoundError:
-        raise InputError(path, f"is missing ({what})") from None
+        raise InputError(split, f"{name} is missing ({what})") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-        raise InputError(path, f"cannot be read as a CALVIN frame npz ({type(exc).__name__}: {exc})") from None
+        raise InputError(split, f"{name} cannot be read as a CALVIN frame npz ({type(exc).__name__}: {exc})") from None

@@ -15,12 +15,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 import geomola
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
-from geomola.data.stats import compute_statistics
+from geomola.data.stats import statistics_from_shards
 from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
 from geomola.schemas.models import Manifest, ShardInfo, SkippedInput
@@ -111,6 +110,12 @@ def _atomic_write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+def _skipped(item: EpisodeInput, exc: InputError) -> SkippedInput:
+    """The skip record of an episode: its input, and the reason naming the file when it is another."""
+    same = exc.path is None or Path(exc.path) == Path(item.path)
+    return SkippedInput(path=item.path, reason=exc.problem if same else f"{exc.path}: {exc.problem}")
+
+
 def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
     """Open an episode; under --on-error skip a bad one is recorded and None returned."""
     try:
@@ -118,7 +123,7 @@ def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
     except InputError as exc:
         if run.opts.on_error == "fail":
             raise
-        run.skipped.append(SkippedInput(path=item.path, reason=exc.problem))
+        run.skipped.append(_skipped(item, exc))
         return None
 
 
@@ -138,7 +143,7 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
                     if run.opts.on_error == "fail":
                         raise
                     writer.rollback(mark)
-                    run.skipped.append(SkippedInput(path=item.path, reason=exc.problem))
+                    run.skipped.append(_skipped(item, exc))
             shard_skipped.extend(run.skipped[before:])
             progress.advance(task)
         writer.close(skipped=shard_skipped)
@@ -149,7 +154,7 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
 
 def _finish(run: _Run, plan: dict) -> Manifest:
     """Gather the shards into the manifest with statistics, written last and atomically."""
-    shards, skipped, lows, scene = [], [], {name: [] for name in (*LOW_DIM_ARRAYS, *(f"extras/{e}" for e in run.layout.extras))}, []
+    shards, skipped, readers = [], [], []
     start = 0
     for i in range(len(plan["shards"])):
         rel = f"shards/{shard_name(i)}"
@@ -160,13 +165,12 @@ def _finish(run: _Run, plan: dict) -> Manifest:
             shutil.rmtree(run.out / rel)
             continue
         shards.append(ShardInfo(path=rel, episode_start=start, episode_end=start + n_ep, num_frames=reader.meta.num_frames))
+        readers.append(reader)
         start += n_ep
-        for name in lows:
-            lows[name].append(np.asarray(reader.array(name)[:]))
-        scene.append(np.asarray(reader.array("scene_sample")[:]))
     if not shards:
         raise InputError(run.out, "no episode could be converted: " + "; ".join(f"{s.path}: {s.reason}" for s in skipped[:5]))
-    arrays = {name.removeprefix("extras/"): np.concatenate(v) for name, v in lows.items()}
+    names = [*LOW_DIM_ARRAYS, *(f"extras/{e}" for e in run.layout.extras)]
+    statistics = statistics_from_shards(readers, names)
     layout = run.layout
     manifest = Manifest(
         source=run.source.name,
@@ -180,7 +184,7 @@ def _finish(run: _Run, plan: dict) -> Manifest:
         keypose_method=layout.keypose_method,
         conversion={"options": run.source.options(), "episodes_per_shard": run.opts.episodes_per_shard, "seed": run.opts.seed},
         extras={k: list(v) for k, v in layout.extras.items()},
-        statistics=compute_statistics(arrays, np.concatenate(scene)),
+        statistics=statistics,
         shards=shards,
         skipped=skipped,
     )

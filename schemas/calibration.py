@@ -105,6 +105,11 @@ class AlohaCalibration(BaseModel):
         return self.cameras[name]
 
     @classmethod
+    def schema_json(cls) -> str:
+        """The JSON Schema of the calibration file, as text."""
+        return json.dumps(calibration_json_schema(), indent=2, sort_keys=True)
+
+    @classmethod
     def load(cls, path: str | Path) -> "AlohaCalibration":
         """Read and validate a calibration file (same as load_calibration)."""
         return load_calibration(path)
@@ -150,15 +155,15 @@ def missing_calibration_message(raw: str | Path) -> str:
 
 
 def calibration_json_schema() -> dict:
-    """The JSON Schema of the calibration file, generated from AlohaCalibration."""
+    """The JSON Schema of the calibration file, generated from AlohaCalibration (as schemas/generate.py writes it)."""
     schema = AlohaCalibration.model_json_schema()
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    schema["title"] = "GeoMoLa ALOHA camera calibration"
+    schema["$id"] = "https://geomola.dev/schemas/calibration.schema.json"
     return schema
 
 
 def write_calibration_schema(path: str | Path | None = None) -> Path:
     """Write calibration.schema.json (next to this module by default); returns the path."""
     path = Path(path) if path else Path(__file__).with_name("calibration.schema.json")
-    path.write_text(json.dumps(calibration_json_schema(), indent=2) + "\n")
+    path.write_text(json.dumps(calibration_json_schema(), indent=2, sort_keys=True) + "\n")
     return path

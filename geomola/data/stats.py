@@ -49,6 +49,29 @@ def scene_bounds(points: np.ndarray) -> Bounds:
     return Bounds(lo=lo.tolist(), hi=hi.tolist())
 
 
+MAX_SCENE_POINTS = 1_000_000
+
+
+def statistics_from_shards(readers: list, names: list[str]) -> Statistics:
+    """Statistics of a dataset read from its shards one array at a time.
+
+    Peak memory is one low-dim array over the whole dataset (exact quantiles need every value)
+    plus at most MAX_SCENE_POINTS scene points, strided evenly over the shards' samples.
+    """
+    stats = {}
+    bounds = None
+    for name in names:
+        values = np.concatenate([np.asarray(r.read(name, slice(None))) for r in readers])
+        stats[name.removeprefix("extras/")] = array_stats(values)
+        if name == "ee_pose":
+            bounds = workspace_bounds(values)
+        del values
+    total = sum(r.array("scene_sample").shape[0] for r in readers)
+    stride = max(1, -(-total // MAX_SCENE_POINTS))
+    scene = np.concatenate([np.asarray(r.array("scene_sample")[::stride]) for r in readers]) if readers else np.zeros((0, 3))
+    return Statistics(arrays=stats, workspace_bounds=bounds, scene_bounds=scene_bounds(scene), scene_points_sampled=int(scene.shape[0]))
+
+
 def compute_statistics(arrays: dict[str, np.ndarray], scene_points: np.ndarray) -> Statistics:
     """All statistics of a dataset from its concatenated low-dim arrays and scene point sample."""
     return Statistics(

@@ -74,3 +74,10 @@ def record_aloha_sim(
         f"scripted success {sum(r.success for r in summary.results)}/{n} = {summary.success_rate:.0%}; "
         f"{len(summary.written)} episodes written to {summary.out} ({per_ep:.1f} s per episode)"
     )
+    stages = ", ".join(f"{k}: {v}" for k, v in summary.stages.items() if v)
+    console.print(f"best reward stage per episode (0-4): {stages}")
+
+
+def register(main_app: typer.Typer) -> None:
+    """Mount `geomola record ...` on the main app."""
+    main_app.add_typer(app, name="record")

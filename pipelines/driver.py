@@ -11,6 +11,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,20 +61,38 @@ class _Run:
     skipped: list[SkippedInput] = field(default_factory=list)
 
 
-def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int]]) -> list[EncodedFrame]:
-    """Decode a chunk of frames and compress them (runs in a worker process when --jobs > 1)."""
+def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int]]) -> list[EncodedFrame] | InputError:
+    """Decode a chunk of frames and compress them (in a worker process when --jobs > 1).
+
+    Bad input comes back as the error object, so the ordered stream of results goes on.
+    """
     source, encoder, opened, frames = args
-    decoded = source.decode_frames(opened.context, frames)
-    return [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
+    try:
+        decoded = source.decode_frames(opened.context, frames)
+        return [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
+    except InputError as exc:
+        return exc
 
 
-def _frames(run: _Run, opened: OpenedEpisode) -> Iterator[EncodedFrame]:
-    """Yield an episode's encoded frames in order, made inline or by the worker pool."""
+def _chunks(opened: OpenedEpisode) -> list[list[int]]:
+    """An episode's frames split into decode tasks."""
     n = opened.meta.length
-    tasks = [(run.source, run.encoder, opened, list(range(i, min(i + FRAMES_PER_TASK, n)))) for i in range(0, n, FRAMES_PER_TASK)]
-    results = map(_decode_task, tasks) if run.pool is None else run.pool.imap(_decode_task, tasks)
-    for frames in results:
-        yield from frames
+    return [list(range(i, min(i + FRAMES_PER_TASK, n))) for i in range(0, n, FRAMES_PER_TASK)]
+
+
+def _ordered_results(run: _Run, tasks: Iterator[tuple]) -> Iterator[list[EncodedFrame] | InputError]:
+    """Results of `tasks` in order; with a pool at most 4 tasks per job are in flight (flat memory)."""
+    if run.pool is None:
+        yield from map(_decode_task, tasks)
+        return
+    pending: deque = deque()
+    window = 4 * run.opts.jobs
+    for task in tasks:
+        pending.append(run.pool.apply_async(_decode_task, (task,)))
+        if len(pending) >= window:
+            yield pending.popleft().get()
+    while pending:
+        yield pending.popleft().get()
 
 
 def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> dict:
@@ -128,25 +147,45 @@ def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
 
 
 def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progress: Progress, task) -> None:
-    """Convert the episodes of one shard and rename it into place."""
+    """Convert the episodes of one shard and rename it into place.
+
+    Episodes are opened first (low-dim data only), then the decode tasks of all of them stream
+    through the pool in order, so workers never idle at episode boundaries.
+    """
     writer = ShardWriter(run.out / "shards" / shard_name(shard_index), shard_index, run.encoder)
-    shard_skipped: list[SkippedInput] = []
+    first_skip = len(run.skipped)
     try:
+        opened_items = []
         for item in items:
-            before = len(run.skipped)
             opened = _open(run, item)
-            if opened is not None:
-                mark = writer.mark()
-                try:
-                    writer.add_episode(opened.meta, _frames(run, opened))
-                except InputError as exc:
-                    if run.opts.on_error == "fail":
-                        raise
-                    writer.rollback(mark)
-                    run.skipped.append(_skipped(item, exc))
-            shard_skipped.extend(run.skipped[before:])
+            if opened is None:
+                progress.advance(task)
+            else:
+                opened_items.append((item, opened))
+        stream = _ordered_results(run, ((run.source, run.encoder, op, c) for _, op in opened_items for c in _chunks(op)))
+        for item, opened in opened_items:
+            remaining = [len(_chunks(opened))]
+
+            def frames() -> Iterator[EncodedFrame]:
+                while remaining[0]:
+                    result = next(stream)
+                    remaining[0] -= 1
+                    if isinstance(result, InputError):
+                        raise result
+                    yield from result
+
+            mark = writer.mark()
+            try:
+                writer.add_episode(opened.meta, frames())
+            except InputError as exc:
+                if run.opts.on_error == "fail":
+                    raise
+                writer.rollback(mark)
+                run.skipped.append(_skipped(item, exc))
+                for _ in range(remaining[0]):  # the failed episode's results still in the stream
+                    next(stream)
             progress.advance(task)
-        writer.close(skipped=shard_skipped)
+        writer.close(skipped=run.skipped[first_skip:])
     except BaseException:
         writer.abort()
         raise

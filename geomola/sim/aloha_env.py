@@ -10,7 +10,8 @@ the MuJoCo bindings and drives the physics itself:
   relative pose (computed by MuJoCo from the model's reference configuration) puts the mocap
   frame about 13.5 cm ahead of `gripper_link`, between the fingers: it is the tool frame;
 - the welds' torque scale is raised to `WELD_TORQUE_SCALE` (MuJoCo 3 fix, see FORMATS.md);
-- the mocaps start where the arm's tool frame is at START_ARM_POSE, so nothing jumps at reset;
+- the mocaps start where the arm's tool frame is at START_ARM_POSE, so nothing jumps at reset,
+  and the dropped objects settle (0.5 s) before the episode's first step;
 - one camera, rendered without shadows, reflections or multisampling, RGB uint8 and depth float32 in metres
   (0.0 where the ray hits nothing);
 - rewards 0-4 from the same contact rules as gym-aloha's tasks (4 = success).
@@ -161,8 +162,10 @@ class AlohaSimEnv:
         height: int = 240,
         width: int = 320,
         render: bool = True,
+        settle_steps: int = 25,
     ) -> None:
         require_sim()
+        self.settle_steps = int(settle_steps)
         self.spec = task_spec(task)
         self.model = mujoco.MjModel.from_xml_path(str(ASSETS_DIR / self.spec.xml))
         self.model.eq_data[:, 10] = WELD_TORQUE_SCALE
@@ -200,7 +203,11 @@ class AlohaSimEnv:
 
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int) -> None:
-        """Start an episode: arms at START_ARM_POSE, grippers closed, objects at seeded poses."""
+        """Start an episode: arms at START_ARM_POSE, grippers closed, objects dropped at seeded poses.
+
+        The objects start 5 cm up (as in gym-aloha); `settle_steps` control steps with the arms
+        held let them come to rest on the table, so an episode's first frame is a scene at rest.
+        """
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[:16] = START_ARM_POSE
@@ -213,6 +220,8 @@ class AlohaSimEnv:
             d.mocap_quat[mid] = quat_xyzw_to_wxyz(tool[i, 3:7])
         self.gripper_command = np.zeros(2)
         self._set_grippers(self.gripper_command)
+        mujoco.mj_forward(m, d)
+        mujoco.mj_step(m, d, nstep=N_SUBSTEPS * self.settle_steps)
         mujoco.mj_forward(m, d)
         self.steps = 0
 
@@ -303,6 +312,13 @@ class AlohaSimEnv:
         c2w_gl[:3, :3] = self.data.cam_xmat[self._cam_id].reshape(3, 3)
         c2w_gl[:3, 3] = self.data.cam_xpos[self._cam_id]
         return np.asarray(opengl_to_opencv_c2w(c2w_gl))
+
+    def camera_is_static(self) -> bool:
+        """Whether the camera's pose is the same in every frame (fixed in the world, aiming at a static body)."""
+        m, c = self.model, self._cam_id
+        on_world = m.body_weldid[m.cam_bodyid[c]] == 0
+        targeting = m.cam_mode[c] in (mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY, mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODYCOM)
+        return bool(on_world and (not targeting or m.body_weldid[m.cam_targetbodyid[c]] == 0))
 
     def geom_half_size(self, geom: str) -> np.ndarray:
         """(3,) half-sizes of a box geom from the model."""

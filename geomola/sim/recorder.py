@@ -202,6 +202,11 @@ class RecordSummary:
         return sum(r.success for r in self.results) / max(1, len(self.results))
 
     @property
+    def stages(self) -> dict[int, int]:
+        """How many attempts reached each best reward stage 0-4."""
+        return {k: sum(r.max_reward == k for r in self.results) for k in range(SUCCESS_REWARD + 1)}
+
+    @property
     def written(self) -> list[Path]:
         """Episode files written."""
         return [r.path for r in self.results if r.path is not None]
@@ -227,11 +232,16 @@ def record(
     out = Path(out)
     if out.exists() and any(out.glob("episode_*.hdf5")):
         raise ConfigError(f"{out}: already holds episode_*.hdf5 files; choose an empty folder")
-    out.mkdir(parents=True, exist_ok=True)
     summary = RecordSummary(out=out, task=task)
     t_start = time.perf_counter()
     instructions: dict[str, str] = {}
     with AlohaSimEnv(task, camera=camera, height=height, width=width) as env:
+        if not env.camera_is_static():
+            raise ConfigError(
+                f"--camera {camera}: this camera moves with an arm; the calibration file holds one pose "
+                "per camera, so record a static camera (top, angle, left_pillar, right_pillar)"
+            )
+        out.mkdir(parents=True, exist_ok=True)
         camera_calibration(env).save(out / "calibration.json")
         for i in range(episodes):
             t0 = time.perf_counter()

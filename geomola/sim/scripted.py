@@ -9,7 +9,7 @@ transfer-cube: the right arm, tilted 60 degrees down, grasps the cube from above
 meeting point in front of the two arms; the left arm, rolled 90 degrees so its fingers close
 vertically, takes the cube there; the right arm lets go and backs away.
 insertion: each arm grasps its object (left the socket, right the peg) from above and lifts
-it; at step `_INSERT_REPLAN` the policy reads where the objects actually sit in the grippers
+it; at its re-plan steps (`InsertionPolicy.replan_steps`) the policy reads where the objects actually sit in the grippers
 and plans the meeting so that the peg's axis lines up with the socket's, then pushes it in.
 """
 
@@ -77,6 +77,10 @@ class WaypointTrajectory:
         kept = [w for w in self.waypoints if w.t < t]
         x = self(t)
         return WaypointTrajectory(kept + [Waypoint(t, x[:3], x[3:7], float(x[7]))])
+
+    def extended(self, more: list[Waypoint]) -> "WaypointTrajectory":
+        """A new trajectory with waypoints appended after the last one."""
+        return WaypointTrajectory(self.waypoints + list(more))
 
 
 def _wp(t: int, xyz, quat, gripper: float) -> Waypoint:
@@ -195,8 +199,8 @@ class InsertionPolicy(ScriptedPolicy):
         return pose_compose(*pose_inverse(mocap[:3], mocap[3:7]), obj[:3], obj[3:])
 
     def replan(self, t: int) -> None:
-        """At the first re-plan step bring the socket to `socket_at` and the peg in front of it; at the
-        second, re-measure both and push the peg in along the socket's axis."""
+        """Re-plan from the physics: first bring the socket to `socket_at` and the peg in front of it,
+        then (both arms at rest) re-measure and push the peg in along the socket's axis."""
         if t not in self.replan_steps:
             return
         env = self.env
@@ -208,13 +212,13 @@ class InsertionPolicy(ScriptedPolicy):
             sock_q = sock[3:]
             sock_p = self.socket_at
             left_p = sock_p - quat_xyzw_to_matrix(m_l[3:7]) @ s_rel[0]
-            self.left = self.left.truncated(t)
-            self.left.waypoints.append(_wp(t + 50, left_p, m_l[3:7], CLOSED))
-            self.left.waypoints.append(_wp(400, left_p, m_l[3:7], CLOSED))
+            self.left = self.left.truncated(t).extended(
+                [_wp(t + 50, left_p, m_l[3:7], CLOSED), _wp(self.episode_steps, left_p, m_l[3:7], CLOSED)]
+            )
             legs = [(t + 50, self.pre_insert)]
         else:
             sock_p, sock_q = sock[:3], sock[3:]
-            legs = [(t + 15, self.pre_insert), (t + 75, self.inserted), (400, self.inserted)]
+            legs = [(t + 15, self.pre_insert), (t + 75, self.inserted), (self.episode_steps, self.inserted)]
         axis = quat_xyzw_to_matrix(sock_q)[:, 0]
         axis = axis if axis[0] > 0 else -axis  # the opening that faces the peg (+x side)
         peg = env.object_pose("red_peg_joint")
@@ -222,10 +226,10 @@ class InsertionPolicy(ScriptedPolicy):
         peg_axis = peg_axis if np.dot(peg_axis, axis) > 0 else -peg_axis
         peg_q = quat_multiply_xyzw(_shortest_arc(peg_axis, axis), peg[3:])
         inv_p, inv_q = pose_inverse(*p_rel)
-        self.right = self.right.truncated(t)
-        for step, dist in legs:
-            tool_p, tool_q = pose_compose(sock_p + dist * axis, peg_q, inv_p, inv_q)
-            self.right.waypoints.append(_wp(step, tool_p, tool_q, CLOSED))
+        tool = [pose_compose(sock_p + dist * axis, peg_q, inv_p, inv_q) for _, dist in legs]
+        self.right = self.right.truncated(t).extended(
+            [_wp(step, p, q, CLOSED) for (step, _), (p, q) in zip(legs, tool)]
+        )
 
 
 _POLICIES: dict[str, type[ScriptedPolicy]] = {

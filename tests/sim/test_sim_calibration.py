@@ -9,9 +9,7 @@ import numpy as np
 import pytest
 
 from geomola.errors import InputError
-from geomola.sim.calibration import AlohaCalibration, CameraCalibration
-
-pytestmark = pytest.mark.sim
+from geomola.sim.calibration import AlohaCalibration, CameraCalibration, schema_json
 
 IDENTITY = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
 
@@ -28,8 +26,9 @@ def test_model_round_trip_and_schema(tmp_path):
     back = AlohaCalibration.load(tmp_path / "cal.json")
     assert back == cal
     np.testing.assert_array_equal(back.camera("top").intrinsics(), [[100, 0, 31.5], [0, 100, 23.5], [0, 0, 1]])
-    schema = json.loads(AlohaCalibration.schema_json())
-    assert set(schema["required"]) == {"world_frame", "cameras"}
+    schema = json.loads(schema_json())
+    assert schema["required"] == ["cameras"]
+    assert {"fx", "fy", "cx", "cy", "width", "height", "c2w"} <= set(schema["$defs"]["CameraCalibration"]["required"])
     with pytest.raises(InputError, match="no calibration for camera 'cam_high'"):
         back.camera("cam_high")
 
@@ -100,6 +99,7 @@ def _pixel_of(entry, xyz) -> tuple[int, int]:
     return int(round(v)), int(round(u))
 
 
+@pytest.mark.sim
 def test_top_camera_is_opencv_looking_down(settled):
     cam = settled["top"]["cal"]
     c2w = cam.camera_to_world()
@@ -110,6 +110,7 @@ def test_top_camera_is_opencv_looking_down(settled):
     assert (cam.cx, cam.cy, cam.width, cam.height) == (159.5, 119.5, 320, 240)
 
 
+@pytest.mark.sim
 @pytest.mark.parametrize("camera", ["top", "angle"])
 def test_table_plane_back_projects_to_z0(settled, camera):
     entry = settled[camera]
@@ -123,6 +124,7 @@ def test_table_plane_back_projects_to_z0(settled, camera):
         assert np.linalg.norm(pts[r, c, :2] - xyz[:2]) < 0.01
 
 
+@pytest.mark.sim
 def test_cube_top_face_within_1cm_of_physics(settled):
     entry = settled["top"]
     cube, half = entry["cube"], entry["half"]

@@ -58,7 +58,7 @@ def test_object_poses_follow_gym_aloha_ranges():
 
 
 def test_qpos_layout_and_gripper_normalisation():
-    env = AlohaSimEnv("transfer-cube", render=False)
+    env = AlohaSimEnv("transfer-cube", render=False, settle_steps=0)
     q = env.qpos()
     assert q.shape == (14,) and env.qvel().shape == (14,)
     np.testing.assert_allclose(q[0:6], START_ARM_POSE[:6])
@@ -68,6 +68,11 @@ def test_qpos_layout_and_gripper_normalisation():
     np.testing.assert_allclose(gripper_to_finger([0.0, 1.0]), [0.01844, 0.058])
     np.testing.assert_allclose(finger_to_gripper(gripper_to_finger(0.37)), 0.37)
     assert env.reward() == 0
+    # after the default settling the arms have barely moved and the cube rests on the table
+    settled = AlohaSimEnv("transfer-cube", render=False)
+    np.testing.assert_allclose(settled.qpos()[[0, 1, 2, 7, 8, 9]], [0, -0.96, 1.16] * 2, atol=0.01)
+    assert settled.object_pose("red_box_joint")[2] == pytest.approx(0.02, abs=1e-4)
+    assert np.abs(settled.data.qvel[16:]).max() < 1e-3
 
 
 def test_welds_track_position_and_orientation():
@@ -91,6 +96,12 @@ def test_bad_arguments_raise_clear_errors():
     env = AlohaSimEnv("transfer-cube", render=False)
     with pytest.raises(ValueError, match=r"\(2, 8\)"):
         env.step(np.zeros(16))
+
+
+def test_static_cameras():
+    static = {cam: AlohaSimEnv("transfer-cube", camera=cam, render=False).camera_is_static()
+              for cam in ("top", "angle", "left_pillar", "front_close", "left_wrist")}
+    assert static == {"top": True, "angle": True, "left_pillar": True, "front_close": False, "left_wrist": False}
 
 
 def test_render_shapes_and_dtypes(gl_ok):

@@ -74,7 +74,7 @@ def test_episode_contents_are_consistent(recorded):
     arms = np.r_[0:6, 7:13]
     # joint targets are the arm state reached at the next frame; obs[t] is the state before action[t]
     np.testing.assert_array_equal(action[:-1, arms], qpos[1:, arms])
-    np.testing.assert_allclose(qpos[0, :6], [0, -0.96, 1.16, 0, -0.3, 0], atol=1e-6)
+    np.testing.assert_allclose(qpos[0, :6], [0, -0.96, 1.16, 0, -0.3, 0], atol=0.01)  # START_ARM_POSE
     # grippers: normalised 0 (closed) .. 1 (open); the scripted hand-over opens and closes both
     assert set(np.unique(action[:, [6, 13]].round(6))) >= {0.0, 1.0}
     assert action[:, [6, 13]].min() >= 0.0 and action[:, [6, 13]].max() <= 1.0
@@ -107,6 +107,7 @@ def test_failures_left_out_unless_kept(tmp_path, monkeypatch, gl_ok):
     monkeypatch.setattr(recorder, "scripted_policy", HoldStill)
     dropped = recorder.record(tmp_path / "a", episodes=2, height=H, width=W)
     assert dropped.success_rate == 0.0 and dropped.written == []
+    assert dropped.stages == {0: 2, 1: 0, 2: 0, 3: 0, 4: 0}
     assert json.loads((tmp_path / "a" / "instructions.json").read_text()) == {}
     kept = recorder.record(tmp_path / "b", episodes=2, height=H, width=W, fps=10, keep_failures=True)
     assert [p.name for p in kept.written] == ["episode_0.hdf5", "episode_1.hdf5"]
@@ -124,6 +125,9 @@ def test_bad_arguments(tmp_path, recorded):
         recorder.parse_size("240by320")
     assert recorder.parse_size("240x320") == (240, 320)
     assert [recorder.frame_stride(f) for f in (50, 25, 10)] == [1, 2, 5]
+    with pytest.raises(ConfigError, match="moves with an arm"):
+        recorder.record(tmp_path / "wrist", camera="left_wrist", height=H, width=W)
+    assert not (tmp_path / "wrist").exists()  # nothing half-written
 
 
 def test_cli_records_and_reports_success(tmp_path, gl_ok):

@@ -31,6 +31,10 @@ def test_waypoints_interpolate_linearly_and_by_slerp():
     cut = traj.truncated(20)
     assert [w.t for w in cut.waypoints] == [10, 20]
     np.testing.assert_allclose(cut(20), mid)
+    longer = cut.extended([_wp(40, [1, 1, 1], 0, 0.0)])
+    np.testing.assert_allclose(longer(30)[:3], (mid[:3] + 1) / 2)
+    with pytest.raises(ValueError, match="increase strictly"):
+        cut.extended([_wp(20, [0, 0, 0], 0, 0)])
     with pytest.raises(ValueError, match="increase strictly"):
         WaypointTrajectory([_wp(5, [0, 0, 0], 0, 0), _wp(5, [0, 0, 0], 0, 0)])
 
@@ -46,7 +50,7 @@ def test_scripted_transfer_cube_succeeds_on_20_episodes(tmp_path, gl_ok):
     from geomola.sim.recorder import record
 
     t0 = time.perf_counter()
-    summary = record(tmp_path, task="transfer-cube", episodes=20, seed=1000)
+    summary = record(tmp_path, task="transfer-cube", episodes=20, seed=1000, height=120, width=160)
     seconds = time.perf_counter() - t0
     print(f"transfer-cube: {summary.success_rate:.0%} of 20 in {seconds:.1f} s ({seconds / 20:.2f} s/episode)")
     assert summary.success_rate >= 0.9

@@ -104,8 +104,9 @@ from pathlib import Path
 sys.path.insert(0, {repo!r})
 from benchmarks.fixtures_for_bench import rss_source
 from geomola.pipelines.driver import ConvertOptions, convert
-source, raw = rss_source({name!r}, Path({raw!r}), {n})
-convert(source, raw, Path({out!r}), ConvertOptions(show_progress=False))
+source, raw = rss_source({name!r}, Path({raw!r}), {n}, write={write})
+if not {write}:
+    convert(source, raw, Path({out!r}), ConvertOptions(show_progress=False))
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
@@ -115,10 +116,11 @@ def bench_rss(name: str, counts=(10, 100)) -> dict:
     out = {}
     for n in counts:
         tmp = Path(tempfile.mkdtemp(prefix=f"rss-{name}-"))
-        code = RSS_CHILD.format(repo=str(REPO), name=name, raw=str(tmp / "raw"), n=n, out=str(tmp / "out"))
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
-        if proc.returncode:
-            raise SystemExit(proc.stderr)
+        for write in (True, False):  # the fixture is written by its own process first
+            code = RSS_CHILD.format(repo=str(REPO), name=name, raw=str(tmp / "raw"), n=n, out=str(tmp / "out"), write=write)
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+            if proc.returncode:
+                raise SystemExit(proc.stderr)
         out[n] = int(proc.stdout.strip().splitlines()[-1]) / 1024
         shutil.rmtree(tmp, ignore_errors=True)
     return out

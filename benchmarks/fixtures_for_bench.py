@@ -58,19 +58,24 @@ def aloha_bench(n_episodes: int = 4, T: int = 50, size=(240, 320)):
     return AlohaSource(), raw, bare
 
 
-def rss_source(name: str, raw: Path, n_episodes: int):
-    """A fixture of `n_episodes` episodes of source `name` and its source object (for peak-RSS runs)."""
+def rss_source(name: str, raw: Path, n_episodes: int, write: bool):
+    """The source object and raw folder of an `n_episodes` fixture of `name`; `write` makes the fixture."""
     if name == "rlbench":
         from geomola.pipelines.rlbench import RLBenchSource
 
-        return RLBenchSource(), write_rlbench_task(raw, n_episodes=n_episodes, n_frames=20, size=64)
+        if write:
+            write_rlbench_task(raw, n_episodes=n_episodes, n_frames=20, size=64)
+        return RLBenchSource(), raw / "open_drawer"
     if name == "calvin":
         from geomola.pipelines.calvin import CalvinSource
 
-        write_calvin_split(raw / "training", n_episodes=n_episodes, episode_len=20)
+        if write:
+            write_calvin_split(raw / "training", n_episodes=n_episodes, episode_len=20)
         return CalvinSource(), raw / "training"
     if name == "aloha":
         from geomola.pipelines.aloha import AlohaSource
 
-        return AlohaSource(), write_aloha_dataset(raw, n_episodes=n_episodes, T=20, size=(120, 160), compressed=True)
+        if write:
+            write_aloha_dataset(raw, n_episodes=n_episodes, T=20, size=(120, 160), compressed=True)
+        return AlohaSource(), raw
     raise ValueError(name)

@@ -20,6 +20,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 import geomola
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
+from geomola.data.memory import limit_heap_fragmentation
 from geomola.data.stats import statistics_from_shards
 from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
@@ -235,6 +236,7 @@ def _finish(run: _Run, plan: dict) -> Manifest:
 def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = None) -> Manifest:
     """Convert every episode under `raw` into the dataset folder `out`; returns its manifest."""
     opts = opts or ConvertOptions()
+    limit_heap_fragmentation()  # flat RSS however many episodes stream through (workers inherit it)
     raw, out = Path(raw), Path(out)
     if not raw.exists():
         raise InputError(raw, "does not exist")

@@ -62,8 +62,8 @@ class TaskInformation(_Strict):
     """NMI between the task and one labeling, beside its level under permuted tasks."""
 
     labeling: str = Field(description="'position J' or 'tuple'")
-    nmi: float = Field(ge=0.0, le=1.0)
-    nmi_chance: float = Field(ge=0.0, le=1.0, description="mean NMI against seeded permutations of the task labels")
+    nmi: float | None = Field(ge=0.0, le=1.0, description="null when the frames hold a single task")
+    nmi_chance: float | None = Field(ge=0.0, le=1.0, description="mean NMI against seeded permutations of the task labels")
     mutual_information: float = Field(ge=0.0, description="nats")
 
 
@@ -119,7 +119,8 @@ class LabelingMotion(_Strict):
 class MotionSection(_Strict):
     """Code to motion, for every position and the most frequent tuples."""
 
-    horizon: int = Field(gt=0, description="frames from t to the end of the motion (t + horizon, clamped)")
+    horizon: int = Field(gt=0, description="frames from t to the end of the motion, t + horizon")
+    frames: int = Field(ge=0, description="frames whose horizon ends inside their episode: the only ones counted here")
     min_distance_m: float = Field(description="frames moving less have no direction and no consistency vote")
     consistency_definition: str
     permutations: int = Field(gt=0)

@@ -5,6 +5,7 @@ Layout of an export folder WDS:
   WDS/val-000000.tar, ...                       the held-out episodes' samples (when there are any)
   WDS/index.json                                format, kind, options, per split: shard names and sample counts
   WDS/manifest.json, WDS/statistics.json        the source dataset's manifest and statistics
+  WDS/episodes.json [, lang_embeddings.npy]     episode records (tasks, instructions, keyposes, lengths)
 
 Each shard is written under a temporary name and renamed into place when complete, so a shard
 that exists is whole; an interrupted export run again with the same options skips those shards.
@@ -28,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import webdataset as wds
 from torch.utils.data import Dataset as TorchDataset
 
 from geomola.data.wds_codec import encode_sample
@@ -41,6 +41,15 @@ TAR_BLOCK = 512
 
 _UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9,
           "t": 10**12, "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+
+
+def webdataset() -> Any:
+    """The webdataset module, or a ConfigError saying how to install it (it is the optional `wds` extra)."""
+    try:
+        import webdataset as wds
+    except ModuleNotFoundError:
+        raise ConfigError("webdataset shards need the webdataset package: pip install 'geomola[wds]'") from None
+    return wds
 
 
 def parse_bytes(text: str | int) -> int:
@@ -78,7 +87,7 @@ def write_shard(dataset: TorchDataset, indices: np.ndarray, path: Path) -> int:
     """Write `dataset[i]` for i in `indices` as one tar at `path` (temp name + rename); returns its bytes."""
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as f:
-        with wds.TarWriter(f, encoder=False, mtime=0.0) as writer:
+        with webdataset().TarWriter(f, encoder=False, mtime=0.0) as writer:
             for i in indices:
                 writer.write({"__key__": f"{int(i):09d}", **encode_sample(dataset[int(i)])})
         f.flush()
@@ -125,11 +134,15 @@ def _plan(dataset: TorchDataset, out: Path, split: str, shard_bytes: int, seed: 
         if done.get("options") != json.loads(json.dumps(options)):
             raise ConfigError(f"{out}: already holds an export with other options ({done.get('options')}); "
                               "remove it or choose another folder")
+        had = done["splits"].get(split, {}).get("samples", n)
+        if had != n:
+            raise ConfigError(f"{out}: already holds an export whose {split} split has {had} samples, the dataset now "
+                              f"gives {n}; remove it or choose another folder")
     elif any(out.glob(f"{split}-*.tar")):
         raise ConfigError(f"{out}: holds {split}-*.tar shards but no export plan or {INDEX_NAME}; "
                           "remove them or choose another folder")
     first = SplitPlan(split, n, 1, seed, shuffle).order()[0]
-    per = max(1, shard_bytes // entry_bytes(encode_sample(dataset[int(first)])))
+    per = max(1, (shard_bytes - 2 * 10240) // entry_bytes(encode_sample(dataset[int(first)])))  # less the tar trailer
     plan = SplitPlan(split, n, int(min(per, n)), seed, shuffle)
     _atomic_json(plan_path, {"options": options, "n_samples": n, "samples_per_shard": plan.samples_per_shard,
                              "seed": seed, "shuffle": shuffle})
@@ -137,6 +150,15 @@ def _plan(dataset: TorchDataset, out: Path, split: str, shard_bytes: int, seed: 
 
 
 _FORKED: dict[str, TorchDataset] = {}
+
+
+def _child_init() -> None:
+    """One thread per writer process (as DataLoader workers do): N processes, not N x cores threads."""
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 def _write_forked(split: str, indices: np.ndarray, path: str) -> int:
@@ -168,7 +190,7 @@ def export_split(
     if workers > 0 and len(todo) > 1:
         _FORKED[split] = dataset
         try:
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_child_init) as pool:
                 futures = [(pool.submit(_write_forked, split, idx, str(out / name)), len(idx)) for name, idx in todo]
                 for fut, n in futures:
                     fut.result()
@@ -218,3 +240,34 @@ def read_index(path: str | Path) -> dict[str, Any]:
     if index.get("format") != FORMAT or "splits" not in index:
         raise InputError(file, f"is not a {FORMAT} index (format={index.get('format')!r})")
     return index
+
+
+def export_training_samples(
+    ds: Any, out: str | Path, kind: str, sets: Mapping[str, TorchDataset | None], shard_bytes: int = 10**9, *,
+    options: Mapping[str, Any] | None = None, seed: int = 0, workers: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Export the train/val samplers `sets` built over converted dataset `ds` for `kind`; returns the index.
+
+    Writes every non-empty split's shards, then index.json, manifest.json, statistics.json,
+    episodes.json (the episode records: tasks, instructions, keyposes) and, when the dataset
+    stores sentence embeddings, lang_embeddings.npy (one row per episode) beside them.
+    """
+    out = Path(out)
+    opts = {"kind": kind, "shard_bytes": int(shard_bytes), "seed": seed, **dict(options or {})}
+    splits = {}
+    for split, dataset in sets.items():
+        if dataset is not None and len(dataset):
+            splits[split] = export_split(dataset, out, split, shard_bytes, seed=seed, options=opts, workers=workers,
+                                         progress=progress)
+    if "train" not in splits:
+        raise ConfigError(f"{ds.path}: the {kind} sampler yields no training samples; nothing to export")
+    _atomic_json(out / "episodes.json", [rec.model_dump(mode="json") for rec in ds.episodes])
+    embeddings = [ds.episode(i).lang_embedding for i in range(len(ds))]
+    if any(e is not None for e in embeddings):  # e.g. CALVIN's sentence embeddings, for model set-up
+        dim = next(np.asarray(e).shape[-1] for e in embeddings if e is not None)
+        table = np.stack([np.zeros(dim, np.float32) if e is None else np.asarray(e, np.float32) for e in embeddings])
+        with open(out / ".lang_embeddings.npy.tmp", "wb") as f:
+            np.save(f, table, allow_pickle=False)
+        os.replace(out / ".lang_embeddings.npy.tmp", out / "lang_embeddings.npy")
+    return write_index(out, kind, splits, opts, ds.path)

@@ -1,6 +1,6 @@
 """Speed of the inspect-codes encoding pass against the bare dataset read of the same frames.
 
-    python benchmarks/inspect.py [--data OUT --latents RUN] [--episodes 8 --length 40 --size 64]
+    python benchmarks/inspect_codes.py [--data OUT --latents RUN] [--episodes 8 --length 40 --size 64]
                                  [--batch-size 32] [--repeats 2] [--device cpu|cuda]
 
 Without --data/--latents: a synthetic dataset (tests/fixtures/synthetic.py) and a randomly
@@ -50,7 +50,7 @@ def tiny_run(ds, run_dir: Path, device: str):
     from geomola.models.pretrain_presets import get_preset
     from geomola.models.text import WordTokenizer
 
-    cfg = get_preset("tiny").latent
+    cfg = get_preset("tiny")
     b = ds.statistics.scene_bounds
     vocab = WordTokenizer.from_texts([i for r in ds.episodes for i in r.instructions] or ["none"]).vocab()
     cfg = replace(cfg, cameras=(ds.camera_names[0],), bounds_lo=tuple(b.lo), bounds_hi=tuple(b.hi),
@@ -116,7 +116,7 @@ def main() -> None:
               f"{tuple(run.cfg.image_size)}, batch {args.batch_size}, device {args.device}, threads {args.threads}")
         print(f"bare read (rgb + pointmap)   {n / t_bare:9.1f} frames/s")
         print(f"frame loader only            {n / t_load:9.1f} frames/s")
-        print(f"encoding pass (loader+model) {n / t_enc:9.1f} frames/s  ({t_bare / t_enc:.2f} x bare read)")
+        print(f"encoding pass (loader+model) {n / t_enc:9.1f} frames/s  ({100 * t_bare / t_enc:.1f} % of the bare read)")
 
 
 if __name__ == "__main__":

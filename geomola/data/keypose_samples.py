@@ -79,7 +79,7 @@ class KeyposeSampleDataset(TorchDataset):
         image_size: int | None = None,
         augment: bool = False,
         scale_range: tuple[float, float] = (0.75, 1.25),
-        seed: int = 0,
+        seed: int | None = None,
     ):
         if mode not in ("keypose", "trajectory"):
             raise ConfigError(f"KeyposeSampleDataset: mode must be 'keypose' or 'trajectory', got {mode!r}")
@@ -110,12 +110,21 @@ class KeyposeSampleDataset(TorchDataset):
         return len(self.samples)
 
     def set_epoch(self, epoch: int) -> None:
-        """Change the augmentation draws (they are a function of seed, epoch and index)."""
+        """With a fixed seed, change the augmentation draws (a function of seed, epoch and index)."""
         self.epoch = int(epoch)
 
     def normalizer(self, margin: float = 0.05) -> PositionNormalizer:
         """Position normaliser from the dataset's workspace bounds plus `margin` metres."""
         return PositionNormalizer.from_statistics(self.ds.statistics, margin)
+
+    def _rng(self, index: int) -> np.random.Generator:
+        """Draws of one item: from (seed, epoch, index) when seeded, else from torch's RNG (which the
+        trainer seeds per rank and worker and restores on resume)."""
+        if self.seed is not None:
+            return np.random.default_rng([self.seed, self.epoch, index])
+        if not self.augment:
+            return np.random.default_rng(index)
+        return np.random.default_rng(int(torch.randint(0, 2**62, ())))
 
     def _ee_state(self, episode: int) -> np.ndarray:
         if episode not in self._states:
@@ -149,7 +158,7 @@ class KeyposeSampleDataset(TorchDataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         ref = self.samples[index]
-        rng = np.random.default_rng([self.seed, self.epoch, index])
+        rng = self._rng(index)
         ep = self.ds.episode(ref.episode)
         states = self._ee_state(ref.episode)
         n_arms = states.shape[1]

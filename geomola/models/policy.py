@@ -5,8 +5,11 @@ proprioception (current end-effector pose and gripper, and the previous keyposes
 tokens (backbone features lifted to 3D with the pointmap, subsampled by farthest point
 sampling). All of them attend to each other with the 3D rotary relative encoding, then
 cross-attend to the motion-latent code embeddings and the instruction; the diffusion step enters
-by adaptive layer norm. Heads predict the position and rotation noise and a gripper logit
-(positive = open, the dataset's 1). `no_latents=True` is the instruction-only baseline.
+by adaptive layer norm (with the proprioception, as in 3D Diffuser Actor). The position and
+rotation heads give the noise epsilon (directly, or via the clean sample with `head_output=
+"sample"`, the default: see PolicyConfig) and a gripper logit (positive = open, the dataset's 1);
+the loss is lambda_p L1(eps_p) + lambda_r L1(eps_r) + lambda_g BCE. `no_latents=True` is the
+instruction-only baseline (3D Diffuser Actor) with no latent parameters.
 """
 
 from __future__ import annotations
@@ -24,11 +27,11 @@ from torch import nn
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import (
     farthest_point_sampling,
+    matrix_to_6d_torch,
     matrix_to_quat_xyzw_torch,
     quat_xyzw_to_matrix_torch,
     rotation_6d_to_matrix_torch,
 )
-from geomola.geometry import matrix_to_6d_torch
 from geomola.models.backbones import SceneBackbone
 from geomola.models.policy_presets import PolicyConfig
 from geomola.models.rotary3d import MultiHeadAttention, Rotary3D
@@ -99,10 +102,11 @@ class DenoisingBlock(nn.Module):
 
 
 def make_scheduler(kind: str, config: PolicyConfig, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
-    """A diffusers DDPM or DDIM scheduler: epsilon prediction, no sample clipping."""
+    """A diffusers DDPM or DDIM scheduler of the config: epsilon prediction, its betas and sample clipping."""
     beta_start, beta_end = config.betas()
     common = dict(num_train_timesteps=config.diffusion_steps, beta_schedule=beta_schedule,
-                  beta_start=beta_start, beta_end=beta_end, prediction_type="epsilon", clip_sample=False)
+                  beta_start=beta_start, beta_end=beta_end, prediction_type="epsilon",
+                  clip_sample=config.clip_sample)
     if kind == "ddpm":
         return DDPMScheduler(**common)
     if kind == "ddim":
@@ -133,7 +137,11 @@ class Policy3D(nn.Module):
         if not cfg.no_latents:
             self.latent_proj = nn.Linear(cfg.latent_dim, d)
             self.latent_slot = nn.Embedding(cfg.n_latents, d)
+            # frozen copy of the pretraining run's codebook: codes -> embeddings (saved with the policy)
+            self.register_buffer("latent_codebook", torch.zeros(cfg.codebook_size, cfg.latent_dim))
         self.time_mlp = mlp(d, d, d)
+        # as in 3D Diffuser Actor, the adaptive norm sees the proprioception beside the step
+        self.proprio_cond = mlp((1 + cfg.history) * cfg.n_arms * 10, d, d)
         self.blocks = nn.ModuleList(
             [DenoisingBlock(d, cfg.num_heads, cfg.ffn_mult, cfg.attn_dropout) for _ in range(cfg.num_layers)]
         )
@@ -142,10 +150,35 @@ class Policy3D(nn.Module):
         self.position_head = mlp(d, 3, d)
         self.rotation_head = mlp(d, 6, d)
         self.gripper_head = mlp(d, 1, d)
+        for module in self.modules():  # small embeddings: the noisy input must not drown in constants
+            if isinstance(module, nn.Embedding):
+                nn.init.normal_(module.weight, std=0.02)
         self.position_scheduler = make_scheduler("ddpm", cfg, cfg.position_scheduler)
         self.rotation_scheduler = make_scheduler("ddpm", cfg, cfg.rotation_scheduler)
 
     # ------------------------------------------------------------------ conditioning
+
+    def set_codebook(self, codebook: torch.Tensor) -> None:
+        """Copy the frozen motion-latent codebook (K, code_dim) used to embed batch['latent_codes']."""
+        if self.config.no_latents:
+            raise ConfigError("a no_latents policy has no codebook")
+        if tuple(codebook.shape) != tuple(self.latent_codebook.shape):
+            raise ConfigError(f"codebook of shape {tuple(codebook.shape)}, policy expects "
+                              f"{tuple(self.latent_codebook.shape)} (codebook_size, latent_dim)")
+        self.latent_codebook.copy_(codebook.detach().to(self.latent_codebook))
+
+    def latent_embeddings(self, batch: dict[str, Any]) -> torch.Tensor:
+        """(B, n_s, code_dim) code embeddings: batch['latents'], or codebook rows of batch['latent_codes']."""
+        lat = batch.get("latents")
+        if lat is None and batch.get("latent_codes") is not None:
+            codes = torch.as_tensor(batch["latent_codes"]).long().to(self.latent_codebook.device)
+            if int(codes.min()) < 0 or int(codes.max()) >= self.config.codebook_size:
+                raise InputError(None, f"latent codes outside 0..{self.config.codebook_size - 1}")
+            lat = self.latent_codebook[codes]
+        if lat is None:
+            raise InputError(None, "latent-conditioned policy needs batch['latents'] (B, n_s, code_dim) "
+                             "or batch['latent_codes'] (B, n_s)")
+        return lat
 
     def _device(self) -> torch.device:
         return self.null_cond.device
@@ -184,7 +217,8 @@ class Policy3D(nn.Module):
 
     def proprio_tokens(self, ee_state: torch.Tensor, history: torch.Tensor | None,
                        history_valid: torch.Tensor | None):
-        """Tokens of the current pose (B, A, 8) and previous keyposes (B, K, A, 8) with validity."""
+        """Tokens, positions and validity of the current pose (B, A, 8) and previous keyposes (B, K, A, 8),
+        and their summary vector for the adaptive norm."""
         b, arms = ee_state.shape[:2]
         k = self.config.history
         if history is None or k == 0:
@@ -192,10 +226,11 @@ class Policy3D(nn.Module):
             history_valid = torch.zeros(b, k, dtype=torch.bool, device=ee_state.device)
         states = torch.cat([ee_state[:, None], history[:, :k]], dim=1)  # (B, 1+K, A, 8)
         feats, pos = self._pose_features(states)
-        tok = self.proprio_in(feats) + self.proprio_slot.weight[None, :, None] + self.arm_embed.weight[None, None]
         valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=ee_state.device), history_valid.bool()], 1)
+        summary = self.proprio_cond((feats * valid[:, :, None, None]).flatten(1))
+        tok = self.proprio_in(feats) + self.proprio_slot.weight[None, :, None] + self.arm_embed.weight[None, None]
         valid = valid[:, :, None].expand(b, 1 + k, arms)
-        return tok.flatten(1, 2), pos.flatten(1, 2), valid.flatten(1, 2)
+        return tok.flatten(1, 2), pos.flatten(1, 2), valid.flatten(1, 2), summary
 
     def condition_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         """Cross-attention memory: a null token, the motion-latent embeddings and the instruction."""
@@ -215,9 +250,7 @@ class Policy3D(nn.Module):
             parts.append(self.lang_proj(emb.float().to(dev))[:, None])
             valids.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
         if not self.config.no_latents:
-            lat = batch.get("latents")
-            if lat is None:
-                raise InputError(None, "latent-conditioned policy needs batch['latents'] (B, n_s, code_dim)")
+            lat = self.latent_embeddings(batch)
             if lat.shape[1:] != (self.config.n_latents, self.config.latent_dim):
                 raise InputError(
                     None,
@@ -233,11 +266,11 @@ class Policy3D(nn.Module):
         dev = self._device()
         get = lambda k: batch[k].to(dev) if batch.get(k) is not None else None  # noqa: E731
         s_tok, s_pos, s_val = self.scene_tokens(get("rgb").float(), get("pointmap"), get("valid"))
-        p_tok, p_pos, p_val = self.proprio_tokens(get("ee_state").float(), get("history"), get("history_valid"))
+        p_tok, p_pos, p_val, p_sum = self.proprio_tokens(get("ee_state").float(), get("history"), get("history_valid"))
         cond, cond_valid = self.condition_tokens(batch)
         return dict(
             ctx_tok=torch.cat([p_tok, s_tok], 1), ctx_pos=torch.cat([p_pos, s_pos], 1),
-            ctx_valid=torch.cat([p_val, s_val], 1), cond=cond, cond_valid=cond_valid,
+            ctx_valid=torch.cat([p_val, s_val], 1), cond=cond, cond_valid=cond_valid, proprio=p_sum,
         )
 
     # ------------------------------------------------------------------ denoiser
@@ -253,17 +286,28 @@ class Policy3D(nn.Module):
         pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
         valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
         rope = self.rotary(pos)
-        temb = self.time_mlp(timestep_features(t, self.config.embedding_dim))
+        temb = self.time_mlp(timestep_features(t, self.config.embedding_dim)) + ctx["proprio"]
         for block in self.blocks:
             x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
         shift, scale = self.out_ada(temb).chunk(2, dim=-1)
         y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale).unflatten(1, (h, arms))
-        return self.position_head(y), self.rotation_head(y), self.gripper_head(y)[..., 0]
+        out_p, out_r = self.position_head(y), self.rotation_head(y)
+        if self.config.head_output == "sample":  # heads give the clean sample; turn it into noise
+            out_p = self._epsilon_from_sample(self.position_scheduler, noisy_pos, out_p, t)
+            out_r = self._epsilon_from_sample(self.rotation_scheduler, noisy_rot, out_r, t)
+        return out_p, out_r, self.gripper_head(y)[..., 0]
+
+    @staticmethod
+    def _epsilon_from_sample(scheduler: DDPMScheduler, noisy: torch.Tensor, clean: torch.Tensor,
+                             t: torch.Tensor) -> torch.Tensor:
+        """The noise that takes `clean` to `noisy` at step t: (x_t - sqrt(a_t) x_0) / sqrt(1 - a_t)."""
+        a = scheduler.alphas_cumprod.to(noisy.device)[t].view(-1, *([1] * (noisy.ndim - 1)))
+        return (noisy - a.sqrt() * clean) / (1 - a).sqrt()
 
     # ------------------------------------------------------------------ training and sampling
 
-    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Weighted λp·L1(ε_p) + λr·L1(ε_r) + λg·BCE(gripper) on one batch, and its parts as floats."""
+    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Weighted λp·L1(ε_p) + λr·L1(ε_r) + λg·BCE(gripper) on one batch, and its parts (0-d, detached)."""
         cfg, dev = self.config, self._device()
         ctx = self.encode_context(batch)
         pos0 = self.normalizer.normalize(batch["target_position"].to(dev).float())
@@ -279,8 +323,7 @@ class Policy3D(nn.Module):
         l_rot = F.l1_loss(eps_r, noise_r)
         l_grip = F.binary_cross_entropy_with_logits(logits, grip)
         loss = cfg.weight_position * l_pos + cfg.weight_rotation * l_rot + cfg.weight_gripper * l_grip
-        metrics = {"loss": float(loss.detach()), "loss_position": float(l_pos.detach()),
-                   "loss_rotation": float(l_rot.detach()), "loss_gripper": float(l_grip.detach())}
+        metrics = {"loss_position": l_pos.detach(), "loss_rotation": l_rot.detach(), "loss_gripper": l_grip.detach()}
         return loss, metrics
 
     @torch.no_grad()
@@ -299,8 +342,9 @@ class Policy3D(nn.Module):
         sched_p.set_timesteps(steps)
         sched_r.set_timesteps(steps)
         shape = (b, cfg.horizon, cfg.n_arms)
-        x_p = torch.randn(*shape, 3, generator=generator, device=generator.device if generator else dev).to(dev)
-        x_r = torch.randn(*shape, 6, generator=generator, device=generator.device if generator else dev).to(dev)
+        noise_dev = generator.device if generator is not None else dev
+        x_p = torch.randn(*shape, 3, generator=generator, device=noise_dev).to(dev)
+        x_r = torch.randn(*shape, 6, generator=generator, device=noise_dev).to(dev)
         logits = torch.zeros(shape, device=dev)
         for t in sched_p.timesteps:
             tt = torch.full((b,), int(t), device=dev, dtype=torch.long)

@@ -197,11 +197,16 @@ class Trainer:
 
         if len(train_set) == 0:
             raise ConfigError("the training set is empty (check data.path and data.val_episodes)")
-        self.sampler = ResumableSampler(len(train_set), shuffle=True, seed=t.seed)
-        self.loader = self._loader(train_set, self.sampler, collate_fn)
+        # an IterableDataset (webdataset shards, geomola.data.wds_input) brings its own epoch/resume
+        # position with ResumableSampler's interface as `.sampler`, and equal batches per rank
+        iterable = isinstance(train_set, torch.utils.data.IterableDataset)
+        self.sampler = train_set.sampler if iterable else ResumableSampler(len(train_set), shuffle=True, seed=t.seed)
+        self.loader = self._loader(train_set, None if iterable else self.sampler, collate_fn)
         self.val_loader = None
         if val_set is not None and val_fn is None:
-            self.val_loader = self._loader(val_set, ResumableSampler(len(val_set), shuffle=False), collate_fn)
+            val_iterable = isinstance(val_set, torch.utils.data.IterableDataset)
+            val_sampler = None if val_iterable else ResumableSampler(len(val_set), shuffle=False)
+            self.val_loader = self._loader(val_set, val_sampler, collate_fn)
         self.steps_per_epoch = math.ceil(self.sampler.num_samples / self.batch_per_rank)
         self.total_steps = t.steps if t.steps is not None else t.epochs * self.steps_per_epoch
 

@@ -81,7 +81,7 @@ def trained():
     batch = make_batch()
     model = Policy3D(tiny())
     before = fixed_loss(model, batch)
-    train(model, batch, 150)
+    train(model, batch, 150, lr=2e-3)
     return model, batch, before
 
 
@@ -98,25 +98,47 @@ def test_6d_round_trip():
 def test_loss_falls_when_overfitting_one_batch(trained):
     model, batch, before = trained
     after = fixed_loss(model, batch)
-    assert after < 0.5 * before, (before, after)
+    assert after < 0.3 * before, (before, after)
 
 
 def test_overfit_policy_samples_the_targets(trained):
     model, batch, _ = trained
     out = model.sample(batch, sampler="ddim", steps=10, generator=torch.Generator().manual_seed(0))
     err = (out["position"] - batch["target_position"]).norm(dim=-1)
-    assert err.mean() < 0.05, err  # metres, workspace 1 m wide
+    assert err.mean() < 0.1, err  # metres; the targets spread over 0.6 m, an untrained net misses by ~0.7 m
 
 
 def test_gripper_logit_sign_matches_the_dataset_convention(trained):
     model, batch, _ = trained
-    out = model.sample(batch, sampler="ddpm", generator=torch.Generator().manual_seed(0))
-    is_open = batch["target_gripper"] > 0.5
+    is_open = batch["target_gripper"] > 0.5  # dataset convention: 1 = open
     assert is_open.any() and (~is_open).any()
+    ctx = model.encode_context(batch)
+    clean_p = model.normalizer.normalize(batch["target_position"])
+    clean_r = quat_to_6d(batch["target_rotation"])
+    with torch.no_grad():
+        _, _, logits = model.denoise(ctx, clean_p, clean_r, torch.zeros(4, dtype=torch.long))
+    assert bool((logits[is_open] > 0).all()) and bool((logits[~is_open] < 0).all())  # positive = open
+    out = model.sample(batch, sampler="ddpm", generator=torch.Generator().manual_seed(0))
     assert bool((out["gripper"][is_open] > 0.5).all()) and bool((out["gripper"][~is_open] < 0.5).all())
-    # positive logit <-> open (target 1): BCE-with-logits is small for (logit +4, target 1)
-    small = torch.nn.functional.binary_cross_entropy_with_logits(torch.tensor(4.0), torch.tensor(1.0))
-    assert float(small) < 0.02
+
+
+def test_sample_heads_give_the_exact_noise_for_the_true_clean_sample():
+    model = Policy3D(tiny())
+    g = torch.Generator().manual_seed(0)
+    x0, eps = torch.rand(6, 1, 1, 3, generator=g) * 2 - 1, torch.randn(6, 1, 1, 3, generator=g)
+    t = torch.tensor([0, 3, 7, 11, 15, 19])
+    noisy = model.position_scheduler.add_noise(x0, eps, t)
+    torch.testing.assert_close(model._epsilon_from_sample(model.position_scheduler, noisy, x0, t), eps,
+                               atol=1e-4, rtol=1e-4)
+
+
+def test_epsilon_heads_train_and_sample():
+    model = Policy3D(tiny(head_output="epsilon"))
+    batch = make_batch(b=2)
+    loss, _ = model.loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and model.position_head[2].weight.grad.abs().sum() > 0
+    assert model.sample(batch, sampler="ddim", steps=5)["position"].shape == (2, 1, 1, 3)
 
 
 def test_ddim_sampling_shapes_and_units():
@@ -131,7 +153,7 @@ def test_ddim_sampling_shapes_and_units():
     # metres: normalised samples of an untrained net stay within a few workspace widths
     assert float(out["position"].abs().max()) < 10.0
     loss, metrics = model.loss(batch)
-    assert torch.isfinite(loss) and set(metrics) >= {"loss_position", "loss_rotation", "loss_gripper"}
+    assert torch.isfinite(loss) and set(metrics) == {"loss_position", "loss_rotation", "loss_gripper"}
 
 
 def test_no_latents_baseline_has_no_latent_parameters():
@@ -156,5 +178,6 @@ def test_scene_tokens_drop_invalid_points_and_follow_fps_ratio():
     assert feats.shape == (2, n_all // 2, 48) and pos.shape == (2, n_all // 2, 3)
     assert bool(valid[0].all())  # exactly half the cells are valid: FPS picks all of them
     # lifted positions are the normalised averages of each 4x4 patch's points (z = 0.2 m everywhere)
-    torch.testing.assert_close(pos[..., 2], torch.full_like(pos[..., 2], 0.2 * 2 - 1), atol=1e-5, rtol=0)
+    z = float(model.normalizer.normalize(torch.tensor([0.0, 0.0, 0.2]))[2])
+    torch.testing.assert_close(pos[..., 2], torch.full_like(pos[..., 2], z), atol=1e-5, rtol=0)
     assert float(pos[0, :, 1].min()) > -0.01  # item 0 kept only the bottom (y > 0) half

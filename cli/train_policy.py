@@ -1,0 +1,51 @@
+"""`geomola train-policy --data OUT --latents RUN --out POLICY`: the latent-conditioned 3D diffusion policy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from geomola.cli.console import console
+from geomola.cli.options import parse_list
+
+
+def train_policy(
+    data: Path = typer.Option(..., "--data", help="converted dataset folder"),
+    out: Path = typer.Option(..., "--out", help="policy run folder to create (or resume)"),
+    latents: Path = typer.Option(None, "--latents", help="pretraining run folder (frozen encoder + codebook)"),
+    no_latents: bool = typer.Option(False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"),
+    preset: str = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
+    backbone: str = typer.Option(None, "--backbone", help="cnn (from scratch, default) or clip-rn50 (frozen)"),
+    backbone_weights: Path = typer.Option(None, "--backbone-weights", help="local CLIP ResNet-50 weights file (with --backbone clip-rn50)"),
+    cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first ones)"),
+    steps: int = typer.Option(None, "--steps", help="optimiser steps (instead of the preset's epochs)"),
+    config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
+    overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.embedding_dim=96"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
+) -> None:
+    """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
+    from geomola.train.config import CONFIG_NAME, load_config, load_run_config, parse_override
+    from geomola.train.policy import run_train_policy
+
+    values = dict(parse_override(o) for o in overrides)
+    flags = {"model.no_latents": True if no_latents else None, "model.backbone": backbone,
+             "model.backbone_weights": None if backbone_weights is None else str(backbone_weights.resolve()),
+             "options.cameras": parse_list(cameras) or None, "train.steps": steps}
+    values.update({k: v for k, v in flags.items() if v is not None})
+    if steps is not None:
+        values["train.epochs"] = None
+    if resume and (out / CONFIG_NAME).is_file():
+        cfg = load_run_config(out)
+        cfg = cfg.with_overrides(values) if values else cfg
+    else:
+        cfg = load_config(f"policy/{preset}", config, values)
+    result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
+    val = result.get("val") or {}
+    console.print(f"policy trained to step {result['step']} -> {out}"
+                  + (f"; validation loss {val['loss']:.4f}" if "loss" in val else ""))
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `geomola train-policy` to the app."""
+    app.command("train-policy")(train_policy)

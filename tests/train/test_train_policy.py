@@ -1,0 +1,160 @@
+"""Policy training, loading, closed-loop `act` and offline evaluation, with and without motion latents."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import geomola
+from geomola.eval import inspect_codes as ic
+from geomola.eval.offline import evaluate_offline, evaluation_samples, plot_trajectories
+from geomola.eval.policy_api import Policy
+from geomola.train import policy as tp
+from geomola.train.config import load_config
+
+torch.set_num_threads(2)
+
+
+def tiny_latent_model(ds):
+    """A random tiny motion-latent model (front camera, 16 x 16, n_s = 4, K = 8, code dim 8)."""
+    from geomola.models.latent_model import LatentModel
+    from geomola.models.pretrain_presets import (CodebookConfig, DiffusionConfig, EncoderConfig, LatentModelConfig,
+                                                 TextConfig, VAEConfig)
+    from geomola.models.text import WordTokenizer
+
+    b = ds.statistics.scene_bounds
+    cfg = LatentModelConfig(
+        image_size=(16, 16), window=2, cameras=("front",), bounds_lo=tuple(b.lo), bounds_hi=tuple(b.hi),
+        vae=VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4, mid_block_attention=False),
+        encoder=EncoderConfig(patch_size=8, hidden=32, depth=1, heads=2, mlp_ratio=2.0, n_queries=4),
+        codebook=CodebookConfig(num_codes=8, code_dim=8, replace_schedule=((100, 10),)),
+        diffusion=DiffusionConfig(hidden=32, depth=1, heads=2, mlp_ratio=2.0, latent_patch=4, train_timesteps=50,
+                                  inference_steps=3, beta_schedule="linear", beta_start=1e-4, beta_end=0.02),
+        text=TextConfig(kind="builtin", dim=16, depth=1, heads=2, max_len=8,
+                        vocab=WordTokenizer.from_texts([i for r in ds.episodes for i in r.instructions]).vocab()),
+    )
+    torch.manual_seed(0)
+    return LatentModel.from_config(cfg).eval().requires_grad_(False)
+
+
+@pytest.fixture(scope="module")
+def latent_run(synthetic_dataset, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("latents")
+    return ic.LoadedRun(folder, step=1, model=tiny_latent_model(geomola.open_dataset(synthetic_dataset)))
+
+
+@pytest.fixture()
+def patched_latents(monkeypatch, latent_run):
+    """Any latents path loads the tiny random model (a real pretraining run takes minutes)."""
+    monkeypatch.setattr(tp, "load_latent_run", lambda path, device=None: latent_run)
+    return latent_run
+
+
+def _cfg(steps: int, **model):
+    values = {"train.steps": steps, "train.ckpt_every": 2, "train.log_every": 2, **{f"model.{k}": v for k, v in model.items()}}
+    return load_config("policy/tiny", None, values)
+
+
+def _frame_obs(ds, episode: int, frame: int) -> dict:
+    ep = ds.episode(episode)
+    obs = {name: arr for name, arr in ds.read_frames(episode, frame, ["front/rgb", "front/pointmap"]).items()}
+    obs["ee_state"] = ep["ee_state"][frame]
+    obs["instruction"] = ep.instructions[0]
+    return obs
+
+
+def test_no_latents_train_load_act_evaluate(synthetic_dataset, tmp_path):
+    out = tmp_path / "policy"
+    result = tp.run_train_policy(_cfg(4, no_latents=True), synthetic_dataset, out, log=lambda s: None)
+    assert result["step"] == 4 and (out / "config.yaml").is_file()
+    ds = geomola.open_dataset(synthetic_dataset)
+    policy = Policy.load(out, device="cpu")
+    b = ds.statistics.workspace_bounds
+    assert policy.model.config.workspace_lo == pytest.approx(list(b.lo))  # bounds from the data, no file
+    a = policy.act(_frame_obs(ds, 0, 0))
+    assert a["position"].shape == (1, 1, 3) and a["rotation"].shape == (1, 1, 4) and a["gripper"].shape == (1, 1)
+    assert len(policy._history) == 0  # the start frame is no keypose
+    policy.act(_frame_obs(ds, 0, int(ds.episodes[0].keyposes[0])))
+    assert len(policy._history) == 1
+    policy.reset()
+    assert len(policy._history) == 0
+
+    samples = evaluation_samples(policy, ds, "all", show_progress=False)
+    report = evaluate_offline(policy, samples, batch_size=4, show_progress=False)
+    assert report.overall.n == len(samples) and set(report.per_task) == {r.task for r in ds.episodes}
+    assert sum(m.n for m in report.per_task.values()) == report.overall.n
+    assert report.sampler == "ddim" and report.steps == 10
+    data = json.loads(report.save_json(tmp_path / "eval.json").read_text())
+    assert {"overall", "per_task", "samples"} <= set(data)
+    assert plot_trajectories(report, tmp_path / "traj.png").stat().st_size > 1000
+
+
+def test_latent_policy_uses_the_frozen_codebook_and_the_same_codes(synthetic_dataset, tmp_path, patched_latents):
+    out = tmp_path / "policy"
+    tp.run_train_policy(_cfg(2), synthetic_dataset, out, latents=tmp_path / "any", log=lambda s: None)
+    ds = geomola.open_dataset(synthetic_dataset)
+    policy = Policy.load(out, device="cpu")
+    torch.testing.assert_close(policy.model.latent_codebook, patched_latents.model.nsvq.codebook)
+    assert policy.model.config.n_latents == 4 and policy.model.config.latent_dim == 8
+    # act() encodes an observation exactly as training encoded the dataset frame
+    codes, _, _ = ic.assignments(patched_latents, ds, [1], show_progress=False)
+    for frame in (0, 5):
+        got = policy.encode_codes(_frame_obs(ds, 1, frame), ds.episodes[1].instructions[0])
+        np.testing.assert_array_equal(got.numpy()[0], codes[1][frame])
+    assert policy.act(_frame_obs(ds, 1, 0))["position"].shape == (1, 1, 3)
+    report = evaluate_offline(policy, evaluation_samples(policy, ds, "val", show_progress=False),
+                              show_progress=False)
+    assert report.overall.n > 0
+
+
+def test_resume_continues_the_run(synthetic_dataset, tmp_path):
+    out = tmp_path / "policy"
+    tp.run_train_policy(_cfg(2, no_latents=True), synthetic_dataset, out, log=lambda s: None)
+    with pytest.raises(geomola.errors.ConfigError, match="already holds"):
+        tp.run_train_policy(_cfg(4, no_latents=True), synthetic_dataset, out, log=lambda s: None)
+    result = tp.run_train_policy(_cfg(4, no_latents=True), synthetic_dataset, out, resume=True, log=lambda s: None)
+    assert result["step"] == 4
+
+
+def test_latent_policy_without_latents_is_a_clear_error(synthetic_dataset, tmp_path):
+    with pytest.raises(geomola.errors.ConfigError, match="--latents"):
+        tp.run_train_policy(_cfg(2), synthetic_dataset, tmp_path / "p", log=lambda s: None)
+
+
+def test_cli_train_policy_and_evaluate(synthetic_dataset, tmp_path):
+    from geomola.cli.app import app
+
+    runner = CliRunner()
+    out = tmp_path / "policy"
+    res = runner.invoke(app, ["train-policy", "--data", str(synthetic_dataset), "--out", str(out), "--no-latents",
+                              "--steps", "2", "--set", "model.embedding_dim=24", "--set", "model.num_heads=2"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["evaluate", "--policy", str(out), "--data", str(synthetic_dataset), "--episodes", "all",
+                              "--sampler", "ddpm", "--out", str(tmp_path / "ev")])
+    assert res.exit_code == 0, res.output
+    assert "overall" in res.output
+    data = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert data["sampler"] == "ddpm" and data["steps"] is None and data["overall"]["n"] > 0
+    assert (tmp_path / "ev" / "trajectories.png").is_file()
+
+
+@pytest.mark.slow
+def test_tiny_policy_overfits_a_real_rlbench_demo(rlbench_converted, tmp_path):
+    """Issue 5: the tiny preset overfits the real open_drawer demos; next-keypose error < 2 cm with DDIM-10."""
+    # measured: 800 steps give 1.02 cm, 0.9 deg, gripper 9/9 (17 min on a loaded 2-core box, ~2 min idle)
+    values = {"model.no_latents": True, "train.steps": 800, "train.batch_size": 8, "train.log_every": 100,
+              "train.ckpt_every": 800, "data.val_episodes": 0, "options.augment": False}
+    out = tmp_path / "policy"
+    tp.run_train_policy(load_config("policy/tiny", None, values), rlbench_converted, out, log=lambda s: None)
+    ds = geomola.open_dataset(rlbench_converted)
+    policy = Policy.load(out, device="cpu", sampler="ddim", steps=10)
+    report = evaluate_offline(policy, evaluation_samples(policy, ds, "all", show_progress=False), show_progress=False)
+    assert report.overall.n == sum(len(r.keyposes) for r in ds.episodes)
+    assert report.overall.position_error_cm < 2.0, report.overall
+    assert report.overall.rotation_error_deg < 5.0, report.overall
+    assert report.overall.gripper_accuracy >= 0.85, report.overall

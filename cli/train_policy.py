@@ -11,7 +11,7 @@ from geomola.cli.options import parse_list
 
 
 def train_policy(
-    data: Path = typer.Option(..., "--data", help="converted dataset folder"),
+    data: str = typer.Option(..., "--data", help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)"),
     out: Path = typer.Option(..., "--out", help="policy run folder to create (or resume)"),
     latents: Path = typer.Option(None, "--latents", help="pretraining run folder (frozen encoder + codebook)"),
     no_latents: bool = typer.Option(False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"),

@@ -146,11 +146,13 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
     """Train the policy on the dataset at data_path into the run folder out; returns the last metrics."""
     import geomola
     from geomola.data.sampling import split_episodes
+    from geomola.data.wds_input import is_webdataset_path, open_export
     from geomola.train import Trainer, init_distributed
 
     out = Path(out)
     init_distributed(cfg.train.device)
-    ds = geomola.open_dataset(data_path)
+    wds = is_webdataset_path(str(data_path))  # webdataset shards of `geomola export webdataset --for policy`
+    ds = open_export(str(data_path)) if wds else geomola.open_dataset(data_path)
     latents = latents if latents is not None else cfg.options.latents
     if cfg.model.no_latents:
         latents = None
@@ -163,14 +165,21 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
     })
     cfg = fill_from_dataset(cfg, ds, run)
     train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
-    train_set: TorchDataset = sample_dataset(cfg, ds, train_eps, augment=cfg.options.augment)
-    val_set: TorchDataset | None = sample_dataset(cfg, ds, val_eps, augment=False) if val_eps else None
+    if wds:  # the samples (and their latent codes) were fixed at export: check they are this run's
+        from geomola.train.wds_sets import check_spec, policy_spec, policy_streams
+
+        check_spec(ds.index, policy_spec(cfg, run), str(data_path))
+        train_set, val_set = policy_streams(cfg, ds)
+    else:
+        train_set = sample_dataset(cfg, ds, train_eps, augment=cfg.options.augment)
+        val_set = sample_dataset(cfg, ds, val_eps, augment=False) if val_eps else None
     policy = build_policy(cfg)
     if run is not None:
-        codes = latent_codes(run, ds, sorted(set(train_eps) | set(val_eps)))
         policy.set_codebook(run.model.nsvq.codebook)
-        train_set = WithLatentCodes(train_set, codes)
-        val_set = WithLatentCodes(val_set, codes) if val_set is not None else None
+        if not wds:
+            codes = latent_codes(run, ds, sorted(set(train_eps) | set(val_eps)))
+            train_set = WithLatentCodes(train_set, codes)
+            val_set = WithLatentCodes(val_set, codes) if val_set is not None else None
         del run
     log(f"policy: {len(train_set)} training samples from {len(train_eps)} episodes, "
         f"{0 if val_set is None else len(val_set)} validation samples; "

@@ -125,8 +125,23 @@ def make_scheduler(cfg: DiffusionConfig):
                          prediction_type="epsilon", clip_sample=False)
 
 
+def make_sampler(cfg: DiffusionConfig, train_scheduler):
+    """A fresh scheduler for sampling: ancestral DDPM, or deterministic DDIM (eta 0) on the same betas."""
+    from diffusers import DDIMScheduler, DDPMScheduler
+
+    if cfg.sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"diffusion sampler must be 'ddpm' or 'ddim', got {cfg.sampler!r}")
+    cls = DDIMScheduler if cfg.sampler == "ddim" else DDPMScheduler
+    return cls.from_config(train_scheduler.config)
+
+
 class FutureBranch(nn.Module):
-    """One modality's future predictor: the denoiser, its DDPM loss and ancestral sampling."""
+    """One modality's future predictor: the denoiser, its DDPM loss and ancestral sampling.
+
+    The diffused target x0 is the future window itself (the paper), or with `cfg.residual` its
+    change from the last past frame, scaled by 1/std measured on the first training batch (a
+    buffer saved with the weights), so "nothing moves" is the zero prediction.
+    """
 
     def __init__(self, cfg: DiffusionConfig, latent_channels: int, latent_size: tuple[int, int],
                  window: int, n_views: int, code_dim: int, n_codes: int):
@@ -134,6 +149,24 @@ class FutureBranch(nn.Module):
         self.cfg = cfg
         self.denoiser = LatentDenoiser(cfg, latent_channels, latent_size, window, n_views, code_dim, n_codes)
         self.scheduler = make_scheduler(cfg)
+        self.register_buffer("target_scale", torch.tensor(0.0 if cfg.residual else 1.0))  # 0: not measured
+
+    def to_target(self, past: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+        """x0 of the diffusion for a future window (B, V, w, C, h, w') given its past."""
+        if not self.cfg.residual:
+            return future
+        x0 = future - past[:, :, -1:]
+        if float(self.target_scale) == 0.0 and self.training:
+            with torch.no_grad():
+                self.target_scale.fill_(1.0 / float(x0.std().clamp_min(1e-3)))
+        return x0 * self.target_scale
+
+    def from_target(self, past: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        """Inverse of `to_target`: the future window from a diffused x0."""
+        if not self.cfg.residual:
+            return x0
+        scale = float(self.target_scale) or 1.0
+        return x0 / scale + past[:, :, -1:]
 
     def loss(self, past: torch.Tensor, future: torch.Tensor, codes: torch.Tensor,
              frame_weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -141,10 +174,11 @@ class FutureBranch(nn.Module):
 
         frame_weight (B, w) (e.g. 0 for padded frames past an episode end) weights future frames.
         """
-        b = future.shape[0]
-        k = torch.randint(0, self.cfg.train_timesteps, (b,), device=future.device)
-        eps = torch.randn_like(future)
-        noisy = self.scheduler.add_noise(future, eps, k)
+        x0 = self.to_target(past, future)
+        b = x0.shape[0]
+        k = torch.randint(0, self.cfg.train_timesteps, (b,), device=x0.device)
+        eps = torch.randn_like(x0)
+        noisy = self.scheduler.add_noise(x0, eps, k)
         err = (self.denoiser(noisy, k, past, codes) - eps) ** 2
         if frame_weight is None:
             return err.mean()
@@ -158,11 +192,11 @@ class FutureBranch(nn.Module):
         """Future latents (B, V, w, C, h, w') by DDPM sampling in `steps` steps (default: config)."""
         from diffusers.utils.torch_utils import randn_tensor
 
-        sched = type(self.scheduler).from_config(self.scheduler.config)
+        sched = make_sampler(self.cfg, self.scheduler)
         sched.set_timesteps(steps or self.cfg.inference_steps, device=past.device)
         x = randn_tensor(past.shape, generator=generator, device=past.device, dtype=past.dtype)
         for t in sched.timesteps:
             k = torch.full((past.shape[0],), int(t), device=past.device, dtype=torch.long)
             eps = self.denoiser(x, k, past, codes)
             x = sched.step(eps, t, x, generator=generator).prev_sample
-        return x
+        return self.from_target(past, x)

@@ -13,7 +13,7 @@ geomola/data/windows.py).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import torch
 import torch.nn as nn
@@ -61,6 +61,7 @@ class WindowBatch:
         latents "latent_pointmap_past"/"_future", "latent_rgb_past"/"_future" (B, w, [V,] C, h, w).
         """
         def get(key: str, required: bool = True) -> torch.Tensor | None:
+            """batch[key] as (B, V, w, C, H, W) (a missing camera axis becomes V = 1)."""
             if key not in batch:
                 if required:
                     raise InputError(None, f"frame-window batch has no {key!r} (keys: {sorted(batch)})")
@@ -74,6 +75,7 @@ class WindowBatch:
             return x.transpose(1, 2)  # (B, V, w, C, H, W)
 
         def pair(name: str, required: bool = True) -> torch.Tensor | None:
+            """Past and future of `name` joined along time: (B, V, 2w, C, H, W)."""
             past, future = get(f"{name}_past", required), get(f"{name}_future", required)
             return None if past is None else torch.cat([past, future], dim=2)
 
@@ -112,7 +114,8 @@ class LatentModel(nn.Module):
         self.normalizer = PointmapNormalizer(cfg.bounds_lo, cfg.bounds_hi)
         self.text = build_text_encoder(cfg.text)
         cb = cfg.codebook
-        self.encoder = MotionEncoder(cfg.encoder, cfg.image_size, len(cfg.cameras), cb.code_dim,
+        self.n_views = len(cfg.cameras) or 1  # no cameras named: the dataset's first one
+        self.encoder = MotionEncoder(cfg.encoder, cfg.image_size, self.n_views, cb.code_dim,
                                      cfg.text.dim if self.text is not None else None)
         self.nsvq = NSVQ(cb.num_codes, cb.code_dim, cb.beta, cb.replace_schedule)
         self.vaes = nn.ModuleDict({b: vaes[b] for b in cfg.branches})
@@ -122,7 +125,8 @@ class LatentModel(nn.Module):
             vae = self.vaes[b]
             lat = (cfg.image_size[0] // vae.downsample, cfg.image_size[1] // vae.downsample)
             self.branches[b] = FutureBranch(cfg.diffusion, vae.latent_channels, lat, cfg.window,
-                                            len(cfg.cameras), cb.code_dim, cfg.encoder.n_queries)
+                                            self.n_views, cb.code_dim, cfg.encoder.n_queries)
+        self.vaes.eval()
 
     @classmethod
     def from_config(cls, cfg: LatentModelConfig, vaes: Mapping[str, KLAutoencoder] | None = None) -> "LatentModel":
@@ -145,7 +149,11 @@ class LatentModel(nn.Module):
     def window_batch(self, batch: Mapping[str, Any]) -> WindowBatch:
         """The batch in model layout on this model's device."""
         dev = self.nsvq.codebook.device
-        return WindowBatch.from_batch(batch, self.cfg.window, self.cfg.image_size, self.normalizer, dev)
+        wb = WindowBatch.from_batch(batch, self.cfg.window, self.cfg.image_size, self.normalizer, dev)
+        if wb.rgb.shape[1] != self.n_views:
+            raise InputError(None, f"batch has {wb.rgb.shape[1]} camera view(s), the model was built for "
+                             f"{self.n_views} ({list(self.cfg.cameras)})")
+        return wb
 
     def _text(self, wb: WindowBatch) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Instruction tokens and padding mask for the encoder (None when text is off)."""

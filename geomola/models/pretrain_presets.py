@@ -1,9 +1,9 @@
 """Model hyper-parameters of the pretraining stage (VAEs + motion-latent model), per preset.
 
 Defaults follow the paper's hyper-parameter table where it gives them (patch 16, hidden 768,
-codebook 64 x 32, n_s = 4, image 256 on RLBench / 200 on CALVIN, batch / lr / weight decay);
-the rest (window w, depths, DDPM steps) are choices documented beside each field. `tiny` is
-sized to train in minutes on a 2-core CPU. Every config is a plain dataclass that round-trips
+codebook 64 x 32, n_s = 4, image 256 on RLBench / 200 on CALVIN); the rest (window w, depths,
+DDPM steps) are choices documented beside each field. `tiny` is sized to train in minutes on a
+2-core CPU. Optimiser settings live with the run config (geomola.train.pretrain). Every config is a plain dataclass that round-trips
 through `config_to_dict` / `config_from_dict`, so a run folder can rebuild the model from JSON.
 """
 
@@ -77,6 +77,10 @@ class DiffusionConfig:
     beta_start: float = 0.00085
     beta_end: float = 0.012
     dropout: float = 0.0
+    # diffuse the change from the last past frame (scaled to unit std) instead of the future
+    # itself; the paper diffuses the future latents directly (False)
+    residual: bool = False
+    sampler: str = "ddpm"  # "ddpm" (ancestral) or "ddim" (deterministic, eta 0) at inference
 
 
 @dataclass
@@ -105,7 +109,7 @@ class LatentModelConfig:
     image_size: tuple[int, int] = (256, 256)
     vae: VAEConfig = field(default_factory=VAEConfig)  # shape of both VAEs (when built here)
     window: int = 4  # w: past frames in, future frames out (paper does not state it)
-    cameras: tuple[str, ...] = ("front",)
+    cameras: tuple[str, ...] = ()  # views fed to the model; () = the dataset's first camera
     branches: tuple[str, ...] = BRANCHES
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     codebook: CodebookConfig = field(default_factory=CodebookConfig)
@@ -117,86 +121,46 @@ class LatentModelConfig:
     bounds_hi: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
-@dataclass
-class TrainConfig:
-    """Optimiser settings of one pretraining stage."""
+def _tiny() -> LatentModelConfig:
+    """CPU / CI scale: 64x64 frames, 0.7M-parameter VAEs, small transformers, 100 DDPM steps.
 
-    batch_size: int = 240
-    lr: float = 1e-4
-    weight_decay: float = 5e-4
-    steps: int = 100000
-    log_every: int = 50
-    eval_every: int = 2000
-
-
-@dataclass
-class PretrainPreset:
-    """A named pretraining preset: model shapes of both stages and their optimiser settings."""
-
-    name: str
-    latent: LatentModelConfig
-    vae_train: TrainConfig
-    latent_train: TrainConfig
-
-
-def _tiny() -> PretrainPreset:
-    """CPU / CI scale: 64x64 frames, 0.7M-parameter VAEs, 2-layer transformers, 100 DDPM steps."""
-    return PretrainPreset(
-        name="tiny",
-        latent=LatentModelConfig(
-            image_size=(64, 64), window=2,
-            vae=VAEConfig(block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4,
-                          norm_num_groups=8, kl_weight=1e-4),
-            encoder=EncoderConfig(patch_size=8, hidden=128, depth=2, heads=4, mlp_ratio=2.0),
-            codebook=CodebookConfig(replace_schedule=((200, 10), (1000, 50), (3000, 200))),
-            diffusion=DiffusionConfig(hidden=128, depth=3, heads=4, mlp_ratio=2.0, latent_patch=2,
-                                      train_timesteps=100, inference_steps=20,
-                                      beta_schedule="linear", beta_start=1e-4, beta_end=0.02),
-            text=TextConfig(dim=64, depth=1, heads=4, max_len=24),
-        ),
-        vae_train=TrainConfig(batch_size=8, lr=1e-3, weight_decay=0.0, steps=600, log_every=20,
-                              eval_every=200),
-        latent_train=TrainConfig(batch_size=8, lr=5e-4, weight_decay=0.0, steps=600, log_every=20,
-                                 eval_every=200),
+    The cosine schedule reaches pure noise in 100 steps (DDPM's linear 1e-4..0.02 does not: it
+    would leave 60 % of the signal at the last step).
+    """
+    return LatentModelConfig(
+        image_size=(64, 64), window=2,
+        vae=VAEConfig(block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4,
+                      norm_num_groups=8, kl_weight=1e-4),
+        encoder=EncoderConfig(patch_size=8, hidden=128, depth=2, heads=4, mlp_ratio=2.0),
+        codebook=CodebookConfig(replace_schedule=((200, 10), (1000, 50), (3000, 200))),
+        diffusion=DiffusionConfig(hidden=128, depth=3, heads=4, mlp_ratio=2.0, latent_patch=2,
+                                  train_timesteps=100, inference_steps=20,
+                                  beta_schedule="squaredcos_cap_v2", residual=True),
+        text=TextConfig(dim=64, depth=1, heads=4, max_len=24),
     )
 
 
-def _rlbench() -> PretrainPreset:
-    """Paper table, RLBench column: 1 camera at 256x256, batch 240, lr 1e-4, wd 5e-4."""
-    return PretrainPreset(
-        name="rlbench",
-        latent=LatentModelConfig(image_size=(256, 256), window=4, cameras=("front",)),
-        vae_train=TrainConfig(batch_size=32, lr=1e-4, weight_decay=0.0, steps=20000),
-        latent_train=TrainConfig(batch_size=240, lr=1e-4, weight_decay=5e-4, steps=100000),
-    )
+def _rlbench() -> LatentModelConfig:
+    """Paper table, RLBench column: the front camera at 256x256."""
+    return LatentModelConfig(image_size=(256, 256), window=4, cameras=("front",))
 
 
-def _calvin() -> PretrainPreset:
-    """Paper table, CALVIN column: static camera at 200x200, batch 5400, lr 3e-4, wd 5e-3."""
-    return PretrainPreset(
-        name="calvin",
-        latent=LatentModelConfig(image_size=(200, 200), window=4, cameras=("static",),
-                                 text=TextConfig(kind="auto", stored_dim=384)),
-        vae_train=TrainConfig(batch_size=32, lr=1e-4, weight_decay=0.0, steps=20000),
-        latent_train=TrainConfig(batch_size=5400, lr=3e-4, weight_decay=5e-3, steps=100000),
-    )
+def _calvin() -> LatentModelConfig:
+    """Paper table, CALVIN column: the static camera at 200x200, CALVIN's stored sentence embeddings."""
+    return LatentModelConfig(image_size=(200, 200), window=4, cameras=("static",),
+                             text=TextConfig(kind="auto", stored_dim=384))
 
 
-def _aloha() -> PretrainPreset:
-    """ALOHA (not in the paper's table): RLBench's model shapes on the top camera at 256x256."""
-    return PretrainPreset(
-        name="aloha",
-        latent=LatentModelConfig(image_size=(256, 256), window=4, cameras=("top",)),
-        vae_train=TrainConfig(batch_size=32, lr=1e-4, weight_decay=0.0, steps=20000),
-        latent_train=TrainConfig(batch_size=240, lr=1e-4, weight_decay=5e-4, steps=100000),
-    )
+def _aloha() -> LatentModelConfig:
+    """ALOHA (not in the paper's table): RLBench's shapes at 256x256 on the dataset's first camera."""
+    return LatentModelConfig(image_size=(256, 256), window=4, cameras=())
 
 
 PRESETS = {"tiny": _tiny, "rlbench": _rlbench, "calvin": _calvin, "aloha": _aloha}
 
 
-def get_preset(name: str) -> PretrainPreset:
-    """A fresh copy of the named preset; ConfigError naming the known ones otherwise."""
+def get_preset(name: str) -> LatentModelConfig:
+    """A fresh copy of the named preset's model config; ConfigError naming the known ones otherwise."""
     if name not in PRESETS:
         raise ConfigError(f"unknown pretrain preset {name!r}; known: {', '.join(PRESETS)}")
     return PRESETS[name]()

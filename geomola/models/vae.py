@@ -211,7 +211,7 @@ def load_diffusers_vae(path: str | Path, cfg: VAEConfig | None = None) -> KLAuto
         raise InputError(folder / "config.json", f"unsupported VAE class {name!r} "
                          "(expected AutoencoderKL or AutoencoderKLTemporalDecoder)")
     try:
-        vae = getattr(diffusers, name).from_pretrained(folder, local_files_only=True)
+        vae = getattr(diffusers, name).from_pretrained(folder, local_files_only=True, low_cpu_mem_usage=False)
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(folder, f"cannot load VAE weights: {exc}") from exc
     cfg = cfg or VAEConfig()
@@ -274,17 +274,19 @@ def pointmap_error_mm(pred_m: torch.Tensor, target_m: torch.Tensor, valid: torch
 
 
 def chamfer_mm(pred_m: torch.Tensor, pred_valid: torch.Tensor, target_m: torch.Tensor,
-               target_valid: torch.Tensor, max_points: int = 2048, seed: int = 0) -> float:
-    """Symmetric Chamfer distance in mm ((mean nn-dist a->b + b->a) / 2) of two pointmaps' points."""
-    g = torch.Generator().manual_seed(seed)
+               target_valid: torch.Tensor, max_points: int = 4096, seed: int = 0) -> float:
+    """Symmetric Chamfer distance in mm ((mean nn-dist a->b + b->a) / 2) of two (H, W, 3) pointmaps.
 
-    def pts(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        q = p.reshape(-1, 3)[v.reshape(-1).bool()].float()
-        if q.shape[0] > max_points:
-            q = q[torch.randperm(q.shape[0], generator=g)[:max_points]]
-        return q
-
-    a, b = pts(pred_m, pred_valid), pts(target_m, target_valid)
+    Above max_points pixels, one random pixel subset is drawn for both maps, so two equal maps
+    still score exactly 0.
+    """
+    a_all, b_all = pred_m.reshape(-1, 3).float(), target_m.reshape(-1, 3).float()
+    av, bv = pred_valid.reshape(-1).bool(), target_valid.reshape(-1).bool()
+    if a_all.shape[0] > max_points:
+        keep = torch.randperm(a_all.shape[0], generator=torch.Generator().manual_seed(seed))[:max_points]
+        keep = keep.to(a_all.device)
+        a_all, b_all, av, bv = a_all[keep], b_all[keep], av[keep], bv[keep]
+    a, b = a_all[av], b_all[bv]
     if a.shape[0] == 0 or b.shape[0] == 0:
         return float("nan")
     d = torch.cdist(a, b)

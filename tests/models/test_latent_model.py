@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+import dataclasses
 
 import numpy as np
 import pytest
@@ -227,16 +226,25 @@ def test_config_round_trip_and_presets():
         config_from_dict(LatentModelConfig, {**config_to_dict(cfg), "colour": 1})
     for name in ("tiny", "rlbench", "calvin", "aloha"):
         p = get_preset(name)
-        assert p.latent.codebook.num_codes == 64 and p.latent.codebook.code_dim == 32
-        assert p.latent.encoder.n_queries == 4
-    assert get_preset("rlbench").latent.image_size == (256, 256)
-    assert get_preset("calvin").latent.image_size == (200, 200)
-    assert get_preset("rlbench").latent.encoder.patch_size == 16
-    assert get_preset("rlbench").latent.encoder.hidden == 768
-    tiny = get_preset("tiny").latent
+        assert p.codebook.num_codes == 64 and p.codebook.code_dim == 32
+        assert p.encoder.n_queries == 4
+    assert get_preset("rlbench").image_size == (256, 256)
+    assert get_preset("calvin").image_size == (200, 200)
+    assert get_preset("rlbench").encoder.patch_size == 16
+    assert get_preset("rlbench").encoder.hidden == 768
+    tiny = get_preset("tiny")
     assert tiny.encoder.dropout == 0 and tiny.diffusion.dropout == 0
     with pytest.raises(ConfigError):
         get_preset("huge")
+
+
+@pytest.mark.parametrize("name", ["tiny", "rlbench", "calvin", "aloha"])
+def test_preset_noise_schedules_reach_pure_noise(name):
+    from geomola.models.future_diffusion import make_scheduler
+
+    sched = make_scheduler(get_preset(name).diffusion)
+    assert sched.config.clip_sample is False and sched.config.prediction_type == "epsilon"
+    assert sched.alphas_cumprod[-1].item() < 0.01  # sampling starts from N(0, I): x_T must be noise
 
 
 def test_state_dict_round_trip_rebuilds_the_model():
@@ -246,3 +254,34 @@ def test_state_dict_round_trip_rebuilds_the_model():
     clone.eval()
     batch = window_batch()
     assert torch.equal(m.encode_codes(batch), clone.encode_codes(batch))
+
+
+def test_residual_target_round_trip_and_scale():
+    from geomola.models.future_diffusion import FutureBranch
+
+    cfg = DiffusionConfig(hidden=16, depth=1, heads=2, latent_patch=2, train_timesteps=10, residual=True)
+    br = FutureBranch(cfg, latent_channels=2, latent_size=(4, 4), window=2, n_views=1, code_dim=4, n_codes=2)
+    past, future = torch.randn(3, 1, 2, 2, 4, 4), torch.randn(3, 1, 2, 2, 4, 4) * 0.1
+    future = future + past[:, :, -1:]
+    assert br.target_scale.item() == 0.0
+    x0 = br.to_target(past, future)  # training mode: measures the scale on this batch
+    assert x0.std().item() == pytest.approx(1.0, rel=1e-4)
+    torch.testing.assert_close(br.from_target(past, x0), future)
+    # the zero change decodes to copying the last past frame
+    torch.testing.assert_close(br.from_target(past, torch.zeros_like(x0)), past[:, :, -1:].expand_as(future))
+    absolute = FutureBranch(dataclasses.replace(cfg, residual=False), 2, (4, 4), 2, 1, 4, 2)
+    assert torch.equal(absolute.to_target(past, future), future)
+
+
+def test_ddim_sampler_option():
+    cfg = tiny_cfg(("pointmap",))
+    cfg.diffusion.sampler = "ddim"
+    torch.manual_seed(0)
+    m = LatentModel.from_config(cfg).eval()
+    batch = window_batch()
+    a = m.predict_future(batch, steps=3, generator=torch.Generator().manual_seed(2))
+    b = m.predict_future(batch, steps=3, generator=torch.Generator().manual_seed(2))
+    assert a["pointmap"].shape == (B, 1, W, S, S, 3) and torch.equal(a["pointmap"], b["pointmap"])
+    cfg.diffusion.sampler = "euler"
+    with pytest.raises(ValueError, match="sampler"):
+        LatentModel.from_config(cfg).predict_future(batch, steps=2)

@@ -163,5 +163,9 @@ def test_chamfer_and_psnr_known_answers():
     ones = torch.ones(4, 4, dtype=torch.bool)
     assert chamfer_mm(a, ones, b, ones) == pytest.approx(10.0, rel=1e-4)
     assert chamfer_mm(a, ones, a, ones) == 0.0
+    assert chamfer_mm(a, ones, a, ones, max_points=5) == 0.0  # one pixel subset for both maps
+    half = ones.clone()
+    half[:, 2:] = False  # b restricted to x < 2: a's points at x = 2, 3 are 1 and 2 m from it
+    assert chamfer_mm(a, ones, a, half) == pytest.approx((0 + 0 + 1000 + 2000) / 4 / 2, rel=1e-4)
     t = torch.full((2, 8, 8, 3), 0.5)
     assert psnr(t + 0.1, t) == pytest.approx(20.0, rel=1e-4)

@@ -1,0 +1,51 @@
+"""`geomola pretrain --data OUT --out RUN`: pointmap + RGB VAEs, then the motion-latent model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from geomola.cli.options import parse_list
+
+console = Console()
+
+
+def pretrain(
+    data: Path = typer.Option(..., "--data", help="converted dataset folder"),
+    out: Path = typer.Option(..., "--out", help="run folder to create (or resume)"),
+    preset: str = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
+    stage: str = typer.Option("all", "--stage", help="all, vae (the two VAEs) or latents (the motion-latent model)"),
+    init_vae: Path = typer.Option(None, "--init-vae", help="pretrained diffusers VAE folder for the RGB VAE (e.g. Stable Video Diffusion's)"),
+    cache_latents: bool = typer.Option(False, "--cache-latents", help="encode all frames once with the frozen VAEs"),
+    vae_run: Path = typer.Option(None, "--vae-run", help="with --stage latents: take the VAEs from this earlier run (ablations)"),
+    branches: str = typer.Option(None, "--branches", help="pointmap,rgb (default), pointmap (w/o RGB) or rgb (w/o pointmap)"),
+    text: str = typer.Option(None, "--text", help="instruction encoder: auto, builtin, stored, clip or none"),
+    clip_path: Path = typer.Option(None, "--clip-path", help="local CLIP text model folder (with --text clip)"),
+    cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first)"),
+    steps: int = typer.Option(None, "--steps", help="optimiser steps of stage latents"),
+    vae_steps: int = typer.Option(None, "--vae-steps", help="optimiser steps of each VAE"),
+    config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
+    overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.codebook.num_codes=32"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out"),
+) -> None:
+    """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
+    from geomola.train.config import load_config, parse_override
+    from geomola.train.pretrain import run_pretrain
+
+    values = dict(parse_override(o) for o in overrides)
+    flags = {"options.init_vae": None if init_vae is None else str(init_vae),
+             "options.cache_latents": cache_latents or None, "options.vae_run": None if vae_run is None else str(vae_run), "model.branches": parse_list(branches) or None,
+             "model.text.kind": text, "model.text.clip_path": None if clip_path is None else str(clip_path),
+             "model.cameras": parse_list(cameras) or None, "train.steps": steps, "vae_train.steps": vae_steps}
+    values.update({k: v for k, v in flags.items() if v is not None})
+    if steps is not None:
+        values["train.epochs"] = None
+    cfg = load_config(f"pretrain/{preset}", config, values)
+    run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
+
+
+def register(app: typer.Typer) -> None:
+    """Attach `geomola pretrain` to the app."""
+    app.command("pretrain")(pretrain)

@@ -1,0 +1,457 @@
+"""`geomola pretrain`: stage `vae` (RGB VAE, then the pointmap VAE initialised from it) and stage
+`latents` (the motion-latent model over the frozen VAEs), on the shared Trainer.
+
+Run folder layout::
+
+    RUN/config.yaml                  effective pretrain config (model fields filled from the dataset)
+    RUN/vae_rgb/, RUN/vae_pointmap/  Trainer runs of the two VAEs (checkpoints, metrics.jsonl)
+    RUN/vae/{rgb,pointmap}/          the frozen VAEs in diffusers format + latent shift/scale
+    RUN/vae/metrics.json             pointmap error in mm (median, p90) and RGB PSNR, train / held out
+    RUN/latent_cache/                cached VAE latents (--cache-latents)
+    RUN/latents/                     Trainer run of the motion-latent model
+    RUN/latents/eval.json            future prediction vs copy-last-frame, train / held-out windows
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field, field_validator
+from torch.utils.data import Dataset
+
+from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
+from geomola.errors import ConfigError, InputError
+from geomola.models.latent_model import LatentModel
+from geomola.models.pretrain_presets import (PRESETS, LatentModelConfig, check_branches, config_from_dict,
+                                             config_to_dict, get_preset)
+from geomola.models.text import WordTokenizer, resolve_text_kind
+from geomola.models.vae import (KLAutoencoder, PointmapNormalizer, build_vae, calibrate_latent_stats,
+                                init_pointmap_vae_from_rgb, input_to_pointmap, input_to_rgb,
+                                load_diffusers_vae, psnr, save_vae)
+from geomola.train import distributed as dist
+from geomola.train.config import CONFIG_NAME, OptimConfig, RunConfig, Section, TrainConfig, register_preset
+from geomola.train.loop import Trainer
+from geomola.train.presets import common_sections
+
+STAGES = ("all", "vae", "latents")
+VAE_DIR, CACHE_DIR, LATENT_DIR = "vae", "latent_cache", "latents"
+
+
+class PretrainOptions(Section):
+    """Pretraining choices outside the model shapes."""
+
+    init_vae: str | None = Field(None, description="diffusers VAE folder (e.g. Stable Video Diffusion's) to start the RGB VAE from")
+    rgb_vae_steps: int | None = Field(None, ge=0, description="RGB VAE steps (default: vae_train.steps, or 0 = as loaded with init_vae)")
+    cache_latents: bool = Field(False, description="encode every frame once with the frozen VAEs for stage latents")
+    vae_run: str | None = Field(None, description="run folder whose vae/ to use in stage latents (default: this run's)")
+    stride: int = Field(1, ge=1, description="frames between consecutive window frames")
+    calib_frames: int = Field(512, gt=0, description="frames used to measure the latent shift/scale")
+    eval_windows: int = Field(32, gt=0, description="windows per split in the future-prediction evaluation")
+    eval_batch: int = Field(8, gt=0)
+    eval_steps: int | None = Field(None, gt=0, description="DDPM steps when sampling for evaluation (default: model's)")
+
+
+class PretrainConfig(RunConfig):
+    """Root config of `geomola pretrain`: `optim`/`train` drive stage latents, `vae_*` the VAEs."""
+
+    kind: str = "pretrain"
+    model: dict[str, Any] = Field(default_factory=lambda: config_to_dict(LatentModelConfig()))
+    vae_optim: OptimConfig = Field(default_factory=lambda: OptimConfig(lr=1e-4))
+    vae_train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=20000))
+    options: PretrainOptions = Field(default_factory=PretrainOptions)
+
+    @field_validator("model")
+    @classmethod
+    def _check_model(cls, value: dict[str, Any]) -> dict[str, Any]:
+        """Validate the model section as a LatentModelConfig (unknown keys are errors)."""
+        try:
+            cfg = config_from_dict(LatentModelConfig, value, "model")
+            check_branches(cfg.branches)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return config_to_dict(cfg)
+
+    def latent_config(self) -> LatentModelConfig:
+        """The model section as a LatentModelConfig."""
+        return config_from_dict(LatentModelConfig, self.model, "model")
+
+
+_VAE_TRAIN = {  # VAE stage loop settings per preset (the paper fine-tunes "for a few epochs")
+    "tiny": dict(optim=dict(lr=2e-3, schedule="cosine", warmup_steps=50),
+                 train=dict(batch_size=8, steps=1500, log_every=50, ckpt_every=1500, keep_last=1)),
+    "rlbench": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
+    "calvin": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
+    "aloha": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
+}
+_LATENT_TRAIN = {  # stage latents loop overrides of the shared per-benchmark settings
+    "tiny": dict(optim=dict(lr=1e-3, schedule="cosine", warmup_steps=20),
+                 train=dict(batch_size=8, steps=400, epochs=None, log_every=20, ckpt_every=400, val_every=0,
+                            keep_last=1)),
+}
+_OPTIONS = {  # tiny: a short RGB VAE (it only seeds the pointmap VAE), 4-frame stride, cached latents
+    "tiny": dict(rgb_vae_steps=300, stride=4, cache_latents=True),
+}
+
+
+def _preset_factory(name: str) -> Callable[[], PretrainConfig]:
+    """A factory of preset `name`: model shapes from pretrain_presets, loops from the tables above."""
+
+    def make() -> PretrainConfig:
+        common = common_sections(name)
+        over = _LATENT_TRAIN.get(name, {})
+        optim = OptimConfig(**{**common["optim"].model_dump(), **over.get("optim", {})})
+        train = TrainConfig(**{**common["train"].model_dump(), **over.get("train", {})})
+        vt = _VAE_TRAIN[name]
+        return PretrainConfig(kind="pretrain", optim=optim, train=train, data=common["data"],
+                              model=config_to_dict(get_preset(name)),
+                              vae_optim=OptimConfig(**vt["optim"]), vae_train=TrainConfig(**vt["train"]),
+                              options=PretrainOptions(**_OPTIONS.get(name, {})))
+
+    return make
+
+
+for _name in PRESETS:
+    register_preset("pretrain", _name, _preset_factory(_name))
+
+
+# ----------------------------------------------------------------------------- dataset plumbing
+def fill_from_dataset(cfg: PretrainConfig, ds: Any) -> PretrainConfig:
+    """Model fields that come from the data: cameras, scene bounds, the text encoder's inputs."""
+    m = cfg.latent_config()
+    cams = tuple(m.cameras) or (ds.camera_names[0],)
+    missing = [c for c in cams if c not in ds.camera_names]
+    if missing:
+        raise ConfigError(f"{ds.path}: no camera {missing}; the dataset has {ds.camera_names} (set model.cameras)")
+    b = ds.statistics.scene_bounds
+    lang = ds.episode(0).lang_embedding
+    text = m.text
+    text.kind = resolve_text_kind(text, lang is not None)
+    if text.kind == "stored":
+        if lang is None:
+            raise ConfigError(f"{ds.path}: text encoder 'stored' but the dataset stores no sentence embeddings")
+        text.stored_dim = int(np.asarray(lang).shape[-1])
+    if text.kind == "builtin" and not text.vocab:
+        text.vocab = WordTokenizer.from_texts([s for e in ds.episodes for s in (list(e.instructions) or [e.task])]).vocab()
+    m.cameras = cams
+    m.bounds_lo, m.bounds_hi = tuple(float(v) for v in b.lo), tuple(float(v) for v in b.hi)
+    return cfg.model_copy(update={"model": config_to_dict(m)})
+
+
+def _windows(ds: Any, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int) -> FrameWindowDataset:
+    """Frame windows of `episodes` at the model's image size, with a camera axis."""
+    return FrameWindowDataset(ds, episodes, window=window, cameras=list(m.cameras), image_size=tuple(m.image_size),
+                              stride=stride)
+
+
+def _frames(batch: dict, kind: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(N, 3, H, W) images (and valid masks for pointmaps) of the current frames of a window batch."""
+    x = batch[f"{kind}_past"][:, -1]  # (B, V, 3, H, W)
+    valid = batch["valid_past"][:, -1].flatten(0, 1) if kind == "pointmap" else None
+    return x.flatten(0, 1), valid
+
+
+def _subset(n: int, k: int) -> list[int]:
+    """k indices spread evenly over range(n) (all when n <= k)."""
+    return list(range(n)) if n <= k else [int(i) for i in np.linspace(0, n - 1, k).round()]
+
+
+def _batches(dataset: Dataset, indices: Sequence[int], size: int):
+    """Collated batches of dataset items at `indices`."""
+    for i in range(0, len(indices), size):
+        yield collate_windows([dataset[j] for j in indices[i:i + size]])
+
+
+# ----------------------------------------------------------------------------- stage vae
+def _stage_cfg(cfg: PretrainConfig, optim: OptimConfig, train: TrainConfig) -> PretrainConfig:
+    """The run config with one stage's loop settings as its optim/train sections."""
+    return cfg.model_copy(update={"optim": optim, "train": train})
+
+
+def _train_vae(vae: KLAutoencoder, kind: str, frames: Dataset, val: Dataset | None, cfg: PretrainConfig,
+               run_dir: Path, resume: bool, steps: int | None = None) -> None:
+    """Fit one VAE on the current frames of `frames` with the masked reconstruction loss."""
+    train = cfg.vae_train if steps is None else cfg.vae_train.model_copy(update={"steps": steps, "epochs": None})
+
+    def loss_fn(batch: dict, step: int):
+        x, valid = _frames(batch, kind)
+        return vae.reconstruction_loss(x, valid)
+
+    Trainer({"vae": vae}, loss_fn, frames, _stage_cfg(cfg, cfg.vae_optim, train), run_dir,
+            val_set=val, collate_fn=collate_windows, resume=resume).fit()
+
+
+@torch.no_grad()
+def vae_metrics(vae: KLAutoencoder, kind: str, frames: Dataset, norm: PointmapNormalizer, n: int = 256,
+                batch: int = 16) -> dict[str, float]:
+    """Reconstruction quality on up to n frames: pointmap error in mm over valid pixels, or RGB PSNR."""
+    vae.eval()
+    dev = next(vae.parameters()).device
+    errs, scores = [], []
+    for b in _batches(frames, _subset(len(frames), n), batch):
+        x, valid = _frames(b, kind)
+        x = x.to(dev)
+        rec = vae.reconstruct(x, None if valid is None else valid.to(dev))
+        if kind == "pointmap":
+            v = valid[:, 0].to(dev)
+            d = (input_to_pointmap(rec, norm) - input_to_pointmap(x, norm))[v].norm(dim=-1) * 1000.0
+            errs.append(d.cpu())
+        else:
+            scores.append((psnr(input_to_rgb(rec), input_to_rgb(x)), x.shape[0]))
+    if kind == "pointmap":
+        e = torch.cat(errs)
+        return {"median_mm": float(e.median()), "p90_mm": float(torch.quantile(e[:2_000_000], 0.9)),
+                "mean_mm": float(e.mean())}
+    return {"psnr": sum(s * k for s, k in scores) / sum(k for _, k in scores)}
+
+
+def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, n: int, dev: torch.device) -> None:
+    """Measure the latent shift/scale of a trained VAE on up to n frames."""
+    vae.eval()
+    data = ((x.to(dev), None if v is None else v.to(dev))
+            for x, v in (_frames(b, kind) for b in _batches(frames, _subset(len(frames), n), 16)))
+    calibrate_latent_stats(vae, data)
+
+
+def run_vae_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int], val_eps: list[int],
+                  resume: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Train (or load) the RGB VAE, initialise the pointmap VAE from it and fine-tune it; report errors."""
+    m = cfg.latent_config()
+    frames = _windows(ds, train_eps, m, 1, 1)
+    val = _windows(ds, val_eps, m, 1, 1) if val_eps else None
+    norm = PointmapNormalizer(m.bounds_lo, m.bounds_hi)
+    dev = dist.resolve_device(cfg.vae_train.device)
+    final = {k: out / VAE_DIR / k for k in ("rgb", "pointmap")}
+    opts = cfg.options
+
+    if (final["rgb"] / "config.json").is_file():
+        rgb = load_diffusers_vae(final["rgb"], m.vae)
+        log(f"RGB VAE: reusing {final['rgb']}")
+    else:
+        if opts.init_vae:
+            rgb = load_diffusers_vae(opts.init_vae, m.vae)
+            log(f"RGB VAE: starting from {opts.init_vae}")
+        else:
+            torch.manual_seed(cfg.train.seed)
+            rgb = build_vae(m.vae, m.image_size[0])
+        rgb_steps = opts.rgb_vae_steps if opts.rgb_vae_steps is not None else (0 if opts.init_vae else None)
+        if rgb_steps != 0:
+            _train_vae(rgb, "rgb", frames, val, cfg, out / "vae_rgb", resume, rgb_steps)
+        rgb.to(dev)
+        _calibrate(rgb, "rgb", frames, opts.calib_frames, dev)
+        if dist.is_main():
+            save_vae(rgb, final["rgb"])
+        dist.barrier()
+
+    if (final["pointmap"] / "config.json").is_file():
+        pm = load_diffusers_vae(final["pointmap"], m.vae)
+        log(f"pointmap VAE: reusing {final['pointmap']}")
+    else:
+        pm = init_pointmap_vae_from_rgb(rgb)
+        _train_vae(pm, "pointmap", frames, val, cfg, out / "vae_pointmap", resume)
+        pm.to(dev)
+        _calibrate(pm, "pointmap", frames, opts.calib_frames, dev)
+        if dist.is_main():
+            save_vae(pm, final["pointmap"])
+        dist.barrier()
+
+    rgb.to(dev), pm.to(dev)
+    report = {"pointmap": {"train": vae_metrics(pm, "pointmap", frames, norm)},
+              "rgb": {"train": vae_metrics(rgb, "rgb", frames, norm)}}
+    if val is not None:
+        report["pointmap"]["val"] = vae_metrics(pm, "pointmap", val, norm)
+        report["rgb"]["val"] = vae_metrics(rgb, "rgb", val, norm)
+    if dist.is_main():
+        (out / VAE_DIR / "metrics.json").write_text(json.dumps(report, indent=2))
+    for split, r in report["pointmap"].items():
+        log(f"pointmap VAE ({split}): median {r['median_mm']:.1f} mm, p90 {r['p90_mm']:.1f} mm")
+    for split, r in report["rgb"].items():
+        log(f"RGB VAE ({split}): PSNR {r['psnr']:.2f} dB")
+    return report
+
+
+# ----------------------------------------------------------------------------- latent cache
+class CachedLatentWindows(Dataset):
+    """A FrameWindowDataset whose items also carry cached VAE latents "latent_<branch>_past/_future"."""
+
+    def __init__(self, windows: FrameWindowDataset, cache: dict[str, np.ndarray], starts: dict[int, int]):
+        self.windows, self.cache, self.starts = windows, cache, starts
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = self.windows[index]
+        ep = int(item["episode"])
+        past, future, _, _ = window_frames(int(item["frame"]), self.windows.ds.episodes[ep].length,
+                                           self.windows.window, self.windows.stride)
+        base = self.starts[ep]
+        for branch, arr in self.cache.items():
+            item[f"latent_{branch}_past"] = torch.from_numpy(np.asarray(arr[base + past], np.float32))
+            item[f"latent_{branch}_future"] = torch.from_numpy(np.asarray(arr[base + future], np.float32))
+        return item
+
+
+@torch.no_grad()
+def build_latent_cache(model: LatentModel, ds: Any, out: Path, log: Callable[[str], None] = print) -> tuple[dict, dict]:
+    """Encode every frame of every episode once per branch into RUN/latent_cache/<branch>.npy (float16)."""
+    folder = out / CACHE_DIR
+    m = model.cfg
+    starts, total = {}, 0
+    for i, rec in enumerate(ds.episodes):
+        starts[i] = total
+        total += rec.length
+    meta_path = folder / "index.json"
+    if dist.is_main() and not meta_path.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        frames = _windows(ds, list(range(len(ds))), m, 1, 1)
+        arrays = {}
+        for branch in model.branches:
+            vae = model.vaes[branch]
+            c, f = vae.latent_channels, vae.downsample
+            shape = (total, model.n_views, c, m.image_size[0] // f, m.image_size[1] // f)
+            arrays[branch] = np.lib.format.open_memmap(folder / f".{branch}.npy.tmp", "w+", np.float16, shape)
+        pos = 0
+        for b in _batches(frames, list(range(len(frames))), 16):
+            for branch, arr in arrays.items():
+                x, valid = _frames(b, branch)  # (B*V, 3, H, W)
+                dev = next(model.vaes[branch].parameters()).device
+                z = model.vaes[branch].encode(x.to(dev), None if valid is None else valid.to(dev))
+                arr[pos:pos + z.shape[0] // model.n_views] = z.reshape(-1, model.n_views, *z.shape[1:]).cpu().numpy()
+            pos += b["rgb_past"].shape[0]
+        for branch, arr in arrays.items():
+            arr.flush()
+            del arr
+            (folder / f".{branch}.npy.tmp").replace(folder / f"{branch}.npy")
+        meta_path.write_text(json.dumps({"frames": total, "branches": list(arrays)}))
+        log(f"cached latents of {total} frames in {folder}")
+    dist.barrier()
+    cache = {b: np.load(folder / f"{b}.npy", mmap_mode="r") for b in model.branches}
+    return cache, starts
+
+
+# ----------------------------------------------------------------------------- stage latents
+def _load_vaes(run: Path, m: LatentModelConfig) -> dict[str, KLAutoencoder]:
+    """The frozen VAEs stage vae wrote into run/vae/, one per enabled branch."""
+    vaes = {}
+    for branch in check_branches(m.branches):
+        folder = run / VAE_DIR / branch
+        if not (folder / "config.json").is_file():
+            raise InputError(folder, "no trained VAE here: run `geomola pretrain --stage vae` first")
+        vaes[branch] = load_diffusers_vae(folder, m.vae)
+    return vaes
+
+
+@torch.no_grad()
+def future_metrics(model: LatentModel, windows: Dataset, n: int, batch: int, steps: int | None,
+                   seed: int = 0) -> dict[str, float]:
+    """evaluate_future averaged over up to n windows (weighted by batch size)."""
+    model.eval()
+    dev = model.nsvq.codebook.device
+    sums: dict[str, float] = {}
+    count = 0
+    g = torch.Generator(device=dev).manual_seed(seed)
+    for b in _batches(windows, _subset(len(windows), n), batch):
+        res = model.evaluate_future(b, steps=steps, generator=g)
+        k = len(b["frame"])
+        for key, v in res.items():
+            sums[key] = sums.get(key, 0.0) + v * k
+        count += k
+    return {key: v / count for key, v in sums.items()}
+
+
+def run_latent_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int], val_eps: list[int],
+                     resume: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Train the motion-latent model over the frozen VAEs; evaluate future prediction afterwards."""
+    m = cfg.latent_config()
+    torch.manual_seed(cfg.train.seed)
+    opts = cfg.options
+    model = LatentModel.from_config(m, _load_vaes(Path(opts.vae_run) if opts.vae_run else out, m))
+    train_set: Dataset = _windows(ds, train_eps, m, m.window, opts.stride)
+    val_set: Dataset | None = _windows(ds, val_eps, m, m.window, opts.stride) if val_eps else None
+    if opts.cache_latents:
+        model.to(dist.resolve_device(cfg.train.device))
+        cache, starts = build_latent_cache(model, ds, out, log)
+        train_set = CachedLatentWindows(train_set, cache, starts)
+        val_set = CachedLatentWindows(val_set, cache, starts) if val_set is not None else None
+
+    def loss_fn(batch: dict, step: int):
+        return model.loss(batch)
+
+    def on_step_end(step: int, outputs: dict) -> None:
+        model.on_train_step_end(step)
+
+    def val_fn(step: int) -> dict[str, float]:
+        res = future_metrics(model, val_set, opts.eval_windows, opts.eval_batch, opts.eval_steps)
+        losses = [model.loss(b)[1] for b in _batches(val_set, _subset(len(val_set), opts.eval_windows), opts.eval_batch)]
+        res.update({k: float(np.mean([x[k] for x in losses])) for k in losses[0] if k.startswith("loss")})
+        return res
+
+    result = Trainer({"latent_model": model}, loss_fn, train_set, cfg, out / LATENT_DIR, collate_fn=collate_windows,
+                     val_fn=val_fn if val_set is not None else None, hooks=[on_step_end], resume=resume).fit()
+    report = {"train": future_metrics(model, train_set, opts.eval_windows, opts.eval_batch, opts.eval_steps)}
+    if val_set is not None:  # the Trainer validated at the last step already
+        report["val"] = {k: v for k, v in result.last_val.items() if k not in ("split", "step", "epoch")}
+    report["codebook"] = model.nsvq.metrics()
+    if dist.is_main():
+        (out / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
+    for split in ("train", "val"):
+        r = report.get(split)
+        if r and "pm_l1_mm" in r:
+            log(f"future pointmaps ({split}): L1 {r['pm_l1_mm']:.1f} mm vs copy-last {r['copy_last_pm_l1_mm']:.1f}; "
+                f"Chamfer {r['chamfer_mm']:.1f} mm vs {r['copy_last_chamfer_mm']:.1f}")
+        if r and "rgb_psnr" in r:
+            log(f"future RGB ({split}): PSNR {r['rgb_psnr']:.2f} dB vs copy-last {r['copy_last_rgb_psnr']:.2f}")
+    cb = report["codebook"]
+    used = round(cb["run_utilisation"] * model.nsvq.num_codes)
+    log(f"codebook: {used} of {model.nsvq.num_codes} codes used over the run, perplexity {cb['run_perplexity']:.2f}")
+    return report
+
+
+def load_latent_model(run: str | Path, device: str = "cpu") -> LatentModel:
+    """The trained motion-latent model of a pretrain run folder (latest checkpoint), in eval mode."""
+    from geomola.train.checkpoint import load_checkpoint
+    from geomola.train.config import load_run_config
+
+    run = Path(run)
+    cfg = load_run_config(run / LATENT_DIR)
+    if not isinstance(cfg, PretrainConfig):
+        raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
+    m = cfg.latent_config()
+    model = LatentModel.from_config(m, _load_vaes(Path(cfg.options.vae_run) if cfg.options.vae_run else run, m))
+    load_checkpoint(run / LATENT_DIR, {"latent_model": model})
+    return model.to(device).eval()
+
+
+# ----------------------------------------------------------------------------- entry point
+def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
+                 stage: Literal["all", "vae", "latents"] = "all", resume: bool = False,
+                 log: Callable[[str], None] = print) -> dict:
+    """Run the pretraining stage(s) on the dataset at data_path into the run folder out."""
+    import geomola
+
+    if stage not in STAGES:
+        raise ConfigError(f"stage must be one of {STAGES}, got {stage!r}")
+    out = Path(out)
+    dist.init_distributed(cfg.train.device)
+    ds = geomola.open_dataset(data_path)
+    saved = out / CONFIG_NAME
+    if saved.is_file() and stage != "latents" and not resume and (out / VAE_DIR).exists():
+        raise ConfigError(f"{out}: already holds a pretraining run; pass --resume or choose a new folder")
+    cfg = fill_from_dataset(cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": str(data_path)})}), ds)
+    if dist.is_main():
+        out.mkdir(parents=True, exist_ok=True)
+        cfg.save(saved)
+    from geomola.data.sampling import split_episodes
+
+    train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
+    report: dict[str, Any] = {}
+    if stage in ("all", "vae"):
+        report["vae"] = run_vae_stage(cfg, ds, out, train_eps, val_eps, resume, log)
+    if stage in ("all", "latents"):
+        report["latents"] = run_latent_stage(cfg, ds, out, train_eps, val_eps, resume, log)
+    return report

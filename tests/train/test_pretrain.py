@@ -1,0 +1,136 @@
+"""`geomola pretrain`: presets and overrides, dataset-filled model fields, latent cache, end to end."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import geomola
+from geomola.errors import ConfigError
+from geomola.train.config import load_config
+from geomola.train.pretrain import (CachedLatentWindows, PretrainConfig, _load_vaes, _windows, build_latent_cache,
+                                    fill_from_dataset, load_latent_model)
+
+if str(Path(__file__).resolve().parents[2]) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from tests.fixtures.synthetic import write_synthetic_dataset  # noqa: E402
+
+torch.set_num_threads(1)
+SMALL = {  # a model small enough for seconds-long CPU tests
+    "model.image_size": [32, 32], "model.window": 2,
+    "model.vae.block_out_channels": [8, 16], "model.vae.norm_num_groups": 4, "model.vae.mid_block_attention": False,
+    "model.encoder.hidden": 32, "model.encoder.depth": 1, "model.encoder.heads": 2,
+    "model.diffusion.hidden": 32, "model.diffusion.depth": 1, "model.diffusion.heads": 2,
+    "model.diffusion.latent_patch": 4, "model.diffusion.inference_steps": 2,
+    "model.text.dim": 16, "model.text.heads": 2,
+    "vae_train.steps": 2, "vae_train.batch_size": 4, "options.rgb_vae_steps": 2, "train.steps": 2,
+    "train.batch_size": 4,
+    "options.eval_windows": 4, "options.eval_batch": 4, "options.calib_frames": 8,
+}
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pt") / "ds"
+    return geomola.open_dataset(write_synthetic_dataset(root, n_episodes=3, length=8, size=(32, 32)))
+
+
+def test_presets_and_overrides():
+    for name in ("tiny", "rlbench", "calvin", "aloha"):
+        cfg = load_config(f"pretrain/{name}")
+        assert isinstance(cfg, PretrainConfig) and cfg.latent_config().codebook.num_codes == 64
+    assert load_config("pretrain/rlbench").optim.lr == 1e-4
+    assert load_config("pretrain/calvin").optim.weight_decay == 5e-3
+    cfg = load_config("pretrain/tiny", None, {"model.codebook.num_codes": 16, "model.branches": ["rgb"]})
+    m = cfg.latent_config()
+    assert m.codebook.num_codes == 16 and m.branches == ("rgb",)
+    with pytest.raises(ConfigError, match="nope"):
+        load_config("pretrain/tiny", None, {"model.encoder.nope": 1})
+    with pytest.raises(ConfigError):
+        load_config("pretrain/tiny", None, {"model.branches": ["depth"]})
+
+
+def test_model_fields_come_from_the_dataset(ds):
+    cfg = fill_from_dataset(load_config("pretrain/tiny"), ds)
+    m = cfg.latent_config()
+    assert m.cameras == (ds.camera_names[0],)
+    b = ds.statistics.scene_bounds
+    assert m.bounds_lo == pytest.approx(b.lo) and m.bounds_hi == pytest.approx(b.hi)
+    assert m.text.kind == "builtin" and set(m.text.vocab) >= set(ds.episodes[0].instructions[0].lower().split())
+    with pytest.raises(ConfigError, match="no camera"):
+        fill_from_dataset(load_config("pretrain/tiny", None, {"model.cameras": ["nowhere"]}), ds)
+
+
+@pytest.mark.slow
+def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
+    from typer.testing import CliRunner
+
+    from geomola.cli.app import app
+
+    out = tmp_path / "run"
+    args = ["pretrain", "--data", str(ds.path), "--out", str(out), "--cache-latents"]
+    for k, v in SMALL.items():
+        args += ["--set", f"{k}={json.dumps(v)}"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    vae = json.loads((out / "vae" / "metrics.json").read_text())
+    assert {"median_mm", "p90_mm"} <= set(vae["pointmap"]["train"]) and "psnr" in vae["rgb"]["val"]
+    ev = json.loads((out / "latents" / "eval.json").read_text())
+    for key in ("chamfer_mm", "copy_last_chamfer_mm", "pm_l1_mm", "copy_last_pm_l1_mm", "rgb_psnr", "copy_last_rgb_psnr"):
+        assert np.isfinite(ev["train"][key])
+    records = [json.loads(line) for line in (out / "latents" / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in records if r["split"] == "train"]
+    assert {"loss_pointmap", "loss_rgb", "loss_vq", "perplexity", "utilisation", "dead_codes"} <= set(train[-1])
+
+    # the cache holds exactly what the frozen VAEs give, frame by frame
+    cfg = load_config(None, out / "config.yaml")
+    m = cfg.latent_config()
+    from geomola.models.latent_model import LatentModel
+
+    model = LatentModel.from_config(m, _load_vaes(out, m)).eval()
+    cache, starts = build_latent_cache(model, ds, out)
+    cached = CachedLatentWindows(_windows(ds, [1], m, m.window, 1), cache, starts)
+    item = cached[3]
+    wb = model.window_batch({k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in item.items()})
+    fresh = model.latents(wb, "pointmap")[0, 0]  # (2w, C, h, w)
+    got = torch.cat([item["latent_pointmap_past"], item["latent_pointmap_future"]])[:, 0]
+    torch.testing.assert_close(got, fresh, atol=2e-2, rtol=2e-2)  # float16 storage
+
+    # an existing run is not overwritten without --resume
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code != 0
+
+    # the trained model comes back from the run folder alone
+    from geomola.train.checkpoint import read_weights
+
+    loaded = load_latent_model(out)
+    saved = read_weights(out / "latents" / "checkpoints" / "step-000002" / "model.safetensors")["latent_model"]
+    for k, v in loaded.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+
+
+@pytest.mark.slow
+def test_ablation_reuses_the_vaes_of_an_earlier_run(ds, tmp_path):
+    from typer.testing import CliRunner
+
+    from geomola.cli.app import app
+
+    base = tmp_path / "base"
+    common = []
+    for k, v in SMALL.items():
+        common += ["--set", f"{k}={json.dumps(v)}"]
+    res = CliRunner().invoke(app, ["pretrain", "--data", str(ds.path), "--out", str(base), "--stage", "vae", *common])
+    assert res.exit_code == 0, res.output
+    abl = tmp_path / "no_rgb"
+    res = CliRunner().invoke(app, ["pretrain", "--data", str(ds.path), "--out", str(abl), "--stage", "latents",
+                                   "--vae-run", str(base), "--branches", "pointmap", *common])
+    assert res.exit_code == 0, res.output
+    model = load_latent_model(abl)
+    assert list(model.branches) == ["pointmap"] and list(model.vaes) == ["pointmap"]
+    ev = json.loads((abl / "latents" / "eval.json").read_text())
+    assert "rgb_psnr" not in ev["train"] and "pm_l1_mm" in ev["train"]

@@ -13,7 +13,7 @@ console = Console()
 
 
 def pretrain(
-    data: Path = typer.Option(..., "--data", help="converted dataset folder"),
+    data: str = typer.Option(..., "--data", help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)"),
     out: Path = typer.Option(..., "--out", help="run folder to create (or resume)"),
     preset: str = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
     stage: str = typer.Option("all", "--stage", help="all, vae (the two VAEs) or latents (the motion-latent model)"),

@@ -24,6 +24,7 @@ import torch
 from pydantic import Field, field_validator
 from torch.utils.data import Dataset
 
+from geomola.data.wds_input import ExportedDataset, is_webdataset_path, open_export
 from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
@@ -37,6 +38,7 @@ from geomola.train import distributed as dist
 from geomola.train.config import CONFIG_NAME, OptimConfig, RunConfig, Section, TrainConfig, register_preset
 from geomola.train.loop import Trainer
 from geomola.train.presets import common_sections
+from geomola.train.wds_sets import check_spec, pretrain_spec, pretrain_streams
 
 STAGES = ("all", "vae", "latents")
 VAE_DIR, CACHE_DIR, LATENT_DIR = "vae", "latent_cache", "latents"
@@ -221,8 +223,11 @@ def run_vae_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int],
                   resume: bool = False, log: Callable[[str], None] = print) -> dict:
     """Train (or load) the RGB VAE, initialise the pointmap VAE from it and fine-tune it; report errors."""
     m = cfg.latent_config()
-    frames = _windows(ds, train_eps, m, 1, 1)
-    val = _windows(ds, val_eps, m, 1, 1) if val_eps else None
+    if isinstance(ds, ExportedDataset):  # webdataset export: stream its windows, evaluate on a few in memory
+        frames_train, frames, val = pretrain_streams(ds, cfg.vae_train, cfg.options.calib_frames)
+    else:
+        frames_train = frames = _windows(ds, train_eps, m, 1, 1)
+        val = _windows(ds, val_eps, m, 1, 1) if val_eps else None
     norm = PointmapNormalizer(m.bounds_lo, m.bounds_hi)
     dev = dist.resolve_device(cfg.vae_train.device)
     final = {k: out / VAE_DIR / k for k in ("rgb", "pointmap")}
@@ -240,7 +245,7 @@ def run_vae_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int],
             rgb = build_vae(m.vae, m.image_size[0])
         rgb_steps = opts.rgb_vae_steps if opts.rgb_vae_steps is not None else (0 if opts.init_vae else None)
         if rgb_steps != 0:
-            _train_vae(rgb, "rgb", frames, val, cfg, out / "vae_rgb", resume, rgb_steps)
+            _train_vae(rgb, "rgb", frames_train, val, cfg, out / "vae_rgb", resume, rgb_steps)
         rgb.to(dev)
         _calibrate(rgb, "rgb", frames, opts.calib_frames, dev)
         if dist.is_main():
@@ -252,7 +257,7 @@ def run_vae_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int],
         log(f"pointmap VAE: reusing {final['pointmap']}")
     else:
         pm = init_pointmap_vae_from_rgb(rgb)
-        _train_vae(pm, "pointmap", frames, val, cfg, out / "vae_pointmap", resume)
+        _train_vae(pm, "pointmap", frames_train, val, cfg, out / "vae_pointmap", resume)
         pm.to(dev)
         _calibrate(pm, "pointmap", frames, opts.calib_frames, dev)
         if dist.is_main():
@@ -371,12 +376,17 @@ def run_latent_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[in
     torch.manual_seed(cfg.train.seed)
     opts = cfg.options
     model = LatentModel.from_config(m, _load_vaes(Path(opts.vae_run) if opts.vae_run else out, m))
-    train_set: Dataset = _windows(ds, train_eps, m, m.window, opts.stride)
-    val_set: Dataset | None = _windows(ds, val_eps, m, m.window, opts.stride) if val_eps else None
-    if opts.cache_latents:
+    if isinstance(ds, ExportedDataset):  # webdataset export: stream its windows, evaluate on a few in memory
+        if opts.cache_latents:
+            log("latent cache: needs the converted dataset; streaming the export's windows without it")
+        train_set, train_eval, val_set = pretrain_streams(ds, cfg.train, opts.eval_windows)
+    else:
+        train_set = train_eval = _windows(ds, train_eps, m, m.window, opts.stride)
+        val_set = _windows(ds, val_eps, m, m.window, opts.stride) if val_eps else None
+    if opts.cache_latents and not isinstance(ds, ExportedDataset):
         model.to(dist.resolve_device(cfg.train.device))
         cache, starts = build_latent_cache(model, ds, out, log)
-        train_set = CachedLatentWindows(train_set, cache, starts)
+        train_set = train_eval = CachedLatentWindows(train_set, cache, starts)
         val_set = CachedLatentWindows(val_set, cache, starts) if val_set is not None else None
 
     def loss_fn(batch: dict, step: int):
@@ -393,7 +403,7 @@ def run_latent_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[in
 
     result = Trainer({"latent_model": model}, loss_fn, train_set, cfg, out / LATENT_DIR, collate_fn=collate_windows,
                      val_fn=val_fn if val_set is not None else None, hooks=[on_step_end], resume=resume).fit()
-    report = {"train": future_metrics(model, train_set, opts.eval_windows, opts.eval_batch, opts.eval_steps)}
+    report = {"train": future_metrics(model, train_eval, opts.eval_windows, opts.eval_batch, opts.eval_steps)}
     if val_set is not None:  # the Trainer validated at the last step already
         report["val"] = {k: v for k, v in result.last_val.items() if k not in ("split", "step", "epoch")}
     report["codebook"] = model.nsvq.metrics()
@@ -438,7 +448,7 @@ def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
         raise ConfigError(f"stage must be one of {STAGES}, got {stage!r}")
     out = Path(out)
     dist.init_distributed(cfg.train.device)
-    ds = geomola.open_dataset(data_path)
+    ds = open_export(str(data_path)) if is_webdataset_path(str(data_path)) else geomola.open_dataset(data_path)
     saved = out / CONFIG_NAME
     if saved.is_file() and stage != "latents" and not resume and (out / VAE_DIR).exists():
         raise ConfigError(f"{out}: already holds a pretraining run; pass --resume or choose a new folder")
@@ -449,6 +459,8 @@ def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
     from geomola.data.sampling import split_episodes
 
     train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
+    if isinstance(ds, ExportedDataset):  # the export fixed windows and split: check they are this run's
+        check_spec(ds.index, pretrain_spec(cfg), str(data_path))
     report: dict[str, Any] = {}
     if stage in ("all", "vae"):
         report["vae"] = run_vae_stage(cfg, ds, out, train_eps, val_eps, resume, log)

@@ -5,16 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-
+from geomola.cli.console import console
 from geomola.cli.options import parse_list
-
-console = Console()
 
 
 def pretrain(
-    data: str = typer.Option(..., "--data", help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)"),
-    out: Path = typer.Option(..., "--out", help="run folder to create (or resume)"),
+    data: str = typer.Option(None, "--data", help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)"),
+    out: Path = typer.Option(None, "--out", help="run folder to create (or resume)"),
+    evaluate: Path = typer.Option(None, "--eval", help="evaluate the future prediction of this finished run again (no training)"),
+    val_episodes: float = typer.Option(None, "--val-episodes", help="held-out episodes: a fraction (< 1) or a count, by a seeded split"),
     preset: str = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
     stage: str = typer.Option("all", "--stage", help="all, vae (the two VAEs) or latents (the motion-latent model)"),
     init_vae: Path = typer.Option(None, "--init-vae", help="pretrained diffusers VAE folder for the RGB VAE (e.g. Stable Video Diffusion's)"),
@@ -31,14 +30,21 @@ def pretrain(
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out"),
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
+    from geomola.errors import ConfigError
     from geomola.train.config import load_config, parse_override
-    from geomola.train.pretrain import run_pretrain
+    from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
+    if evaluate is not None:
+        evaluate_pretrain(evaluate, log=console.print)
+        return
+    if data is None or out is None:
+        raise ConfigError("geomola pretrain needs --data OUT and --out RUN (or --eval RUN)")
     values = dict(parse_override(o) for o in overrides)
     flags = {"options.init_vae": None if init_vae is None else str(init_vae),
              "options.cache_latents": cache_latents or None, "options.vae_run": None if vae_run is None else str(vae_run), "model.branches": parse_list(branches) or None,
              "model.text.kind": text, "model.text.clip_path": None if clip_path is None else str(clip_path),
-             "model.cameras": parse_list(cameras) or None, "train.steps": steps, "vae_train.steps": vae_steps}
+             "model.cameras": parse_list(cameras) or None, "train.steps": steps, "vae_train.steps": vae_steps,
+             "data.val_episodes": val_episodes}
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:
         values["train.epochs"] = None

@@ -409,6 +409,12 @@ def run_latent_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[in
     report["codebook"] = model.nsvq.metrics()
     if dist.is_main():
         (out / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
+    _log_future(report, model, log)
+    return report
+
+
+def _log_future(report: dict, model: LatentModel, log: Callable[[str], None]) -> None:
+    """One line per split: future prediction beside the copy-last-frame baseline, then the codebook."""
     for split in ("train", "val"):
         r = report.get(split)
         if r and "pm_l1_mm" in r:
@@ -419,6 +425,28 @@ def run_latent_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[in
     cb = report["codebook"]
     used = round(cb["run_utilisation"] * model.nsvq.num_codes)
     log(f"codebook: {used} of {model.nsvq.num_codes} codes used over the run, perplexity {cb['run_perplexity']:.2f}")
+
+
+def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> dict:
+    """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again."""
+    import geomola
+    from geomola.data.sampling import split_episodes
+    from geomola.train.config import load_run_config
+
+    run = Path(run)
+    cfg = load_run_config(run / LATENT_DIR)
+    if not isinstance(cfg, PretrainConfig):
+        raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
+    model = load_latent_model(run)
+    ds = geomola.open_dataset(cfg.data.path)
+    train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
+    m, opts = cfg.latent_config(), cfg.options
+    report = {"train": future_metrics(model, _windows(ds, train_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)}
+    if val_eps:
+        report["val"] = future_metrics(model, _windows(ds, val_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)
+    report["codebook"] = model.nsvq.metrics()
+    (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
+    _log_future(report, model, log)
     return report
 
 

@@ -105,6 +105,14 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
     again = CliRunner().invoke(app, args)
     assert again.exit_code != 0
 
+    # --eval RUN evaluates the finished run again from its folder alone (no other flag)
+    (out / "latents" / "eval.json").unlink()
+    res = CliRunner().invoke(app, ["pretrain", "--eval", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "copy-last" in res.output
+    again_ev = json.loads((out / "latents" / "eval.json").read_text())
+    assert set(again_ev["train"]) == set(ev["train"])
+
     # the trained model comes back from the run folder alone
     from geomola.train.checkpoint import read_weights
 

@@ -1,0 +1,181 @@
+"""Closed-loop success in the ALOHA sim, with and without motion latents, for a fixed CPU budget.
+
+    python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
+                                   [--pretrain-steps 300] [--size 64x64] [--json FILE]
+
+1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
+2. convert them (`geomola convert aloha`);
+3. pretrain the `tiny` motion-latent model (`--pretrain-steps` steps for each VAE and the latents);
+4. train the `tiny` policy twice, with motion latents and without (`--no-latents`), each for
+   `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
+   measures the step time, then the run is resumed to fill the budget (set-up time counts);
+5. roll each policy out on `--episodes` episodes with seeds from 100000 (never recorded), and print
+   success rates and the distribution of best reward stages (0-4) for both.
+
+Stages whose output already exists in --work are reused (delete the folder for a fresh run).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# run as a script, this folder comes first on sys.path, where benchmarks/inspect.py shadows the
+# standard library's inspect module: put the repository there instead
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+sys.path.insert(0, os.path.dirname(_HERE))
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from geomola.sim.rollout import DEFAULT_SEED, RolloutSummary  # noqa: E402
+
+
+def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[Path, dict]:
+    """Scripted demos into work/raw, converted into work/data (reused when present)."""
+    from geomola.pipelines.aloha import AlohaSource
+    from geomola.pipelines.driver import ConvertOptions, convert
+    from geomola.sim.recorder import record
+
+    raw, data = work / "raw" / "transfer-cube", work / "data"  # the converter names the task after the folder
+    info: dict = {}
+    if not (raw / "instructions.json").is_file():
+        t0 = time.perf_counter()
+        s = record(raw, task="transfer-cube", episodes=demos, seed=0, height=size[0], width=size[1], fps=25)
+        info = {"scripted_success": s.success_rate, "written": len(s.written), "record_s": time.perf_counter() - t0}
+        print(f"recorded {len(s.written)}/{demos} demos (scripted success {s.success_rate:.0%}) "
+              f"in {info['record_s']:.0f} s", flush=True)
+    if not (data / "manifest.json").is_file():
+        t0 = time.perf_counter()
+        m = convert(AlohaSource(), raw, data, ConvertOptions(show_progress=False))
+        info.update(episodes=m.num_episodes, frames=m.num_frames, convert_s=time.perf_counter() - t0)
+        print(f"converted {m.num_episodes} episodes, {m.num_frames} frames in {info['convert_s']:.0f} s", flush=True)
+    return data, info
+
+
+def pretrain(work: Path, data: Path, steps: int) -> tuple[Path, float]:
+    """Tiny pretraining with `steps` steps per VAE and for the latent model (reused when done)."""
+    from geomola.train.config import load_config
+    from geomola.train.pretrain import run_pretrain
+
+    run = work / "pretrain"
+    if (run / "latents" / "eval.json").is_file():
+        return run, 0.0
+    t0 = time.perf_counter()
+    cfg = load_config("pretrain/tiny", None, {"train.steps": steps, "train.epochs": None, "train.ckpt_every": steps,
+                                              "vae_train.steps": steps, "vae_train.ckpt_every": steps, "options.rgb_vae_steps": steps,
+                                              "options.eval_windows": 8, "options.calib_frames": 128})
+    run_pretrain(cfg, data, run, resume=run.exists(), log=lambda m: print(m, flush=True))
+    return run, time.perf_counter() - t0
+
+
+def training_rate(out: Path) -> float:
+    """Optimiser steps per second of the run's last logged training window (pure training time)."""
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r.get("split") == "train" and r.get("samples_per_s")]
+    from geomola.train.config import load_run_config
+
+    batch = load_run_config(out).train.batch_size
+    return float(train[-1]["samples_per_s"]) / batch
+
+
+def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: float, first_steps: int = 50) -> dict:
+    """Train the tiny policy for about `budget_s` seconds of wall time (set-up included), by resuming.
+
+    A first short run measures the training rate (steps/s, from metrics.jsonl) and the set-up time
+    (latent codes, dataset, model); the run is then resumed for the steps that fit in what is left.
+    """
+    from geomola.train.config import load_config, load_run_config
+    from geomola.train.policy import run_train_policy
+
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    values = {"train.epochs": None, "train.ckpt_every": 1_000_000, "train.log_every": 25}
+    if latents is None:
+        values["model.no_latents"] = True
+    t0 = time.perf_counter()
+    steps = first_steps
+    result = run_train_policy(load_config("policy/tiny", None, {**values, "train.steps": steps}), data, out,
+                              latents=latents, log=log)
+    for _ in range(3):
+        rate = training_rate(out)
+        remaining = budget_s - (time.perf_counter() - t0)
+        setup = 15.0  # a resume re-reads the cached codes and rebuilds the model: measured ~5-15 s here
+        more = int(0.97 * (remaining - setup) * rate)
+        if more < 10:
+            break
+        steps += more
+        t1 = time.perf_counter()
+        cfg = load_run_config(out).with_overrides({"train.steps": steps})
+        result = run_train_policy(cfg, data, out, latents=latents, resume=True, log=log)
+        log(f"resumed {more} steps in {time.perf_counter() - t1:.0f} s ({rate:.1f} steps/s measured before)")
+    return {"steps": result["step"], "seconds": time.perf_counter() - t0,
+            "final_loss": (result.get("train") or {}).get("loss")}
+
+
+def roll_out(policy_dir: Path, episodes: int, max_steps: int) -> RolloutSummary:
+    """The policy on `episodes` unseen seeds."""
+    from geomola.sim.rollout import load_policy, policy_env_settings, rollout
+
+    policy = load_policy(policy_dir)
+    return rollout(policy, episodes=episodes, seed=DEFAULT_SEED, max_steps=max_steps, policy_name=policy_dir.name,
+                   on_episode=lambda e: print(f"  {policy_dir.name} seed {e.seed}: best reward {e.max_reward}",
+                                              flush=True),
+                   **policy_env_settings(policy))
+
+
+def main() -> None:
+    """Run the benchmark and print the figures."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/geomola-aloha-bench"))
+    ap.add_argument("--demos", type=int, default=50)
+    ap.add_argument("--episodes", type=int, default=50, help="rollout episodes per policy")
+    ap.add_argument("--budget-minutes", type=float, default=30.0, help="wall time of each policy's training")
+    ap.add_argument("--pretrain-steps", type=int, default=300)
+    ap.add_argument("--size", default="64x64", help="recorded image size HxW")
+    ap.add_argument("--max-steps", type=int, default=600, help="control steps per rollout episode")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (2 spin badly on a loaded 2-core machine)")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+
+    import torch
+
+    from geomola.sim.recorder import parse_size
+
+    torch.set_num_threads(args.threads)
+    args.work.mkdir(parents=True, exist_ok=True)
+    data, info = record_and_convert(args.work, args.demos, parse_size(args.size))
+    latents, pre_s = pretrain(args.work, data, args.pretrain_steps)
+    print(f"pretraining: {pre_s:.0f} s", flush=True)
+    figures: dict = {"setup": {**info, "pretrain_s": pre_s, "pretrain_steps": args.pretrain_steps,
+                               "budget_minutes": args.budget_minutes, "threads": args.threads,
+                               "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1]}}
+    summaries = {}
+    for name, lat in (("with-latents", latents), ("no-latents", None)):
+        out = args.work / f"policy-{name}"
+        if not (out / "config.yaml").is_file() or not any(out.glob("checkpoints/*")):
+            figures[name] = {"training": train_for_budget(data, out, lat, 60 * args.budget_minutes)}
+        else:
+            figures[name] = {"training": "reused"}
+        t0 = time.perf_counter()
+        summaries[name] = roll_out(out, args.episodes, args.max_steps)
+        figures[name]["rollout"] = {k: v for k, v in summaries[name].to_dict().items() if k != "per_episode"}
+        figures[name]["rollout_s"] = time.perf_counter() - t0
+
+    print(f"\ntransfer-cube, {args.demos} demos recorded, tiny presets, {args.budget_minutes:g} min of policy "
+          f"training each, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ (max {args.max_steps} control steps)")
+    print(f"{'policy':14s} {'steps':>6s} {'success':>8s} " + " ".join(f"stage{k:d}" for k in range(5)) + "  >=2")
+    for name, s in summaries.items():
+        tr = figures[name]["training"]
+        steps = tr["steps"] if isinstance(tr, dict) else "-"
+        print(f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% "
+              + " ".join(f"{v:6d}" for v in s.stages.values()) + f"  {100 * s.at_least(2):.0f}%")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2, default=str))
+        print(f"figures: {args.json}")
+
+
+if __name__ == "__main__":
+    main()

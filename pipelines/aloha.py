@@ -30,6 +30,8 @@ from geomola.geometry import RayCache, matrix_to_quat_xyzw, quat_normalize, quat
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode
 from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import gripper_stop_keyposes
+
+GRIPPER_OPEN_COMMAND = 0.5  # normalised gripper command above which the gripper counts as open
 from geomola.schemas.calibration import AlohaCalibration, load_calibration, missing_calibration_message
 from geomola.schemas.models import CameraSpec, KeyposeMethod
 
@@ -199,8 +201,11 @@ class AlohaSource:
             fps = self._fps(f, path)
             ee, ee_from = self._ee_pose(f, path, qpos)
             sim = bool(f.attrs["sim"]) if "sim" in f.attrs else None
+        # The state is the commanded gripper (/action: the leader arm or the scripted command), open
+        # when above half: the measured opening (kept raw) reads ~0.6 both half-open and when
+        # closed on an object, which a policy cannot tell apart (seen in closed-loop rollouts).
         grip_raw = qpos[:, list(GRIPPER_INDEX)]
-        gripper = grip_raw.clip(0.0, 1.0)
+        gripper = (arrays["action"][:, list(GRIPPER_INDEX)] > GRIPPER_OPEN_COMMAND).astype(np.float32)
         arm_vel = np.stack([arrays["qvel"][:, s] for s in ARM_JOINTS], axis=1)
         ctx = _Context(
             path=str(path), cameras=cams, image_size=self.image_size, ee_pose=ee, gripper=gripper,

@@ -124,12 +124,14 @@ def test_joints_grippers_extras_instructions_and_fps(tmp_path):
     np.testing.assert_array_equal(ep.get("extras/action"), action)
     np.testing.assert_array_equal(ep.get("extras/qvel"), qvel)
     np.testing.assert_array_equal(ep.get("gripper_raw"), qpos[:, [6, 13]])
-    np.testing.assert_array_equal(ep.get("gripper"), qpos[:, [6, 13]].clip(0, 1))
+    # the state is the commanded gripper, open above half; the measured opening stays raw
+    np.testing.assert_array_equal(ep.get("gripper"), (action[:, [6, 13]] > 0.5).astype(np.float32))
     np.testing.assert_allclose(ep.get("ee_pose"), ee, atol=1e-6)
     assert ep.record.task == "transfer_cube" and ep.record.instructions == ["transfer the cube"]
     assert ep.record.extra["ee_pose_from"] == "file" and ep.record.extra["sim"] is True
     # Right gripper closes at T//3 = 6, left at T//2 = 10, arms hold still from frame 10 on.
-    assert ep.record.keyposes == [6, 10, 19]
+    # the fixture's action is the next frame's qpos, so commanded gripper changes come one frame early
+    assert ep.record.keyposes == [5, 9, 19]
     ds2 = _convert(raw, tmp_path / "ds2", instruction="pick it", fps=25)
     assert ds2.manifest.fps == 25.0 and ds2.episode(0).record.instructions == ["pick it"]
 

@@ -27,7 +27,7 @@ import numpy as np
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache, matrix_to_quat_xyzw, quat_normalize, quat_xyzw_to_matrix
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import gripper_stop_keyposes
 
@@ -370,14 +370,7 @@ class AlohaSource:
                         pm = rays.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
                     frame = CameraFrame(rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, pointmap=pm)
                     cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
-                out.append(Frame(
-                    cameras=cams,
-                    ee_pose=context.ee_pose[t],
-                    gripper=context.gripper[t],
-                    gripper_raw=context.gripper_raw[t],
-                    joints=context.joints[t],
-                    extras={k: v[t] for k, v in context.extras.items()},
-                ))
+                out.append(frame_at(context, t, cams))
         return out
 
 

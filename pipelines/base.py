@@ -64,3 +64,16 @@ class Source(Protocol):
 
     def options(self) -> dict[str, Any]:
         """The conversion options to record in the manifest (and compare on resume)."""
+
+
+def frame_at(context: Any, t: int, cameras: dict) -> Frame:
+    """Frame t from an opened episode's per-frame low-dim arrays (`ee_pose`, `gripper`,
+    `gripper_raw`, `joints`, `extras`) and its decoded cameras."""
+    return Frame(
+        cameras=cameras,
+        ee_pose=context.ee_pose[t],
+        gripper=context.gripper[t],
+        gripper_raw=context.gripper_raw[t],
+        joints=context.joints[t],
+        extras={k: v[t] for k, v in context.extras.items()},
+    )

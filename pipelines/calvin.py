@@ -34,7 +34,7 @@ from geomola.geometry import (
     opencv_c2w_from_opengl_view,
     rpy_matrix,
 )
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import dda_calvin_keyposes, gripper_stop_keyposes
 from geomola.pipelines.safe_pickle import RestrictedUnpickler, StandIn
@@ -488,14 +488,7 @@ class CalvinSource:
                 pm = rays.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
                 frame = CameraFrame(rgb=rgb, intrinsics=K, extrinsics=c2w, pointmap=pm)
                 cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
-            out.append(Frame(
-                cameras=cams,
-                ee_pose=context.ee_pose[t],
-                gripper=context.gripper[t],
-                gripper_raw=context.gripper_raw[t],
-                joints=context.joints[t],
-                extras={k: v[t] for k, v in context.extras.items()},
-            ))
+            out.append(frame_at(context, t, cams))
         return out
 
 

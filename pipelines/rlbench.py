@@ -13,13 +13,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import InputError
 from geomola.geometry import RayCache, decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.images import read_image, resize_camera_frame
 from geomola.pipelines.keyposes import peract_keyposes
 from geomola.pipelines.safe_pickle import load_restricted
@@ -57,6 +56,7 @@ class _Context:
     ee_pose: np.ndarray
     gripper: np.ndarray
     joints: np.ndarray
+    gripper_raw: np.ndarray  # RLBench's gripper_open is already 1 open / 0 closed
     extras: dict[str, np.ndarray]
 
 
@@ -179,7 +179,7 @@ class RLBenchSource:
         return _Context(
             episode_dir=str(ep_dir), cameras=self.cameras, image_size=self.image_size,
             intrinsics=intr, extrinsics=extr, near=near, far=far,
-            ee_pose=pose[:, None, :], gripper=gripper, joints=joints, extras=extras,
+            ee_pose=pose[:, None, :], gripper=gripper, joints=joints, gripper_raw=gripper, extras=extras,
         )
 
     def layout(self, first: OpenedEpisode) -> DatasetLayout:
@@ -216,16 +216,7 @@ class RLBenchSource:
                 pm = rays.backproject(metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0)
                 frame = CameraFrame(rgb=rgb, intrinsics=context.intrinsics[cam][t], extrinsics=context.extrinsics[cam][t], pointmap=pm)
                 cams[cam] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
-            out.append(
-                Frame(
-                    cameras=cams,
-                    ee_pose=context.ee_pose[t],
-                    gripper=context.gripper[t],
-                    gripper_raw=context.gripper[t],
-                    joints=context.joints[t],
-                    extras={k: v[t] for k, v in context.extras.items()},
-                )
-            )
+            out.append(frame_at(context, t, cams))
         return out
 
 

@@ -11,6 +11,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import uuid
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -62,17 +63,49 @@ class _Run:
     skipped: list[SkippedInput] = field(default_factory=list)
 
 
-def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int]]) -> list[EncodedFrame] | InputError:
+def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int], str | None]) -> list[EncodedFrame] | InputError:
     """Decode a chunk of frames and compress them (in a worker process when --jobs > 1).
 
-    Bad input comes back as the error object, so the ordered stream of results goes on.
+    In a worker the compressed images go to a spill file in `spill_dir` and only their offsets
+    travel back: pickling megabytes of image bytes through the pool's pipe cost more than the
+    decoding it parallelised. Bad input comes back as the error object, so the ordered stream
+    of results goes on.
     """
-    source, encoder, opened, frames = args
+    source, encoder, opened, frames, spill_dir = args
     try:
         decoded = source.decode_frames(opened.context, frames)
-        return [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
+        encoded = [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
     except InputError as exc:
         return exc
+    if spill_dir is not None:
+        _spill(encoded, Path(spill_dir) / f"{os.getpid()}-{frames[0]}-{uuid.uuid4().hex}.bin")
+    return encoded
+
+
+def _spill(frames: list[EncodedFrame], path: Path) -> None:
+    """Move the frames' image bytes into one file; each frame keeps (offset, length) per image."""
+    offset = 0
+    with open(path, "wb") as f:
+        for frame in frames:
+            spans = {}
+            for name, data in frame.images.items():
+                f.write(data)
+                spans[name] = (offset, len(data))
+                offset += len(data)
+            frame.images, frame.spill = spans, str(path)
+
+
+def _unspill(frames: list[EncodedFrame]) -> list[EncodedFrame]:
+    """Read spilled image bytes back (from the page cache) and remove the spill file."""
+    if not frames or frames[0].spill is None:
+        return frames
+    path = Path(frames[0].spill)
+    data = path.read_bytes()
+    path.unlink()
+    for frame in frames:
+        frame.images = {name: data[o : o + n] for name, (o, n) in frame.images.items()}
+        frame.spill = None
+    return frames
 
 
 def _chunks(opened: OpenedEpisode) -> list[list[int]]:
@@ -88,12 +121,17 @@ def _ordered_results(run: _Run, tasks: Iterator[tuple]) -> Iterator[list[Encoded
         return
     pending: deque = deque()
     window = 4 * run.opts.jobs
+
+    def result(async_result) -> list[EncodedFrame] | InputError:
+        value = async_result.get()
+        return value if isinstance(value, InputError) else _unspill(value)
+
     for task in tasks:
         pending.append(run.pool.apply_async(_decode_task, (task,)))
         if len(pending) >= window:
-            yield pending.popleft().get()
+            yield result(pending.popleft())
     while pending:
-        yield pending.popleft().get()
+        yield result(pending.popleft())
 
 
 def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> dict:
@@ -163,7 +201,8 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
                 progress.advance(task)
             else:
                 opened_items.append((item, opened))
-        stream = _ordered_results(run, ((run.source, run.encoder, op, c) for _, op in opened_items for c in _chunks(op)))
+        spill = None if run.pool is None else str(writer.tmp_path)
+        stream = _ordered_results(run, ((run.source, run.encoder, op, c, spill) for _, op in opened_items for c in _chunks(op)))
         for item, opened in opened_items:
             remaining = [len(_chunks(opened))]
 

@@ -71,6 +71,7 @@ class EncodedFrame:
     images: dict[str, bytes]
     low_dim: dict[str, np.ndarray]
     scene_sample: np.ndarray
+    spill: str | None = None  # set while the image bytes wait in a worker's spill file
 
 
 class FrameEncoder:

@@ -1,0 +1,145 @@
+"""Pretraining speed: latent-model training step per preset, the window loader, FLOP/s against a matmul.
+
+    python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
+                                  [--threads 2] [--workers 2] [--data CONVERTED]
+                                  [--episodes 3 --length 24 --size 64]
+
+Per preset: samples/s of one training step of the motion-latent model (loss over the frozen
+VAEs from raw frames, backward, AdamW on the trainable parameters) on a batch of --batch frame
+windows at the preset's image size, window and stride; its FLOPs from torch's flop counter and
+the achieved FLOP/s beside a large matmul measured just before it. Then the samples/s of a
+DataLoader with --workers workers reading the tiny preset's windows (shuffled, one epoch, the
+workers kept alive between epochs) against the tiny step's samples/s. Goals (issue 4): the loader
+at least 5x the tiny step; the rlbench step at >= 30 % of the matmul FLOP/s.
+
+Without --data a small synthetic dataset (one camera) is written first; the real RLBench sample,
+once converted (`geomola convert`), can be passed as --data. Timings are best of --repeats.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+# the repository root instead of this folder, whose module names (e.g. inspect.py) shadow the stdlib's
+sys.path[:] = [str(REPO)] + [p for p in sys.path if Path(p or ".").resolve() != REPO / "benchmarks"]
+
+import argparse  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+import torch  # noqa: E402
+from torch.utils.data import DataLoader  # noqa: E402
+
+from benchmarks.matmul_flops import measure_matmul_flops, measure_step_flops  # noqa: E402
+from benchmarks.policy import best_time  # noqa: E402
+
+
+def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
+    """The preset's latent-model config (filled from `ds`) and its frame windows over every episode."""
+    from geomola.data.windows import FrameWindowDataset
+    from geomola.train.config import load_config
+    from geomola.train.pretrain import fill_from_dataset
+
+    cfg = fill_from_dataset(load_config(f"pretrain/{name}"), ds)
+    m = cfg.latent_config()
+    windows = FrameWindowDataset(ds, None, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size),
+                                 stride=cfg.options.stride)
+    return m, windows
+
+
+def step_rate(name: str, ds: Any, args: argparse.Namespace, matmul: float) -> float:
+    """Print the preset's step samples/s and FLOP/s against `matmul`; return the samples/s."""
+    from geomola.data.windows import collate_windows
+    from geomola.models.latent_model import LatentModel
+
+    m, windows = preset_windows(name, ds)
+    batch = collate_windows([windows[i % len(windows)] for i in range(args.batch)])
+    torch.manual_seed(0)
+    model = LatentModel.from_config(m).train()
+    params = model.trainable_parameters()
+    opt = torch.optim.AdamW(params, lr=1e-4)
+
+    def fwd_bwd() -> None:
+        loss, _ = model.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+
+    def step() -> None:
+        fwd_bwd()
+        opt.step()
+
+    step_s = best_time(step, args.repeats, args.warmup)
+    flops = measure_step_flops(fwd_bwd)
+    achieved = flops / step_s
+    n_train = sum(p.numel() for p in params) / 1e6
+    n_all = sum(p.numel() for p in model.parameters()) / 1e6
+    h, w = m.image_size
+    print(f"[{name}] {h}x{w}, window {m.window}, cameras {list(m.cameras)}, {n_train:.2f} M trainable / "
+          f"{n_all:.2f} M parameters, batch {args.batch}")
+    print(f"[{name}] training step: {step_s * 1e3:.1f} ms = {args.batch / step_s:.3g} samples/s, "
+          f"{flops / 1e9:.2f} GFLOP counted -> {achieved / 1e9:.2f} GFLOP/s = {100 * achieved / matmul:.1f} % "
+          f"of the matmul's {matmul / 1e9:.1f} GFLOP/s")
+    return args.batch / step_s
+
+
+def loader_rate(ds: Any, args: argparse.Namespace) -> tuple[float, int]:
+    """Best samples/s over --repeats shuffled epochs of the tiny preset's windows, and the epoch's size."""
+    from geomola.data.windows import collate_windows
+
+    _, windows = preset_windows("tiny", ds)
+    loader = DataLoader(windows, batch_size=args.batch, shuffle=True, num_workers=args.workers,
+                        persistent_workers=args.workers > 0, collate_fn=collate_windows)
+    best = 0.0
+    for epoch in range(args.warmup + args.repeats):
+        t = time.perf_counter()
+        count = sum(len(b["episode"]) for b in loader)
+        if epoch >= args.warmup:  # the first epoch also starts the workers
+            best = max(best, count / (time.perf_counter() - t))
+    return best, len(windows)
+
+
+def main() -> None:
+    """Parse the options, prepare data, time each preset's step and the loader, print the figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", default="tiny,rlbench")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads of the step (0: leave as is)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--matmul-n", type=int, default=1024)
+    parser.add_argument("--data", type=Path, help="a converted dataset (default: a synthetic one)")
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--length", type=int, default=24)
+    parser.add_argument("--size", type=int, default=64)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    import geomola
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = args.data
+        if data is None:
+            from tests.fixtures.synthetic import write_synthetic_dataset
+
+            data = write_synthetic_dataset(Path(tmp) / "ds", n_episodes=args.episodes, length=args.length,
+                                           size=(args.size, args.size))
+            print(f"synthetic dataset: {args.episodes} episodes x {args.length} frames, 1 camera {args.size}x{args.size}")
+        ds = geomola.open_dataset(data)
+        rates = {}
+        for name in [p for p in args.presets.split(",") if p]:
+            matmul = measure_matmul_flops(args.matmul_n, torch.float32, "cpu")  # beside each preset: same load
+            rates[name] = step_rate(name, ds, args, matmul)
+        loader, n = loader_rate(ds, args)
+        line = f"loader: {args.workers} workers, tiny windows ({n} per epoch, batch {args.batch}): {loader:.1f} samples/s"
+        if "tiny" in rates:
+            line += f" = {loader / rates['tiny']:.1f}x the tiny step's {rates['tiny']:.1f} samples/s (goal >= 5x)"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

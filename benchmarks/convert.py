@@ -12,30 +12,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from benchmarks.timing import best_time  # noqa: E402
 SHARED = REPO.parent / "shared" / "data"
-
-
-def best_time(fn, repeats: int) -> float:
-    """Fastest wall time of `repeats` calls (the least disturbed by other load)."""
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def rlbench_bare_decode(raw: Path, cameras=("front",)) -> int:

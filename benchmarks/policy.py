@@ -29,26 +29,14 @@ sys.path[:] = [str(REPO)] + [p for p in sys.path if Path(p or ".").resolve() != 
 import argparse  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 from typing import Any  # noqa: E402
 
 import torch  # noqa: E402
 
 from benchmarks.matmul_flops import measure_matmul_flops, measure_step_flops  # noqa: E402
+from benchmarks.timing import best_time  # noqa: E402
 
 DEFAULT_RLBENCH = REPO.parent / "shared" / "data" / "rlbench" / "open_drawer"
-
-
-def best_time(fn: Callable[[], Any], repeats: int, warmup: int) -> float:
-    """Least wall time of one call of `fn` over `repeats` calls after `warmup` untimed ones."""
-    for _ in range(warmup):
-        fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def preset_batch(name: str, ds: Any, batch: int) -> tuple[Any, dict[str, Any]]:

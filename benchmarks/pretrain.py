@@ -34,7 +34,7 @@ import torch  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
 from benchmarks.matmul_flops import measure_matmul_flops, measure_step_flops  # noqa: E402
-from benchmarks.policy import best_time  # noqa: E402
+from benchmarks.timing import best_time  # noqa: E402
 
 
 def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:

@@ -15,30 +15,9 @@ from geomola.data.sampling import split_episodes
 from geomola.eval import inspect_codes as ic
 from geomola.schemas.generate import load_schema
 
+from tests.fixtures.tiny_models import tiny_latent_model as tiny_model
+
 torch.set_num_threads(1)
-
-
-def tiny_model(ds, seed: int = 0):
-    """A randomly initialised tiny LatentModel for the dataset's front camera (16 x 16, w = 2, K = 8)."""
-    from geomola.models.latent_model import LatentModel
-    from geomola.models.pretrain_presets import (CodebookConfig, DiffusionConfig, EncoderConfig, LatentModelConfig,
-                                                 TextConfig, VAEConfig)
-    from geomola.models.text import WordTokenizer
-
-    b = ds.statistics.scene_bounds
-    instr = [i for r in ds.episodes for i in r.instructions]
-    cfg = LatentModelConfig(
-        image_size=(16, 16), window=2, cameras=("front",), bounds_lo=tuple(b.lo), bounds_hi=tuple(b.hi),
-        vae=VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4, mid_block_attention=False),
-        encoder=EncoderConfig(patch_size=8, hidden=32, depth=1, heads=2, mlp_ratio=2.0, n_queries=4),
-        codebook=CodebookConfig(num_codes=8, code_dim=8, replace_schedule=((100, 10),)),
-        diffusion=DiffusionConfig(hidden=32, depth=1, heads=2, mlp_ratio=2.0, latent_patch=4, train_timesteps=50,
-                                  inference_steps=3, beta_schedule="linear", beta_start=1e-4, beta_end=0.02),
-        text=TextConfig(kind="builtin", dim=16, depth=1, heads=2, max_len=8,
-                        vocab=WordTokenizer.from_texts(instr).vocab()),
-    )
-    torch.manual_seed(seed)
-    return LatentModel.from_config(cfg).eval().requires_grad_(False)
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,29 +16,9 @@ from geomola.eval.policy_api import Policy
 from geomola.train import policy as tp
 from geomola.train.config import load_config
 
+from tests.fixtures.tiny_models import tiny_latent_model
+
 torch.set_num_threads(2)
-
-
-def tiny_latent_model(ds):
-    """A random tiny motion-latent model (front camera, 16 x 16, n_s = 4, K = 8, code dim 8)."""
-    from geomola.models.latent_model import LatentModel
-    from geomola.models.pretrain_presets import (CodebookConfig, DiffusionConfig, EncoderConfig, LatentModelConfig,
-                                                 TextConfig, VAEConfig)
-    from geomola.models.text import WordTokenizer
-
-    b = ds.statistics.scene_bounds
-    cfg = LatentModelConfig(
-        image_size=(16, 16), window=2, cameras=("front",), bounds_lo=tuple(b.lo), bounds_hi=tuple(b.hi),
-        vae=VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4, mid_block_attention=False),
-        encoder=EncoderConfig(patch_size=8, hidden=32, depth=1, heads=2, mlp_ratio=2.0, n_queries=4),
-        codebook=CodebookConfig(num_codes=8, code_dim=8, replace_schedule=((100, 10),)),
-        diffusion=DiffusionConfig(hidden=32, depth=1, heads=2, mlp_ratio=2.0, latent_patch=4, train_timesteps=50,
-                                  inference_steps=3, beta_schedule="linear", beta_start=1e-4, beta_end=0.02),
-        text=TextConfig(kind="builtin", dim=16, depth=1, heads=2, max_len=8,
-                        vocab=WordTokenizer.from_texts([i for r in ds.episodes for i in r.instructions]).vocab()),
-    )
-    torch.manual_seed(0)
-    return LatentModel.from_config(cfg).eval().requires_grad_(False)
 
 
 @pytest.fixture(scope="module")

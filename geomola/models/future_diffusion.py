@@ -4,8 +4,8 @@ The denoiser eps_phi(h_k, k, h^{t-w+1:t}, z^t) is a DiT-style transformer over l
 tokens of the w past frames and the w noisy future frames (each with spatial, frame and view
 embeddings) plus the n_s code embeddings as tokens; the diffusion step and the mean code
 modulate every block through adaptive LayerNorm (zero-initialised, so each block starts as the
-identity). Noise follows diffusers' DDPMScheduler with epsilon prediction and clip_sample off
-(VAE latents are not confined to [-1, 1]).
+identity). Noise follows diffusers' DDPMScheduler with epsilon prediction (the paper) or clean-sample
+prediction, and clip_sample off (VAE latents are not confined to [-1, 1]).
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ class LatentDenoiser(nn.Module):
 
     def forward(self, noisy: torch.Tensor, k: torch.Tensor, past: torch.Tensor,
                 codes: torch.Tensor) -> torch.Tensor:
-        """Predicted noise, shaped like noisy (B, V, w, C, h, w')."""
+        """Predicted noise (or clean sample, per cfg.prediction), shaped like noisy (B, V, w, C, h, w')."""
         w = past.shape[2]
         ctok = self.code_in(codes) + self.code_pos[: codes.shape[1]]
         cond = self.t_mlp(timestep_embedding(k, ctok.shape[-1])) + ctok.mean(1)
@@ -116,23 +116,31 @@ class LatentDenoiser(nn.Module):
         return self._untokens(y, noisy.shape)
 
 
+PREDICTIONS = ("epsilon", "sample")
+
+
 def make_scheduler(cfg: DiffusionConfig):
-    """diffusers DDPMScheduler for VAE latents: epsilon prediction, no sample clipping."""
+    """diffusers DDPMScheduler for VAE latents: the config's prediction type, no sample clipping."""
     from diffusers import DDPMScheduler
 
+    if cfg.prediction not in PREDICTIONS:
+        raise ValueError(f"diffusion prediction must be one of {PREDICTIONS}, got {cfg.prediction!r}")
     return DDPMScheduler(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
                          beta_start=cfg.beta_start, beta_end=cfg.beta_end,
-                         prediction_type="epsilon", clip_sample=False)
+                         prediction_type=cfg.prediction, clip_sample=False)
 
 
 def make_sampler(cfg: DiffusionConfig, train_scheduler):
-    """A fresh scheduler for sampling: ancestral DDPM, or deterministic DDIM (eta 0) on the same betas."""
+    """A fresh scheduler for sampling: ancestral DDPM, or deterministic DDIM (eta 0) on the same betas,
+    its steps spread to end at 0 and start at the last training step."""
     from diffusers import DDIMScheduler, DDPMScheduler
 
     if cfg.sampler not in ("ddpm", "ddim"):
         raise ValueError(f"diffusion sampler must be 'ddpm' or 'ddim', got {cfg.sampler!r}")
     cls = DDIMScheduler if cfg.sampler == "ddim" else DDPMScheduler
-    return cls.from_config(train_scheduler.config)
+    # "trailing" spacing starts sampling at the last training step (pure noise) for any step count;
+    # diffusers' default "leading" starts below it and, with one step, at step 0
+    return cls.from_config(train_scheduler.config, timestep_spacing="trailing")
 
 
 class FutureBranch(nn.Module):
@@ -146,6 +154,8 @@ class FutureBranch(nn.Module):
     def __init__(self, cfg: DiffusionConfig, latent_channels: int, latent_size: tuple[int, int],
                  window: int, n_views: int, code_dim: int, n_codes: int):
         super().__init__()
+        if cfg.timestep_power <= 0:
+            raise ValueError(f"diffusion timestep_power must be > 0, got {cfg.timestep_power}")
         self.cfg = cfg
         self.denoiser = LatentDenoiser(cfg, latent_channels, latent_size, window, n_views, code_dim, n_codes)
         self.scheduler = make_scheduler(cfg)
@@ -168,18 +178,28 @@ class FutureBranch(nn.Module):
         scale = float(self.target_scale) or 1.0
         return x0 / scale + past[:, :, -1:]
 
+    def draw_timesteps(self, n: int, device: torch.device) -> torch.Tensor:
+        """n training noise levels in [0, T): uniform, or leaning to T with timestep_power > 1."""
+        T, power = self.cfg.train_timesteps, self.cfg.timestep_power
+        if power == 1.0:
+            return torch.randint(0, T, (n,), device=device)
+        u = torch.rand(n, device=device) ** (1.0 / power)
+        return (u * T).long().clamp_max(T - 1)
+
     def loss(self, past: torch.Tensor, future: torch.Tensor, codes: torch.Tensor,
              frame_weight: torch.Tensor | None = None) -> torch.Tensor:
-        """E_{k, eps} ||eps - eps_phi(h_k, k, past, codes)||^2, one random k per sample.
+        """E_{k, eps} ||eps - eps_phi(h_k, k, past, codes)||^2, one random k per sample (with
+        prediction "sample": ||x0 - x0_phi(...)||^2).
 
         frame_weight (B, w) (e.g. 0 for padded frames past an episode end) weights future frames.
         """
         x0 = self.to_target(past, future)
         b = x0.shape[0]
-        k = torch.randint(0, self.cfg.train_timesteps, (b,), device=x0.device)
+        k = self.draw_timesteps(b, x0.device)
         eps = torch.randn_like(x0)
         noisy = self.scheduler.add_noise(x0, eps, k)
-        err = (self.denoiser(noisy, k, past, codes) - eps) ** 2
+        goal = x0 if self.cfg.prediction == "sample" else eps
+        err = (self.denoiser(noisy, k, past, codes) - goal) ** 2
         if frame_weight is None:
             return err.mean()
         per_frame = err.flatten(3).mean(-1).mean(1)  # (B, w), averaged over views
@@ -197,6 +217,6 @@ class FutureBranch(nn.Module):
         x = randn_tensor(past.shape, generator=generator, device=past.device, dtype=past.dtype)
         for t in sched.timesteps:
             k = torch.full((past.shape[0],), int(t), device=past.device, dtype=torch.long)
-            eps = self.denoiser(x, k, past, codes)
-            x = sched.step(eps, t, x, generator=generator).prev_sample
+            out = self.denoiser(x, k, past, codes)
+            x = sched.step(out, t, x, generator=generator).prev_sample
         return self.from_target(past, x)

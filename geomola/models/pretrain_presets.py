@@ -81,6 +81,13 @@ class DiffusionConfig:
     # itself; the paper diffuses the future latents directly (False)
     residual: bool = False
     sampler: str = "ddpm"  # "ddpm" (ancestral) or "ddim" (deterministic, eta 0) at inference
+    # what the denoiser outputs and its loss is on: "epsilon" (the paper: the noise, MSE to it) or
+    # "sample" (the clean x0, MSE to it; with zero-initialised outputs a residual branch then
+    # starts at "nothing moves" instead of at noise)
+    prediction: str = "epsilon"
+    # training noise levels k = floor(T * u ** (1 / timestep_power)), u ~ U(0, 1): 1 is DDPM's
+    # uniform draw; above 1 the draws lean towards pure noise, where sampling with few steps starts
+    timestep_power: float = 1.0
 
 
 @dataclass
@@ -125,7 +132,11 @@ def _tiny() -> LatentModelConfig:
     """CPU / CI scale: 64x64 frames, 0.7M-parameter VAEs, small transformers, 100 DDPM steps.
 
     The cosine schedule reaches pure noise in 100 steps (DDPM's linear 1e-4..0.02 does not: it
-    would leave 60 % of the signal at the last step).
+    would leave 60 % of the signal at the last step). Measured on the real RLBench sample (see the
+    README), a denoiser that predicts the clean residual from 4x4-latent patches, trained on noise
+    levels leaning towards pure noise and sampled with 2 DDIM steps, beats copy-the-last-frame
+    within a few thousand CPU steps; epsilon prediction over 2x2 patches sampled with 20 steps
+    did not (worse than copying the last frame after 1500 steps).
     """
     return LatentModelConfig(
         image_size=(64, 64), window=2,
@@ -133,9 +144,10 @@ def _tiny() -> LatentModelConfig:
                       norm_num_groups=8, kl_weight=1e-4),
         encoder=EncoderConfig(patch_size=8, hidden=128, depth=2, heads=4, mlp_ratio=2.0),
         codebook=CodebookConfig(replace_schedule=((200, 10), (1000, 50), (3000, 200))),
-        diffusion=DiffusionConfig(hidden=128, depth=3, heads=4, mlp_ratio=2.0, latent_patch=2,
-                                  train_timesteps=100, inference_steps=20,
-                                  beta_schedule="squaredcos_cap_v2", residual=True),
+        diffusion=DiffusionConfig(hidden=128, depth=3, heads=4, mlp_ratio=2.0, latent_patch=4,
+                                  train_timesteps=100, inference_steps=2, sampler="ddim",
+                                  beta_schedule="squaredcos_cap_v2", residual=True,
+                                  prediction="sample", timestep_power=3.0),
         text=TextConfig(dim=64, depth=1, heads=4, max_len=24),
     )
 

@@ -6,7 +6,7 @@ the recorder's), then until success (reward 4) or the step limit:
 1. render the camera and build the observation a dataset frame holds (`observe`): RGB, the
    world-frame pointmap back-projected from depth with the camera's calibration (NaN where
    nothing was hit), intrinsics, camera-to-world extrinsics, the end-effector state (2, 8) =
-   xyz, quaternion xyzw, gripper 1 open ... 0 closed, and the task's instruction;
+   xyz, quaternion xyzw, gripper command 1 open / 0 closed, and the task's instruction;
 2. `policy.act(observation)` returns the next keypose (2, 8) or a trajectory (H, 2, 8) to it
    (an array, or a dict of position / rotation / gripper, see `as_targets`);
 3. the prediction is turned into 50 Hz mocap targets (`plan_targets`): linear in position and
@@ -35,6 +35,7 @@ from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache
 from geomola.geometry.rotations import quat_angle_xyzw, quat_normalize, quat_slerp_xyzw
 from geomola.sim.aloha_env import AlohaSimEnv, task_spec
+from geomola.pipelines.aloha import GRIPPER_OPEN_COMMAND
 
 SUCCESS_REWARD = 4
 STAGES = tuple(range(SUCCESS_REWARD + 1))
@@ -55,17 +56,16 @@ class Execution:
     """How a prediction becomes 50 Hz mocap targets: speed limits, a minimum hold, gripper commands.
 
     `gripper_threshold`: a predicted gripper above it is commanded fully open (1), else closed (0);
-    None passes the prediction through. The dataset's gripper is ALOHA's *measured* opening
-    (qpos), not the command: holding the cube reads 0.5-0.65 and open reads 0.93-0.97 in the
-    recorded demos, so commanding the prediction itself would open the fingers to the cube's
-    width and never squeeze it. 0.8 separates "open" from "closed on something".
+    None passes the prediction through. The dataset's gripper is ALOHA's commanded gripper made
+    binary (open when the command is above 0.5, see the ALOHA converter), so the prediction is a
+    probability of "open" and 0.5 splits it.
     """
 
     max_step_m: float = 0.005  # metres per control step (25 cm/s)
     max_step_deg: float = 2.0  # degrees per control step
     max_step_gripper: float = 0.05  # normalised opening per control step (20 steps open -> closed)
     min_steps: int = 15  # at least this many control steps per act() (a hold after short moves)
-    gripper_threshold: float | None = 0.8
+    gripper_threshold: float | None = 0.5
 
     def __post_init__(self) -> None:
         """Positive limits only."""
@@ -97,7 +97,9 @@ def observe(env: AlohaSimEnv, instruction: str, rays: RayCache | None = None) ->
     c2w = env.camera_to_world().astype(np.float32)
     pointmap = (rays or RayCache()).backproject(depth, K, c2w)  # 0 depth (nothing hit) -> NaN
     state = env.ee_state().astype(np.float32)
-    state[:, 7] = np.clip(state[:, 7], 0.0, 1.0)  # as the converter stores the gripper
+    # as the converter stores the gripper: the command in effect, open when above 0.5 (the
+    # measured opening stays in env.ee_state)
+    state[:, 7] = (np.asarray(env.gripper_command) > GRIPPER_OPEN_COMMAND).astype(np.float32)
     cam = env.camera
     return {
         "rgb": {cam: rgb},

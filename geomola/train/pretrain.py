@@ -92,11 +92,11 @@ _VAE_TRAIN = {  # VAE stage loop settings per preset (the paper fine-tunes "for 
 }
 _LATENT_TRAIN = {  # stage latents loop overrides of the shared per-benchmark settings
     "tiny": dict(optim=dict(lr=1e-3, schedule="cosine", warmup_steps=20),
-                 train=dict(batch_size=8, steps=400, epochs=None, log_every=20, ckpt_every=400, val_every=0,
+                 train=dict(batch_size=8, steps=2000, epochs=None, log_every=100, ckpt_every=2000, val_every=0,
                             keep_last=1)),
 }
 _OPTIONS = {  # tiny: a short RGB VAE (it only seeds the pointmap VAE), 4-frame stride, cached latents
-    "tiny": dict(rgb_vae_steps=300, stride=4, cache_latents=True),
+    "tiny": dict(rgb_vae_steps=200, stride=4, cache_latents=True),
 }
 
 

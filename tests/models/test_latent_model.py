@@ -242,8 +242,10 @@ def test_config_round_trip_and_presets():
 def test_preset_noise_schedules_reach_pure_noise(name):
     from geomola.models.future_diffusion import make_scheduler
 
-    sched = make_scheduler(get_preset(name).diffusion)
-    assert sched.config.clip_sample is False and sched.config.prediction_type == "epsilon"
+    cfg = get_preset(name).diffusion
+    sched = make_scheduler(cfg)
+    assert sched.config.clip_sample is False and sched.config.prediction_type == cfg.prediction
+    assert cfg.prediction == ("sample" if name == "tiny" else "epsilon")  # the paper's, beyond tiny
     assert sched.alphas_cumprod[-1].item() < 0.01  # sampling starts from N(0, I): x_T must be noise
 
 
@@ -285,3 +287,58 @@ def test_ddim_sampler_option():
     cfg.diffusion.sampler = "euler"
     with pytest.raises(ValueError, match="sampler"):
         LatentModel.from_config(cfg).predict_future(batch, steps=2)
+
+
+def _branch(**changes):
+    """A small FutureBranch (2 latent channels, 4x4 latents, window 2) of a DiffusionConfig."""
+    from geomola.models.future_diffusion import FutureBranch
+
+    cfg = DiffusionConfig(hidden=16, depth=1, heads=2, latent_patch=2, train_timesteps=20, **changes)
+    return FutureBranch(cfg, latent_channels=2, latent_size=(4, 4), window=2, n_views=1, code_dim=4, n_codes=2)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_untrained_denoiser_loss_is_the_mean_square_of_its_target(prediction):
+    """Zero-initialised outputs predict 0: the first loss is E[eps^2] (epsilon) or E[x0^2] (sample)."""
+    br = _branch(prediction=prediction)
+    past, future = torch.randn(4, 1, 2, 2, 4, 4), 3.0 * torch.randn(4, 1, 2, 2, 4, 4)
+    codes = torch.randn(4, 2, 4)
+    torch.manual_seed(5)
+    loss = br.loss(past, future, codes)
+    torch.manual_seed(5)
+    torch.randint(0, 20, (4,))  # the same draws as the loss: steps, then the noise
+    eps = torch.randn_like(future)
+    expected = (future ** 2).mean() if prediction == "sample" else (eps ** 2).mean()
+    torch.testing.assert_close(loss, expected)
+
+
+def test_untrained_residual_sample_predictor_says_nothing_moves():
+    """x0 = 0 from every DDIM step: the sampled future is exactly the last past frame."""
+    br = _branch(prediction="sample", residual=True, sampler="ddim").eval()
+    br.target_scale.fill_(2.0)
+    past = torch.randn(3, 1, 2, 2, 4, 4)
+    out = br.sample(past, torch.randn(3, 2, 4), steps=2, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out, past[:, :, -1:].expand_as(out))
+
+
+def test_sampling_starts_from_pure_noise_for_any_step_count():
+    from geomola.models.future_diffusion import make_sampler
+
+    br = _branch(sampler="ddim")
+    for steps, first in ((1, 19), (2, 19), (4, 19)):
+        sched = make_sampler(br.cfg, br.scheduler)
+        sched.set_timesteps(steps)
+        assert int(sched.timesteps[0]) == first and len(sched.timesteps) == steps
+
+
+def test_timestep_power_leans_training_noise_towards_pure_noise():
+    torch.manual_seed(0)
+    uniform = _branch().draw_timesteps(40_000, torch.device("cpu")).float()
+    leaning = _branch(timestep_power=3.0).draw_timesteps(40_000, torch.device("cpu")).float()
+    assert uniform.min() == 0 and uniform.max() == 19 and leaning.min() >= 0 and leaning.max() == 19
+    assert uniform.mean().item() == pytest.approx(9.5, abs=0.1)  # (T - 1) / 2
+    assert leaning.mean().item() == pytest.approx(20 * 3 / 4 - 0.5, abs=0.1)  # E[floor(T u^(1/3))]
+    with pytest.raises(ValueError, match="timestep_power"):
+        _branch(timestep_power=0.0)
+    with pytest.raises(ValueError, match="prediction"):
+        _branch(prediction="v_prediction")

@@ -103,11 +103,11 @@ def test_plan_targets_chains_skips_the_start_and_holds():
 
 def test_gripper_commands_are_thresholded():
     targets = np.zeros((3, 2, 8))
-    targets[:, :, 7] = [[0.1, 0.61], [0.79, 0.81], [0.95, 1.0]]
+    targets[:, :, 7] = [[0.1, 0.49], [0.51, 0.81], [0.5, 1.0]]
     cmd = Execution().commands(targets)
-    np.testing.assert_array_equal(cmd[..., 7], [[0, 0], [0, 1], [1, 1]])  # holding the cube reads ~0.6
+    np.testing.assert_array_equal(cmd[..., 7], [[0, 0], [1, 1], [0, 1]])  # open: a probability above 0.5
     np.testing.assert_array_equal(Execution(gripper_threshold=None).commands(targets), targets)
-    assert targets[1, 1, 7] == 0.81  # the input is left alone
+    assert targets[1, 0, 7] == 0.51  # the input is left alone
 
 
 def test_as_targets_accepts_arrays_and_dicts():
@@ -151,6 +151,16 @@ def test_observation_is_a_dataset_frame(env):
     near = np.linalg.norm(pm[..., :2] - cube[:2], axis=-1) < 0.008
     top = 2 * env.geom_half_size("red_box")[2]
     assert np.nanmax(pm[near][:, 2]) == pytest.approx(top, abs=0.01)
+
+
+def test_observed_gripper_is_the_binary_command_like_the_dataset(env):
+    env.reset(3)
+    target = env.mocap_target()
+    target[:, 7] = [0.7, 0.3]  # right arm commanded mostly open, left mostly closed
+    env.step(target)
+    obs = observe(env, "hand it over")
+    np.testing.assert_array_equal(obs["ee_state"][:, 7], [1.0, 0.0])
+    np.testing.assert_array_equal(obs["gripper"], [1.0, 0.0])
 
 
 def test_scripted_keyposes_reach_success_and_stay_in_the_loop(env):

@@ -1,12 +1,14 @@
 """Closed-loop success in the ALOHA sim, with and without motion latents, for a fixed CPU budget.
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
-                                   [--pretrain-steps 300] [--size 64x64] [--json FILE]
+                                   [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
+                                   [--policy-batch 8] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
 3. pretrain the `tiny` motion-latent model (`--pretrain-steps` steps for each VAE and the latents);
-4. train the `tiny` policy twice, with motion latents and without (`--no-latents`), each for
+4. train the `tiny` policy (at `--policy-image-size`, batch `--policy-batch`) twice, with motion
+   latents and without (`--no-latents`), each for
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
    measures the step time, then the run is resumed to fill the budget (set-up time counts);
 5. roll each policy out on `--episodes` episodes with seeds from 100000 (never recorded), and print
@@ -82,7 +84,8 @@ def training_rate(out: Path) -> float:
     return float(train[-1]["samples_per_s"]) / batch
 
 
-def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: float, first_steps: int = 50) -> dict:
+def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: float, overrides: dict,
+                     first_steps: int = 50) -> dict:
     """Train the tiny policy for about `budget_s` seconds of wall time (set-up included), by resuming.
 
     A first short run measures the training rate (steps/s, from metrics.jsonl) and the set-up time
@@ -92,7 +95,7 @@ def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: floa
     from geomola.train.policy import run_train_policy
 
     log = lambda m: print(m, flush=True)  # noqa: E731
-    values = {"train.epochs": None, "train.ckpt_every": 1_000_000, "train.log_every": 25}
+    values = {"train.epochs": None, "train.ckpt_every": 1_000_000, "train.log_every": 25, **overrides}
     if latents is None:
         values["model.no_latents"] = True
     t0 = time.perf_counter()
@@ -137,6 +140,9 @@ def main() -> None:
     ap.add_argument("--size", default="64x64", help="recorded image size HxW")
     ap.add_argument("--max-steps", type=int, default=600, help="control steps per rollout episode")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (2 spin badly on a loaded 2-core machine)")
+    ap.add_argument("--policy-image-size", type=int, default=64,
+                    help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token")
+    ap.add_argument("--policy-batch", type=int, default=8)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
@@ -152,11 +158,13 @@ def main() -> None:
     figures: dict = {"setup": {**info, "pretrain_s": pre_s, "pretrain_steps": args.pretrain_steps,
                                "budget_minutes": args.budget_minutes, "threads": args.threads,
                                "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1]}}
+    policy_overrides = {"model.image_size": args.policy_image_size, "train.batch_size": args.policy_batch}
+    figures["setup"]["policy_overrides"] = policy_overrides
     summaries = {}
     for name, lat in (("with-latents", latents), ("no-latents", None)):
         out = args.work / f"policy-{name}"
         if not (out / "config.yaml").is_file() or not any(out.glob("checkpoints/*")):
-            figures[name] = {"training": train_for_budget(data, out, lat, 60 * args.budget_minutes)}
+            figures[name] = {"training": train_for_budget(data, out, lat, 60 * args.budget_minutes, policy_overrides)}
         else:
             figures[name] = {"training": "reused"}
         t0 = time.perf_counter()

@@ -40,9 +40,9 @@ from geomola.errors import ConfigError
 from geomola.sim.aloha_env import DT, AlohaSimEnv, task_spec
 from geomola.sim.calibration import AlohaCalibration, CameraCalibration
 from geomola.sim.scripted import scripted_policy
+from geomola.sim.stages import SUCCESS_REWARD, stage_counts, success_rate
 
 CONTROL_HZ = round(1.0 / DT)  # 50
-SUCCESS_REWARD = 4
 
 
 def parse_size(size: str) -> tuple[int, int]:
@@ -199,12 +199,12 @@ class RecordSummary:
     @property
     def success_rate(self) -> float:
         """Fraction of attempted episodes that reached reward 4."""
-        return sum(r.success for r in self.results) / max(1, len(self.results))
+        return success_rate(r.max_reward for r in self.results)
 
     @property
     def stages(self) -> dict[int, int]:
         """How many attempts reached each best reward stage 0-4."""
-        return {k: sum(r.max_reward == k for r in self.results) for k in range(SUCCESS_REWARD + 1)}
+        return stage_counts(r.max_reward for r in self.results)
 
     @property
     def written(self) -> list[Path]:

@@ -35,10 +35,9 @@ from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache
 from geomola.geometry.rotations import quat_angle_xyzw, quat_normalize, quat_slerp_xyzw
 from geomola.sim.aloha_env import AlohaSimEnv, task_spec
+from geomola.sim.stages import STAGES, SUCCESS_REWARD, stage_counts, success_rate
 from geomola.pipelines.aloha import GRIPPER_OPEN_COMMAND
 
-SUCCESS_REWARD = 4
-STAGES = tuple(range(SUCCESS_REWARD + 1))
 DEFAULT_SEED = 100_000  # far from the recorder's seeds 0, 1, ... so rollouts see unseen object poses
 DEFAULT_MAX_STEPS = 600  # 12 s of 50 Hz control; the scripted demos take 400 steps
 VIDEO_FORMATS = ("mp4", "gif")
@@ -246,12 +245,12 @@ class RolloutSummary:
     @property
     def success_rate(self) -> float:
         """Fraction of episodes that reached reward 4."""
-        return sum(e.success for e in self.episodes) / max(1, len(self.episodes))
+        return success_rate(e.max_reward for e in self.episodes)
 
     @property
     def stages(self) -> dict[int, int]:
         """Episodes per best reward stage 0-4."""
-        return {k: sum(e.max_reward == k for e in self.episodes) for k in STAGES}
+        return stage_counts(e.max_reward for e in self.episodes)
 
     def at_least(self, stage: int) -> float:
         """Fraction of episodes whose best stage is at least `stage` (2 = lifted by the right arm)."""

@@ -2,12 +2,13 @@
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--json FILE]
+                                   [--policy-batch 8] [--dense-stride 0] [--fps-ratio 0.5] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
 3. pretrain the `tiny` motion-latent model (`--pretrain-steps` steps for each VAE and the latents);
-4. train the `tiny` policy (at `--policy-image-size`, batch `--policy-batch`) twice, with motion
+4. train the `tiny` policy (at `--policy-image-size`, batch `--policy-batch`, keeping `--fps-ratio`
+   of the scene tokens, on keyframes plus every `--dense-stride`-th frame between them) twice, with motion
    latents and without (`--no-latents`), each for
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
    measures the step time, then the run is resumed to fill the budget (set-up time counts);
@@ -143,6 +144,9 @@ def main() -> None:
     ap.add_argument("--policy-image-size", type=int, default=64,
                     help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token")
     ap.add_argument("--policy-batch", type=int, default=8)
+    ap.add_argument("--dense-stride", type=int, default=0,
+                    help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only)")
+    ap.add_argument("--fps-ratio", type=float, default=0.5, help="share of scene tokens the policy keeps (model.fps_ratio)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
@@ -158,7 +162,8 @@ def main() -> None:
     figures: dict = {"setup": {**info, "pretrain_s": pre_s, "pretrain_steps": args.pretrain_steps,
                                "budget_minutes": args.budget_minutes, "threads": args.threads,
                                "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1]}}
-    policy_overrides = {"model.image_size": args.policy_image_size, "train.batch_size": args.policy_batch}
+    policy_overrides = {"model.image_size": args.policy_image_size, "train.batch_size": args.policy_batch,
+                        "options.dense_stride": args.dense_stride, "model.fps_ratio": args.fps_ratio}
     figures["setup"]["policy_overrides"] = policy_overrides
     summaries = {}
     for name, lat in (("with-latents", latents), ("no-latents", None)):

@@ -1,7 +1,7 @@
 """Keypose samples for the policy: (observation, proprioception, keypose history) -> target.
 
-As in 3D Diffuser Actor, the observations are the start frame and every keypose but the last,
-and the target is the next keypose. In keypose mode the target is that pose (horizon 1); in
+As in 3D Diffuser Actor, the observations are the start frame and every keypose but the last
+(optionally also every few frames in between, `dense_stride`), and the target is the next keypose. In keypose mode the target is that pose (horizon 1); in
 trajectory mode it is the path from the current frame to the next keypose resampled to the
 horizon (cubic in position, slerp in rotation, step in gripper), both ends included.
 """
@@ -31,11 +31,21 @@ class SampleRef:
     history: tuple[int, ...]
 
 
-def keypose_pairs(keyposes: Sequence[int], length: int) -> list[tuple[int, int]]:
-    """(observed frame, next keypose) pairs: the start frame and each keypose but the last as observations."""
+def keypose_pairs(keyposes: Sequence[int], length: int, dense_stride: int = 0) -> list[tuple[int, int]]:
+    """(observed frame, next keypose) pairs: the start frame and each keypose but the last as observations.
+
+    dense_stride > 0 also observes every dense_stride-th frame inside each segment (same target):
+    more arm states per keypose than 3D Diffuser Actor's keyframes alone, for small demo sets.
+    """
+    if dense_stride < 0:
+        raise ConfigError(f"dense_stride must be >= 0, got {dense_stride}")
     keys = sorted({int(k) for k in keyposes if 0 <= int(k) < length})
     points = sorted({0, *keys})
-    return [(a, b) for a, b in zip(points[:-1], points[1:])]
+    pairs = []
+    for a, b in zip(points[:-1], points[1:]):
+        observed = range(a, b, dense_stride) if dense_stride else (a,)
+        pairs.extend((f, b) for f in observed)
+    return pairs
 
 
 def resize_views(rgb: np.ndarray, pointmap: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -75,6 +85,7 @@ class KeyposeSampleDataset(TorchDataset):
         mode: str = "keypose",
         horizon: int = 20,
         history: int = 3,
+        dense_stride: int = 0,
         cameras: Sequence[str] | None = None,
         image_size: int | None = None,
         augment: bool = False,
@@ -101,7 +112,7 @@ class KeyposeSampleDataset(TorchDataset):
         for e in self.episodes:
             rec = ds.episodes[e]
             keys = sorted(int(k) for k in rec.keyposes)
-            for frame, target in keypose_pairs(keys, rec.length):
+            for frame, target in keypose_pairs(keys, rec.length, dense_stride):
                 past = tuple(k for k in keys if k < frame)[-self.history :] if self.history else ()
                 self.samples.append(SampleRef(e, frame, target, past))
         self._states: dict[int, np.ndarray] = {}

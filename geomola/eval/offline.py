@@ -101,7 +101,7 @@ def evaluation_samples(policy: Any, ds: Any, which: str = "val", show_progress: 
 
     cfg = policy.cfg
     episodes = select_episodes(len(ds), which, cfg.data.val_episodes, cfg.data.val_seed)
-    samples = sample_dataset(cfg, ds, episodes, augment=False)
+    samples = sample_dataset(cfg, ds, episodes, augment=False, keyframes_only=True)
     if policy.latent_run is None:
         return samples
     return WithLatentCodes(samples, latent_codes(policy.latent_run, ds, episodes, show_progress))

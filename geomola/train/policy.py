@@ -36,6 +36,7 @@ class PolicyOptions(Section):
     cameras: list[str] | None = Field(None, description="camera names (default: the dataset's first n_cameras)")
     augment: bool = Field(True, description="random rescale-and-crop of RGB and pointmap together")
     scale_range: tuple[float, float] = (0.75, 1.25)
+    dense_stride: int = Field(0, ge=0, description="also observe every N-th frame between keyposes (0: keyframes only, as 3D Diffuser Actor)")
     eval_sampler: str = Field("ddim", description="default sampler of `geomola evaluate`: ddpm or ddim")
     eval_steps: int | None = Field(10, description="default sampling steps of `geomola evaluate` (None: all)")
 
@@ -89,11 +90,15 @@ def policy_cameras(cfg: PolicyRunConfig, ds: Any) -> list[str]:
     return cams
 
 
-def sample_dataset(cfg: PolicyRunConfig, ds: Any, episodes: Sequence[int], augment: bool) -> KeyposeSampleDataset:
-    """Keypose samples of `episodes` as the run's model and options describe them."""
+def sample_dataset(cfg: PolicyRunConfig, ds: Any, episodes: Sequence[int], augment: bool,
+                   keyframes_only: bool = False) -> KeyposeSampleDataset:
+    """Keypose samples of `episodes` as the run's model and options describe them (keyframes_only:
+    without the dense in-between observations, so that held-out figures compare across runs)."""
     m = cfg.model
+    dense = 0 if keyframes_only else cfg.options.dense_stride
     return KeyposeSampleDataset(
-        ds, episodes, mode=m.mode, horizon=m.horizon, history=m.history, cameras=policy_cameras(cfg, ds),
+        ds, episodes, mode=m.mode, horizon=m.horizon, history=m.history, dense_stride=dense,
+        cameras=policy_cameras(cfg, ds),
         image_size=m.image_size, augment=augment, scale_range=tuple(cfg.options.scale_range),
     )
 
@@ -172,7 +177,7 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
         train_set, val_set = policy_streams(cfg, ds)
     else:
         train_set = sample_dataset(cfg, ds, train_eps, augment=cfg.options.augment)
-        val_set = sample_dataset(cfg, ds, val_eps, augment=False) if val_eps else None
+        val_set = sample_dataset(cfg, ds, val_eps, augment=False, keyframes_only=True) if val_eps else None
     policy = build_policy(cfg)
     if run is not None:
         policy.set_codebook(run.model.nsvq.codebook)

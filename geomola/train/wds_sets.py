@@ -46,7 +46,8 @@ def policy_spec(cfg: Any, run: Any | None) -> dict[str, Any]:
     """The policy config values (after `fill_from_dataset`) and latent run that decide the exported samples."""
     m = cfg.model
     return {"cameras": list(cfg.options.cameras or []), "image_size": int(m.image_size), "mode": m.mode,
-            "horizon": int(m.horizon), "history": int(m.history), "val_episodes": cfg.data.val_episodes,
+            "horizon": int(m.horizon), "history": int(m.history), "dense_stride": int(cfg.options.dense_stride),
+            "val_episodes": cfg.data.val_episodes,
             "val_seed": cfg.data.val_seed, "latents": codebook_id(run)}
 
 
@@ -93,7 +94,7 @@ def policy_sets(cfg: Any, ds: Any, latents: str | None = None) -> Sets:
     cfg = p.fill_from_dataset(cfg, ds, run)
     train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
     train = p.sample_dataset(cfg, ds, train_eps, augment=False)
-    val = p.sample_dataset(cfg, ds, val_eps, augment=False) if val_eps else None
+    val = p.sample_dataset(cfg, ds, val_eps, augment=False, keyframes_only=True) if val_eps else None
     if run is not None:
         codes = p.latent_codes(run, ds, sorted(set(train_eps) | set(val_eps)))
         train = p.WithLatentCodes(train, codes)

@@ -8,6 +8,7 @@ import torch
 from torch.utils.data import DataLoader
 
 import geomola
+from geomola.errors import ConfigError
 from geomola.data.keypose_samples import KeyposeSampleDataset, keypose_pairs, rescale_crop
 
 
@@ -17,15 +18,25 @@ def test_keypose_pairs_start_frame_then_each_keypose():
     assert keypose_pairs([], 6) == []
 
 
+def test_dense_pairs_observe_every_nth_frame_of_each_segment():
+    assert keypose_pairs([3, 7, 11], 12, dense_stride=2) == [(0, 3), (2, 3), (3, 7), (5, 7), (7, 11), (9, 11)]
+    assert keypose_pairs([3, 7, 11], 12, dense_stride=0) == keypose_pairs([3, 7, 11], 12)
+    with pytest.raises(ConfigError, match="dense_stride"):
+        keypose_pairs([3], 5, dense_stride=-1)
+
+
 @pytest.fixture(scope="module")
 def ds(synthetic_dataset):
     return geomola.open_dataset(synthetic_dataset)
 
 
-def test_keypose_mode_targets_are_the_next_keypose(ds):
-    data = KeyposeSampleDataset(ds, mode="keypose", history=3)
-    n_expected = sum(len(keypose_pairs(r.keyposes, r.length)) for r in ds.episodes)
+@pytest.mark.parametrize("dense_stride", [0, 2])
+def test_keypose_mode_targets_are_the_next_keypose(ds, dense_stride):
+    data = KeyposeSampleDataset(ds, mode="keypose", history=3, dense_stride=dense_stride)
+    n_expected = sum(len(keypose_pairs(r.keyposes, r.length, dense_stride)) for r in ds.episodes)
     assert len(data) == n_expected > 0
+    if dense_stride:
+        assert n_expected > sum(len(keypose_pairs(r.keyposes, r.length)) for r in ds.episodes)
     for i in range(len(data)):
         s = data[i]
         states = ds.episode(s["episode"])["ee_state"]

@@ -9,8 +9,8 @@ the recorder's), then until success (reward 4) or the step limit:
    xyz, quaternion xyzw, gripper command 1 open / 0 closed, and the task's instruction;
 2. `policy.act(observation)` returns the next keypose (2, 8) or a trajectory (H, 2, 8) to it
    (an array, or a dict of position / rotation / gripper, see `as_targets`);
-3. the prediction is turned into 50 Hz mocap targets (`plan_targets`): linear in position and
-   gripper, slerp in orientation, from the target being commanded now, with enough control
+3. the prediction is turned into 50 Hz mocap targets (`plan_targets`): linear in position,
+   slerp in orientation, from the target being commanded now, then the gripper at the reached pose, with enough control
    steps per segment to respect a speed limit (`Execution`), and held at the end for at least
    `Execution.min_steps` steps so that the grippers finish closing;
 4. the targets are stepped through the physics, recording the reward of every step.
@@ -172,12 +172,18 @@ def interpolate(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
 
 def plan_targets(current: np.ndarray, waypoints: np.ndarray, execution: Execution = Execution()) -> np.ndarray:
     """(N, A, 8) control-step targets through `waypoints` (H, A, 8) from the `current` targets (A, 8),
-    padded by holding the last waypoint up to `execution.min_steps` steps."""
+    padded by holding the last waypoint up to `execution.min_steps` steps.
+
+    Each waypoint is reached with the gripper as commanded before, and its gripper command follows
+    at the reached pose: a keypose's gripper is the command right after it (the converter's
+    definition), so closing while descending onto the cube would land the fingers on its top."""
     pieces, prev = [], np.asarray(current, dtype=np.float64)
     for wp in waypoints:
-        if np.allclose(wp, prev, atol=1e-9):
-            continue  # a trajectory that starts where the arm is commanded now
-        pieces.append(interpolate(prev, wp, segment_steps(prev, wp, execution)))
+        moved = np.array(wp, dtype=np.float64, copy=True)
+        moved[:, 7] = prev[:, 7]  # move with the gripper as it is, then open or close it there
+        for a, b in ((prev, moved), (moved, wp)):
+            if not np.allclose(a, b, atol=1e-9):  # e.g. a trajectory that starts where the arm is now
+                pieces.append(interpolate(a, b, segment_steps(a, b, execution)))
         prev = wp
     plan = np.concatenate(pieces) if pieces else np.empty((0,) + prev.shape)
     if len(plan) < execution.min_steps:

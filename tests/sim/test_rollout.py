@@ -101,6 +101,20 @@ def test_plan_targets_chains_skips_the_start_and_holds():
     assert len(plan_targets(cur, cur[None], t)) == 8  # "stay": a hold of min_steps
 
 
+def test_the_gripper_acts_at_the_reached_pose_not_on_the_way():
+    t = Execution(max_step_m=0.1, max_step_deg=90.0, max_step_gripper=0.5, min_steps=1)
+    cur = np.stack([_pose([0, 0, 0.3], 0, 1.0)] * 2)  # both open
+    grasp = cur.copy()
+    grasp[:, 2] = 0.0  # 30 cm down: 3 steps
+    grasp[1, 7] = 0.0  # and close the second gripper: 2 more steps, at the bottom
+    plan = plan_targets(cur, grasp[None], t)
+    assert len(plan) == 5
+    np.testing.assert_allclose(plan[:3, :, 2], [[0.2, 0.2], [0.1, 0.1], [0.0, 0.0]], atol=1e-12)
+    np.testing.assert_array_equal(plan[:3, :, 7], np.ones((3, 2)))  # still open while descending
+    np.testing.assert_allclose(plan[3:, 1, 7], [0.5, 0.0])
+    np.testing.assert_allclose(plan[3:, :, :7], np.repeat(grasp[None, :, :7], 2, axis=0))
+
+
 def test_gripper_commands_are_thresholded():
     targets = np.zeros((3, 2, 8))
     targets[:, :, 7] = [[0.1, 0.49], [0.51, 0.81], [0.5, 1.0]]

@@ -2,7 +2,7 @@
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--dense-stride 0] [--fps-ratio 0.5] [--json FILE]
+                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
@@ -144,9 +144,10 @@ def main() -> None:
     ap.add_argument("--policy-image-size", type=int, default=64,
                     help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token")
     ap.add_argument("--policy-batch", type=int, default=8)
-    ap.add_argument("--dense-stride", type=int, default=0,
+    ap.add_argument("--dense-stride", type=int, default=10,
                     help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only)")
-    ap.add_argument("--fps-ratio", type=float, default=0.5, help="share of scene tokens the policy keeps (model.fps_ratio)")
+    ap.add_argument("--fps-ratio", type=float, default=1.0,
+                    help="share of scene tokens the policy keeps (model.fps_ratio; the tiny preset's 0.5 can drop the cube)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 

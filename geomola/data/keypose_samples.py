@@ -1,7 +1,8 @@
 """Keypose samples for the policy: (observation, proprioception, keypose history) -> target.
 
 As in 3D Diffuser Actor, the observations are the start frame and every keypose but the last
-(optionally also every few frames in between, `dense_stride`), and the target is the next keypose. In keypose mode the target is that pose (horizon 1); in
+(optionally also every few frames in between, `dense_stride`), and the target is the next
+keypose. In keypose mode the target is that pose (horizon 1); in
 trajectory mode it is the path from the current frame to the next keypose resampled to the
 horizon (cubic in position, slerp in rotation, step in gripper), both ends included.
 """

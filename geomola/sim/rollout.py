@@ -10,8 +10,9 @@ the recorder's), then until success (reward 4) or the step limit:
 2. `policy.act(observation)` returns the next keypose (2, 8) or a trajectory (H, 2, 8) to it
    (an array, or a dict of position / rotation / gripper, see `as_targets`);
 3. the prediction is turned into 50 Hz mocap targets (`plan_targets`): linear in position,
-   slerp in orientation, from the target being commanded now, then the gripper at the reached pose, with enough control
-   steps per segment to respect a speed limit (`Execution`), and held at the end for at least
+   slerp in orientation, from the target being commanded now, then the gripper at the reached
+   pose, with enough control steps per segment to respect a speed limit (`Execution`), and held
+   at the end for at least
    `Execution.min_steps` steps so that the grippers finish closing;
 4. the targets are stepped through the physics, recording the reward of every step.
 

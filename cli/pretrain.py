@@ -32,6 +32,7 @@ def pretrain(
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
     from geomola.errors import ConfigError
     from geomola.train.config import load_config, parse_override
+    from geomola.train.distributed import cleanup
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
     if evaluate is not None:
@@ -50,6 +51,7 @@ def pretrain(
         values["train.epochs"] = None
     cfg = load_config(f"pretrain/{preset}", config, values)
     run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
+    cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
 
 
 def register(app: typer.Typer) -> None:

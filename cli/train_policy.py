@@ -26,6 +26,7 @@ def train_policy(
 ) -> None:
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
     from geomola.train.config import CONFIG_NAME, load_config, load_run_config, parse_override
+    from geomola.train.distributed import cleanup
     from geomola.train.policy import run_train_policy
 
     values = dict(parse_override(o) for o in overrides)
@@ -41,6 +42,7 @@ def train_policy(
     else:
         cfg = load_config(f"policy/{preset}", config, values)
     result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
+    cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
     val = result.get("val") or {}
     console.print(f"policy trained to step {result['step']} -> {out}"
                   + (f"; validation loss {val['loss']:.4f}" if "loss" in val else ""))

@@ -5,6 +5,7 @@ Every helper also works in a plain single process (no process group): reductions
 
 from __future__ import annotations
 
+import gc
 import os
 from datetime import timedelta
 from typing import Any
@@ -64,8 +65,13 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800) -> torch.dev
 
 
 def cleanup() -> None:
-    """Leave the process group (safe to call when there is none)."""
+    """Leave the process group (safe to call when there is none).
+
+    Waits for every rank first: gloo aborts a process whose peer tears the group down mid-exchange.
+    """
     if is_distributed():
+        gc.collect()  # release DDP reducers that still hold the group before it goes
+        dist.barrier()
         dist.destroy_process_group()
 
 

@@ -148,29 +148,35 @@ class _EncVQ(torch.nn.Module):
         return out.quantized.pow(2).mean() + out.loss, out.indices
 
 
+def _ddp_step(rank: int, out_dir: str) -> None:
+    """One DDP step and one dead-code replacement on this rank; saves what the test compares."""
+    torch.manual_seed(0)  # same initial weights on every rank
+    model = _EncVQ()
+    ddp = torch.nn.parallel.DistributedDataParallel(model)
+    opt = torch.optim.SGD(ddp.parameters(), lr=0.1)
+    g = torch.Generator().manual_seed(100 + rank)  # different data per rank
+    x = torch.randn(5, 2, 6, generator=g) * (1 + rank)
+    loss, idx = ddp(x)
+    loss.backward()
+    opt.step()
+    vq = model.vq
+    local = torch.bincount(idx.reshape(-1), minlength=16).float()
+    usage = vq.usage.clone()
+    replaced = vq.replace_dead_codes(vq._last_inputs)  # each rank offers its own batch
+    torch.save({"codebook": vq.codebook.detach().clone(), "usage": usage, "total": vq.total_usage.clone(),
+                "local": local, "replaced": replaced, "after_usage": vq.usage.clone()},
+               f"{out_dir}/rank{rank}.pt")
+
+
 def _ddp_worker(rank: int, world: int, init: str, out_dir: str) -> None:
     import torch.distributed as dist
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
     try:
-        torch.manual_seed(0)  # same initial weights on every rank
-        model = _EncVQ()
-        ddp = torch.nn.parallel.DistributedDataParallel(model)
-        opt = torch.optim.SGD(ddp.parameters(), lr=0.1)
-        g = torch.Generator().manual_seed(100 + rank)  # different data per rank
-        x = torch.randn(5, 2, 6, generator=g) * (1 + rank)
-        loss, idx = ddp(x)
-        loss.backward()
-        opt.step()
-        vq = model.vq
-        local = torch.bincount(idx.reshape(-1), minlength=16).float()
-        usage = vq.usage.clone()
-        replaced = vq.replace_dead_codes(vq._last_inputs)  # each rank offers its own batch
-        torch.save({"codebook": vq.codebook.detach().clone(), "usage": usage, "total": vq.total_usage.clone(),
-                    "local": local, "replaced": replaced, "after_usage": vq.usage.clone()},
-                   f"{out_dir}/rank{rank}.pt")
+        _ddp_step(rank, out_dir)  # returns with the DDP wrapper, and its hold on the group, released
     finally:
+        dist.barrier()  # no rank tears gloo down while the other still talks to it
         dist.destroy_process_group()
 
 

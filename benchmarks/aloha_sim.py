@@ -2,7 +2,8 @@
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0] [--json FILE]
+                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0]
+                                   [--policies with-latents,no-latents] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
@@ -35,6 +36,9 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from geomola.sim.rollout import DEFAULT_SEED, RolloutSummary  # noqa: E402
+
+
+POLICIES = ("with-latents", "no-latents")
 
 
 def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[Path, dict]:
@@ -148,8 +152,14 @@ def main() -> None:
                     help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only)")
     ap.add_argument("--fps-ratio", type=float, default=1.0,
                     help="share of scene tokens the policy keeps (model.fps_ratio; the tiny preset's 0.5 can drop the cube)")
+    ap.add_argument("--policies", default="with-latents,no-latents",
+                    help="which policies to train and roll out (comma-separated); e.g. one per process, "
+                         "in parallel, once the shared recording and pretraining exist")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    chosen = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if not chosen or any(p not in POLICIES for p in chosen):
+        ap.error(f"--policies: choose from {', '.join(POLICIES)}, got {args.policies!r}")
 
     import torch
 
@@ -167,7 +177,8 @@ def main() -> None:
                         "options.dense_stride": args.dense_stride, "model.fps_ratio": args.fps_ratio}
     figures["setup"]["policy_overrides"] = policy_overrides
     summaries = {}
-    for name, lat in (("with-latents", latents), ("no-latents", None)):
+    for name in chosen:
+        lat = latents if name == "with-latents" else None
         out = args.work / f"policy-{name}"
         if not (out / "config.yaml").is_file() or not any(out.glob("checkpoints/*")):
             figures[name] = {"training": train_for_budget(data, out, lat, 60 * args.budget_minutes, policy_overrides)}

@@ -55,7 +55,8 @@ def rollout_aloha_sim(
     json_path: Annotated[Path, typer.Option("--json", help="JSON report (default POLICY/rollout-TASK.json)")] = None,
     sampler: Annotated[str, typer.Option(help="ddpm or ddim (default: the run's)")] = None,
     sample_steps: Annotated[int, typer.Option(help="denoising steps per action (default: the run's)")] = None,
-    gripper_threshold: Annotated[float, typer.Option(help="predicted gripper above it is commanded open, else closed")] = 0.8,
+    gripper_threshold: Annotated[float, typer.Option(help="predicted gripper above it is commanded open, else closed")] = 0.5,
+    settle_steps: Annotated[int, typer.Option(help="control steps to wait, at most, for the arms to arrive at each predicted pose (0: none)")] = 40,
     threads: Annotated[int, typer.Option(help="torch CPU threads")] = 1,
 ) -> None:
     """Roll a policy out in closed loop; print success and reward stages (0-4). Example:
@@ -66,7 +67,7 @@ def rollout_aloha_sim(
     from geomola.sim.rollout import Execution, load_policy, policy_env_settings, rollout
 
     torch.set_num_threads(max(1, threads))
-    execution = Execution(gripper_threshold=gripper_threshold)
+    execution = Execution(gripper_threshold=gripper_threshold, settle_max_steps=settle_steps)
     pol = load_policy(policy, sampler=sampler, steps=sample_steps)
     settings = policy_env_settings(pol)
     if camera is not None:

@@ -14,7 +14,8 @@ the recorder's), then until success (reward 4) or the step limit:
    pose, with enough control steps per segment to respect a speed limit (`Execution`), and held
    at the end for at least
    `Execution.min_steps` steps so that the grippers finish closing;
-4. the targets are stepped through the physics, recording the reward of every step.
+4. the targets are stepped through the physics, recording the reward of every step, and the last
+   one is held until the measured tools have arrived at the predicted positions (`execute`).
 
 The episode's figure is its best reward stage (0-4, gym-aloha's stages); success is stage 4.
 """
@@ -55,6 +56,13 @@ class ClosedLoopPolicy(Protocol):
 class Execution:
     """How a prediction becomes 50 Hz mocap targets: speed limits, a minimum hold, gripper commands.
 
+    The measured tool pose follows its mocap target with a lag (a time constant of about 40
+    control steps: 3-5 cm behind at the end of a fast move), while a prediction is a measured pose
+    (the dataset's ee_state, recorded at rest at keyposes): after the plan the last target is held
+    until every arm is within `settle_tolerance_m` of the predicted position, for at most
+    `settle_max_steps` steps (`settled`). Correcting the command by the error instead overshoots
+    with that lag.
+
     `gripper_threshold`: a predicted gripper above it is commanded fully open (1), else closed (0);
     None passes the prediction through. The dataset's gripper is ALOHA's commanded gripper made
     binary (open when the command is above 0.5, see the ALOHA converter), so the prediction is a
@@ -66,11 +74,15 @@ class Execution:
     max_step_gripper: float = 0.05  # normalised opening per control step (20 steps open -> closed)
     min_steps: int = 15  # at least this many control steps per act() (a hold after short moves)
     gripper_threshold: float | None = 0.5
+    settle_max_steps: int = 40  # hold the last target up to this long for the arm to arrive (0: no wait)
+    settle_tolerance_m: float = 0.01  # ... until every arm's measured position is this close to it
 
     def __post_init__(self) -> None:
         """Positive limits only."""
         if min(self.max_step_m, self.max_step_deg, self.max_step_gripper) <= 0 or self.min_steps < 1:
             raise ConfigError(f"Execution: limits must be positive and min_steps >= 1, got {self}")
+        if self.settle_max_steps < 0 or self.settle_tolerance_m <= 0:
+            raise ConfigError(f"Execution: settle_max_steps >= 0 and a positive settle_tolerance_m, got {self}")
         if self.gripper_threshold is not None and not 0.0 < self.gripper_threshold < 1.0:
             raise ConfigError(f"Execution: gripper_threshold must be in (0, 1) or None, got {self.gripper_threshold}")
 
@@ -190,6 +202,27 @@ def plan_targets(current: np.ndarray, waypoints: np.ndarray, execution: Executio
     if len(plan) < execution.min_steps:
         plan = np.concatenate([plan, np.repeat(prev[None], execution.min_steps - len(plan), axis=0)])
     return plan
+
+
+def settled(goal: np.ndarray, measured: np.ndarray, execution: Execution = Execution()) -> bool:
+    """Whether every arm's measured position (A, >=3) is within `execution.settle_tolerance_m` of the goal's."""
+    error = np.asarray(goal, np.float64)[:, :3] - np.asarray(measured, np.float64)[:, :3]
+    return float(np.linalg.norm(error, axis=-1).max()) < execution.settle_tolerance_m
+
+
+def execute(env: AlohaSimEnv, current: np.ndarray, predicted: np.ndarray, execution: Execution,
+            after_step: Callable[[int], bool]) -> np.ndarray:
+    """Step the physics through `plan_targets(current, predicted)`, then hold the last target until
+    the arms have arrived (see Execution); `after_step(reward)` is called after every control step
+    and returns True to stop. Returns the command in effect at the end (the start of the next plan)."""
+    for target in plan_targets(current, predicted, execution):
+        current = target
+        if after_step(env.step(target)):
+            return current
+    for _ in range(execution.settle_max_steps):
+        if settled(predicted[-1], env.ee_state(), execution) or after_step(env.step(current)):
+            break
+    return current
 
 
 # ---------------------------------------------------------------------- trained policies
@@ -325,21 +358,21 @@ def run_episode(env: AlohaSimEnv, policy: ClosedLoopPolicy, seed: int, instructi
     stride = max(1, round(50 / video_fps))
     current = env.mocap_target()
     best = final = calls = 0
+
+    def after_step(reward: int) -> bool:
+        nonlocal best, final
+        final, best = reward, max(best, reward)
+        if video is not None and env.steps % stride == 0:
+            frames.append(env.render()[0])
+        return best >= SUCCESS_REWARD or env.steps >= max_steps
+
     while env.steps < max_steps and best < SUCCESS_REWARD:
         obs = observe(env, instruction, rays)
         if video is not None and not frames:
             frames.append(obs["rgb"][env.camera])
         predicted = execution.commands(as_targets(policy.act(obs), n_arms=current.shape[0]))
-        plan = plan_targets(current, predicted, execution)
         calls += 1
-        for target in plan:
-            final = env.step(target)
-            best = max(best, final)
-            current = target
-            if video is not None and env.steps % stride == 0:
-                frames.append(env.render()[0])
-            if best >= SUCCESS_REWARD or env.steps >= max_steps:
-                break
+        current = execute(env, current, predicted, execution, after_step)
     path = None
     if video is not None:
         path = str(write_video(video, frames, video_fps))

@@ -5,9 +5,13 @@ xyzw quaternion, gripper 0 closed ... 1 open); between waypoints the position an
 interpolated linearly and the orientation by slerp. Orientations are absolute, in the mocap
 frame: the identity is the gripper horizontal, pointing at the other arm.
 
-transfer-cube: the right arm, tilted 60 degrees down, grasps the cube from above, lifts it to a
-meeting point in front of the two arms; the left arm, rolled 90 degrees so its fingers close
-vertically, takes the cube there; the right arm lets go and backs away.
+transfer-cube: both grippers open first, in place; the right arm, tilted 60 degrees down, stops
+8 cm above the cube, descends onto it vertically, grasps it and lifts it to a meeting point in
+front of the two arms; the left arm, rolled 90 degrees so its fingers close vertically, takes the
+cube there; the right arm lets go and backs away. The opening in place and the stop above the
+cube each give the converter's keypose heuristic (gripper changes, arm stops) a keypose, so that
+the straight line between consecutive keyposes stays on the demonstrated path (a keypose policy
+executes those lines).
 insertion: each arm grasps its object (left the socket, right the peg) from above and lifts
 it; at its re-plan steps (`InsertionPolicy.replan_steps`) the policy reads where the objects actually sit in the grippers
 and plans the meeting so that the peg's axis lines up with the socket's, then pushes it in.
@@ -115,6 +119,8 @@ class TransferCubePolicy(ScriptedPolicy):
     """Right arm picks the cube and hands it to the left arm at a meeting point."""
 
     meet = np.array([0.0, 0.5, 0.25])
+    open_steps = 20  # both grippers open in place at the start
+    pause_steps = 40  # the right arm rests this long 8 cm above the cube (10 steps did not settle it)
 
     def plan(self, start: np.ndarray) -> tuple[WaypointTrajectory, WaypointTrajectory]:
         """Waypoints from the cube's position at reset (it then drops onto the table)."""
@@ -122,14 +128,17 @@ class TransferCubePolicy(ScriptedPolicy):
         cube = env.object_pose("red_box_joint")[:3].copy()
         cube[2] = env.geom_half_size("red_box")[2]  # resting on the table (z = 0)
         grasp = cube + [0.0, 0.0, 0.015]
+        above = grasp + [0.0, 0.0, 0.08]
         m = self.meet
         q_r = axis_angle_quat((0, 1, 0), -60.0)
         q_l = axis_angle_quat((1, 0, 0), 90.0)
         right = WaypointTrajectory([
             _wp(0, start[1, :3], start[1, 3:], CLOSED),
-            _wp(90, grasp + [0, 0, 0.08], q_r, OPEN),
-            _wp(130, grasp, q_r, OPEN),
-            _wp(170, grasp, q_r, CLOSED),
+            _wp(self.open_steps, start[1, :3], start[1, 3:], OPEN),
+            _wp(70, above, q_r, OPEN),
+            _wp(70 + self.pause_steps, above, q_r, OPEN),  # long enough for the arm to come to rest
+            _wp(140, grasp, q_r, OPEN),
+            _wp(175, grasp, q_r, CLOSED),
             _wp(200, m + [0.05, 0, 0], q_r, CLOSED),
             _wp(220, m, q_r, CLOSED),
             _wp(290, m, q_r, CLOSED),
@@ -140,6 +149,7 @@ class TransferCubePolicy(ScriptedPolicy):
         left_at = m + [0.02, 0, -0.02]
         left = WaypointTrajectory([
             _wp(0, start[0, :3], start[0, 3:], CLOSED),
+            _wp(self.open_steps, start[0, :3], start[0, 3:], OPEN),
             _wp(100, m + [-0.1, 0, -0.02], q_l, OPEN),
             _wp(260, left_at, q_l, OPEN),
             _wp(290, left_at, q_l, CLOSED),

@@ -17,7 +17,7 @@ def test_replayed_keyposes_lift_the_cube_in_most_demos(tmp_path, gl_ok):
     from geomola.pipelines.driver import ConvertOptions, convert
     from geomola.sim.aloha_env import AlohaSimEnv
     from geomola.sim.recorder import record
-    from geomola.sim.rollout import Execution, plan_targets
+    from geomola.sim.rollout import Execution, execute
 
     raw = tmp_path / "raw" / "transfer-cube"
     record(raw, task="transfer-cube", episodes=6, seed=0, height=64, width=64, fps=25)
@@ -29,14 +29,18 @@ def test_replayed_keyposes_lift_the_cube_in_most_demos(tmp_path, gl_ok):
         for i, rec in enumerate(ds.episodes):
             states = ds.episode(i)["ee_state"].astype(np.float64)
             env.reset(int(Path(rec.source_path).stem.split("_")[1]))
-            current, reached = env.mocap_target(), 0
+            current, rewards = env.mocap_target(), [0]
+
+            def keep(reward: int) -> bool:
+                rewards.append(reward)
+                return False  # replay every keypose
+
             for k in rec.keyposes:
-                for target in plan_targets(current, states[k][None], Execution()):
-                    reached = max(reached, env.step(target))
-                    current = target
-            best.append(reached)
+                current = execute(env, current, states[k][None], Execution(), keep)
+            best.append(max(rewards))
     finally:
         env.close()
-    # measured best stages 1, 1, 4, 2, 1, 1: every replay reaches the cube, one hands it over; the
-    # execution that closed the gripper while descending gave 0, 2, 2, 2, 0, 0 (never a hand-over)
-    assert min(best) >= 1 and max(best) == 4, best
+    # measured best stages 4, 4, 4, 2, 4, 4: every replay lifts the cube, five hand it over. Before
+    # the demos paused above the cube and the execution waited for the arms to arrive: 1, 1, 4, 2,
+    # 1, 1; with the execution that also closed the gripper while descending: 0, 2, 2, 2, 0, 0
+    assert min(best) >= 2 and sum(b == 4 for b in best) >= 4, best

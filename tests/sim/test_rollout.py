@@ -10,16 +10,18 @@ import pytest
 pytest.importorskip("mujoco", reason="mujoco is not installed (pip install 'geomola[sim]')")
 pytest.importorskip("gym_aloha", reason="gym-aloha is not installed (pip install 'geomola[sim]')")
 
-from geomola.errors import InputError  # noqa: E402
+from geomola.errors import ConfigError, InputError  # noqa: E402
 from geomola.sim.rollout import (  # noqa: E402
     Execution,
     as_targets,
+    execute,
     interpolate,
     observe,
     plan_targets,
     rollout,
     run_episode,
     segment_steps,
+    settled,
 )
 from geomola.sim.scripted import TransferCubePolicy, axis_angle_quat  # noqa: E402
 
@@ -49,6 +51,10 @@ class ScriptedKeyposes:
         """The next scripted keypose (2, 8); the last one is repeated."""
         self.calls.append(observation)
         return self.keys[min(len(self.calls) - 1, len(self.keys) - 1)]
+
+
+# the scripted stand-in gives mocap commands, not measured poses: no waiting for arrival at them
+AS_COMMANDED = Execution(settle_max_steps=0)
 
 
 class DoNothing:
@@ -141,6 +147,19 @@ def test_as_targets_accepts_arrays_and_dicts():
         as_targets(bad)
 
 
+def test_settled_means_every_arm_within_the_tolerance():
+    goal = np.array([[0.1, 0.5, 0.2, 0, 0, 0, 1, 1.0], [-0.1, 0.5, 0.3, 0, 0, 0, 1, 0.0]])
+    measured = goal.copy()
+    measured[:, 3:] = 0.5  # orientation and gripper do not count
+    measured[0, :3] += [0.006, 0.0, -0.0079]  # 9.9 mm
+    assert settled(goal, measured)
+    measured[1, 2] += 0.0101  # the right arm 10.1 mm off
+    assert not settled(goal, measured)
+    assert settled(goal, measured, Execution(settle_tolerance_m=0.011))
+    with pytest.raises(ConfigError):
+        Execution(settle_max_steps=-1)
+
+
 @pytest.fixture(scope="module")
 def env(gl_ok):
     from geomola.sim.aloha_env import AlohaSimEnv
@@ -179,7 +198,7 @@ def test_observed_gripper_is_the_binary_command_like_the_dataset(env):
 
 def test_scripted_keyposes_reach_success_and_stay_in_the_loop(env):
     policy = ScriptedKeyposes(env)
-    out = run_episode(env, policy, seed=100_000, max_steps=400)
+    out = run_episode(env, policy, seed=100_000, max_steps=400, execution=AS_COMMANDED)
     assert out.success and out.max_reward == 4
     assert out.policy_calls == len(policy.calls) >= 5  # one observation per keypose
     assert out.steps < 400  # stops at success
@@ -187,15 +206,35 @@ def test_scripted_keyposes_reach_success_and_stay_in_the_loop(env):
     assert steps == sorted(steps) and steps[0] == 0
 
 
+def test_execute_waits_until_the_measured_tools_arrive(env):
+    errors, steps = {}, {}
+    for wait in (0, 40):
+        env.reset(5)
+        goal = env.ee_state().astype(np.float64)
+        goal[:, :3] += [[0.05, 0.0, -0.08], [-0.05, 0.02, -0.08]]  # both tools 8 cm down, sideways
+        rewards: list[int] = []
+
+        def keep(reward: int) -> bool:
+            rewards.append(reward)
+            return False  # never stop early
+
+        execute(env, env.mocap_target(), goal[None], Execution(settle_max_steps=wait), keep)
+        errors[wait] = np.linalg.norm(env.ee_state()[:, :3] - goal[:, :3], axis=-1).max()
+        steps[wait] = len(rewards)
+    # measured: 5.1 cm behind after the 23-step move; the 40-step wait is used up and halves it
+    assert steps[0] == 23 and errors[0] > 0.04, (steps, errors)
+    assert steps[40] == 63 and errors[40] < 0.6 * errors[0], (steps, errors)
+
+
 def test_doing_nothing_scores_zero(env):
-    out = run_episode(env, DoNothing(), seed=100_001, max_steps=120)
+    out = run_episode(env, DoNothing(), seed=100_001, max_steps=120, execution=AS_COMMANDED)
     assert out.max_reward == 0 and not out.success
     assert out.steps == 120 and out.policy_calls == 120 // Execution().min_steps
 
 
 def test_rollout_summary_json_and_video(tmp_path, env):
     summary = rollout(ScriptedKeyposes(env), episodes=2, seed=7, max_steps=300, video_dir=tmp_path / "v",
-                      video_format="gif", env=env)
+                      video_format="gif", env=env, execution=AS_COMMANDED)
     assert summary.success_rate == 1.0 and summary.stages == {0: 0, 1: 0, 2: 0, 3: 0, 4: 2}
     d = json.loads(summary.save(tmp_path / "r.json").read_text())
     assert d["success_rate"] == 1.0 and d["stages"]["4"] == 2 and len(d["per_episode"]) == 2

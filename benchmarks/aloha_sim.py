@@ -2,14 +2,15 @@
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0]
-                                   [--policies with-latents,no-latents] [--json FILE]
+                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0] [--rotary-scale 10]
+                                   [--policies with-latents,no-latents] [--set KEY=VALUE ...] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
 3. pretrain the `tiny` motion-latent model (`--pretrain-steps` steps for each VAE and the latents);
 4. train the `tiny` policy (at `--policy-image-size`, batch `--policy-batch`, keeping `--fps-ratio`
-   of the scene tokens, on keyframes plus every `--dense-stride`-th frame between them) twice, with motion
+   of the scene tokens, with the 3D rotary frequencies times `--rotary-scale`, on keyframes plus
+   every `--dense-stride`-th frame between them) twice, with motion
    latents and without (`--no-latents`), each for
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
    measures the step time, then the run is resumed to fill the budget (set-up time counts);
@@ -152,9 +153,14 @@ def main() -> None:
                     help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only)")
     ap.add_argument("--fps-ratio", type=float, default=1.0,
                     help="share of scene tokens the policy keeps (model.fps_ratio; the tiny preset's 0.5 can drop the cube)")
+    ap.add_argument("--rotary-scale", type=float, default=10.0,
+                    help="model.rotary_scale: the tiny preset's 1.0 turns 1 rad per normalised unit (about 25 cm "
+                         "here) at the highest frequency, too coarse to attend to a 4 cm cube")
     ap.add_argument("--policies", default="with-latents,no-latents",
                     help="which policies to train and roll out (comma-separated); e.g. one per process, "
                          "in parallel, once the shared recording and pretraining exist")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="another policy override, e.g. --set model.head_output=epsilon (repeatable)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     chosen = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -164,17 +170,22 @@ def main() -> None:
     import torch
 
     from geomola.sim.recorder import parse_size
+    from geomola.train.config import parse_override
 
     torch.set_num_threads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
     data, info = record_and_convert(args.work, args.demos, parse_size(args.size))
-    latents, pre_s = pretrain(args.work, data, args.pretrain_steps)
-    print(f"pretraining: {pre_s:.0f} s", flush=True)
+    latents, pre_s = None, 0.0
+    if "with-latents" in chosen:
+        latents, pre_s = pretrain(args.work, data, args.pretrain_steps)
+        print(f"pretraining: {pre_s:.0f} s", flush=True)
     figures: dict = {"setup": {**info, "pretrain_s": pre_s, "pretrain_steps": args.pretrain_steps,
                                "budget_minutes": args.budget_minutes, "threads": args.threads,
                                "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1]}}
     policy_overrides = {"model.image_size": args.policy_image_size, "train.batch_size": args.policy_batch,
-                        "options.dense_stride": args.dense_stride, "model.fps_ratio": args.fps_ratio}
+                        "options.dense_stride": args.dense_stride, "model.fps_ratio": args.fps_ratio,
+                        "model.rotary_scale": args.rotary_scale,
+                        **dict(parse_override(o) for o in args.overrides)}
     figures["setup"]["policy_overrides"] = policy_overrides
     summaries = {}
     for name in chosen:

@@ -40,6 +40,7 @@ def test_replayed_keyposes_lift_the_cube_in_most_demos(tmp_path, gl_ok):
             best.append(max(rewards))
     finally:
         env.close()
+    print(f"replayed keyposes, best stages: {best}")  # pytest -s shows it
     # measured best stages 4, 4, 4, 2, 4, 4: every replay lifts the cube, five hand it over. Before
     # the demos paused above the cube and the execution waited for the arms to arrive: 1, 1, 4, 2,
     # 1, 1; with the execution that also closed the gripper while descending: 0, 2, 2, 2, 0, 0

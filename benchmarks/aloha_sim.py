@@ -169,7 +169,7 @@ def main() -> None:
 
     import torch
 
-    from geomola.sim.recorder import parse_size
+    from geomola.cli.options import parse_size
     from geomola.train.config import parse_override
 
     torch.set_num_threads(args.threads)

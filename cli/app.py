@@ -5,8 +5,10 @@ from __future__ import annotations
 import sys
 
 import typer
+import typer.main
 
 from geomola.cli.console import err_console
+from geomola.cli.usage import ClickException, UsageError
 from geomola.errors import GeomolaError
 
 app = typer.Typer(
@@ -38,10 +40,15 @@ def _register() -> None:
 _register()
 
 
-def main() -> None:
-    """Console-script entry point: user-facing errors print one clear line and exit 1."""
+def main(args: list[str] | None = None) -> None:
+    """Console-script entry point.
+
+    Usage mistakes print click's usage line and one error line and exit 2; user-facing errors print one
+    clear line and exit 1. Exceptions are matched against the click that typer itself runs on, which
+    typer 0.2x vendors as `typer._click`, so the plain `click` package's classes would never match.
+    """
     try:
-        code = app(standalone_mode=False)  # click returns the code of a typer.Exit here
+        code = app(args=args, standalone_mode=False)  # click returns the code of a typer.Exit here
         if isinstance(code, int) and code:
             sys.exit(code)
     except GeomolaError as exc:
@@ -52,13 +59,28 @@ def main() -> None:
     except typer.Abort:
         err_console.print("aborted")
         sys.exit(130)
-    except Exception as exc:  # click usage errors
-        import click
+    except ClickException as exc:
+        if isinstance(exc, UsageError) and exc.ctx is None:  # a few parser errors lose their context
+            exc.ctx = _deepest_context(sys.argv[1:] if args is None else args)
+        exc.show()
+        sys.exit(exc.exit_code)
 
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+
+def _deepest_context(args: list[str]) -> typer.Context:
+    """A bare context of the deepest (sub)command named in ARGS, so a usage error can print its usage line."""
+    command = typer.main.get_command(app)
+    ctx = command.make_context(_program_name(), [], resilient_parsing=True)
+    for word in args:
+        child = getattr(command, "commands", {}).get(word)
+        if child is None:
+            break
+        command, ctx = child, child.make_context(word, [], parent=ctx, resilient_parsing=True)
+    return ctx
+
+
+def _program_name() -> str:
+    """`geomola`, or `python -m geomola.cli.app` when run as a module (as click names it)."""
+    return "python -m geomola.cli.app" if sys.argv[0].endswith(".py") else "geomola"
 
 
 if __name__ == "__main__":

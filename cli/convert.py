@@ -8,7 +8,7 @@ import typer
 
 from geomola.cli.console import console
 
-from geomola.cli.options import parse_list, parse_size
+from geomola.cli.options import OnError, parse_list, parse_size
 
 app = typer.Typer(help="Convert raw recordings (RLBench, CALVIN, ALOHA) into a GeoMoLa dataset.", no_args_is_help=True)
 
@@ -19,7 +19,7 @@ PER_SHARD = typer.Option(16, "--episodes-per-shard", help="episodes per shard fo
 QUIET = typer.Option(False, "--quiet", "-q", help="no progress bar or summary")
 
 
-def run_conversion(source, raw: Path, out: Path, jobs: int, on_error: str, overwrite: bool, episodes_per_shard: int, quiet: bool) -> None:
+def run_conversion(source, raw: Path, out: Path, jobs: int, on_error: OnError, overwrite: bool, episodes_per_shard: int, quiet: bool) -> None:
     """Run the shared driver and print a one-paragraph summary."""
     from geomola.pipelines.driver import ConvertOptions, convert
 
@@ -41,7 +41,7 @@ def convert_rlbench(
     cameras: str = typer.Option("front", "--cameras", help="comma-separated: front,left_shoulder,right_shoulder,overhead,wrist"),
     image_size: str = typer.Option(None, "--image-size", help="N or HxW; default: as recorded"),
     jobs: int = JOBS,
-    on_error: str = ON_ERROR,
+    on_error: OnError = ON_ERROR,
     overwrite: bool = OVERWRITE,
     episodes_per_shard: int = PER_SHARD,
     quiet: bool = QUIET,

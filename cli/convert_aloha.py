@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
 
 from geomola.cli.convert import JOBS, ON_ERROR, OVERWRITE, PER_SHARD, QUIET, run_conversion
-from geomola.cli.options import parse_list, parse_size
+from geomola.cli.options import OnError, parse_list, parse_size
 
 
 def convert_aloha(
@@ -21,9 +22,9 @@ def convert_aloha(
     instruction: str = typer.Option(None, "--instruction", help="instruction of every episode"),
     instructions: Path = typer.Option(None, "--instructions", help='JSON map {"episode_0.hdf5": "instruction", ...} (file name or path relative to RAW); default RAW/instructions.json when present'),
     image_size: str = typer.Option(None, "--image-size", help="N or HxW for every camera; default: as recorded"),
-    ee_pose: str = typer.Option("auto", "--ee-pose", help="auto: /observations/ee_pose when present, else forward kinematics; file; fk"),
+    ee_pose: Literal["auto", "file", "fk"] = typer.Option("auto", "--ee-pose", help="auto: /observations/ee_pose when present, else forward kinematics; file; fk"),
     jobs: int = JOBS,
-    on_error: str = ON_ERROR,
+    on_error: OnError = ON_ERROR,
     overwrite: bool = OVERWRITE,
     episodes_per_shard: int = PER_SHARD,
     quiet: bool = QUIET,

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.table import Table
 
 from geomola.cli.console import console
+from geomola.cli.options import Sampler, Split
 
 
 def _row(name: str, m) -> list[str]:
@@ -32,8 +34,8 @@ def print_report(report, title: str) -> None:
 def evaluate(
     policy: Path = typer.Option(..., "--policy", help="policy run folder (from train-policy)"),
     data: Path = typer.Option(..., "--data", help="converted dataset folder"),
-    episodes: str = typer.Option("val", "--episodes", help="val, train (the run's own split) or all"),
-    sampler: str = typer.Option(None, "--sampler", help="ddpm or ddim (default: the run's, ddim)"),
+    episodes: Split = typer.Option("val", "--episodes", help="val, train (the run's own split) or all"),
+    sampler: Optional[Sampler] = typer.Option(None, "--sampler", help="ddpm or ddim (default: the run's, ddim)"),
     sample_steps: int = typer.Option(None, "--sample-steps", help="denoising steps (default: 10 for ddim, all for ddpm)"),
     batch_size: int = typer.Option(16, "--batch-size", help="samples per forward pass"),
     out: Path = typer.Option(None, "--out", help="folder for evaluation.json and trajectories.png (default: POLICY/eval)"),

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import parse_list
+from geomola.cli.options import PresetName, parse_list
 
 app = typer.Typer(help="Export a converted dataset's training samples for other loaders.", no_args_is_help=True)
 
@@ -16,8 +17,8 @@ app = typer.Typer(help="Export a converted dataset's training samples for other 
 def webdataset(
     out: Path = typer.Argument(..., help="converted dataset folder"),
     wds: Path = typer.Argument(..., help="export folder to create (or complete, after an interruption)"),
-    kind: str = typer.Option(..., "--for", help="pretrain (frame windows) or policy (keypose samples)"),
-    preset: str = typer.Option("tiny", "--preset", help="the trainer's preset: tiny, rlbench, calvin or aloha"),
+    kind: Literal["pretrain", "policy"] = typer.Option(..., "--for", help="pretrain (frame windows) or policy (keypose samples)"),
+    preset: PresetName = typer.Option("tiny", "--preset", help="the trainer's preset: tiny, rlbench, calvin or aloha"),
     config: Path = typer.Option(None, "--config", help="the trainer's YAML/JSON config file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="the trainer's dotted overrides, e.g. --set model.window=2"),
     cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (as the trainer's --cameras)"),

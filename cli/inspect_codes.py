@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from geomola.cli.console import console
+from geomola.cli.options import Split
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -86,7 +87,7 @@ def print_report(report) -> None:
 def inspect_codes(
     data: Path = typer.Option(..., "--data", help="a converted dataset folder"),
     latents: Path = typer.Option(..., "--latents", help="a `geomola pretrain` run folder"),
-    episodes: str = typer.Option("all", "--episodes", help="all | train | val (the run's own seeded split)"),
+    episodes: Split = typer.Option("all", "--episodes", help="all | train | val (the run's own seeded split)"),
     json_file: Path = typer.Option(None, "--json", help="write the JSON report (schemas/inspect_report.schema.json)"),
     plots: Path = typer.Option(None, "--plots", help="folder for PNG plots"),
     transfer: str = typer.Option(None, "--transfer", help="a code tuple, e.g. 1,1,5,7: predict its future on --scenes scenes"),

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal, Optional
 
 import typer
 from geomola.cli.console import console
-from geomola.cli.options import parse_list
+from geomola.cli.options import PresetName, parse_list
+from geomola.cli.usage import usage_mistake
 
 
 def pretrain(
@@ -14,13 +16,13 @@ def pretrain(
     out: Path = typer.Option(None, "--out", help="run folder to create (or resume)"),
     evaluate: Path = typer.Option(None, "--eval", help="evaluate the future prediction of this finished run again (no training)"),
     val_episodes: float = typer.Option(None, "--val-episodes", help="held-out episodes: a fraction (< 1) or a count, by a seeded split"),
-    preset: str = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
-    stage: str = typer.Option("all", "--stage", help="all, vae (the two VAEs) or latents (the motion-latent model)"),
+    preset: PresetName = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
+    stage: Literal["all", "vae", "latents"] = typer.Option("all", "--stage", help="all, vae (the two VAEs) or latents (the motion-latent model)"),
     init_vae: Path = typer.Option(None, "--init-vae", help="pretrained diffusers VAE folder for the RGB VAE (e.g. Stable Video Diffusion's)"),
     cache_latents: bool = typer.Option(False, "--cache-latents", help="encode all frames once with the frozen VAEs"),
     vae_run: Path = typer.Option(None, "--vae-run", help="with --stage latents: take the VAEs from this earlier run (ablations)"),
     branches: str = typer.Option(None, "--branches", help="pointmap,rgb (default), pointmap (w/o RGB) or rgb (w/o pointmap)"),
-    text: str = typer.Option(None, "--text", help="instruction encoder: auto, builtin, stored, clip or none"),
+    text: Optional[Literal["auto", "builtin", "stored", "clip", "none"]] = typer.Option(None, "--text", help="instruction encoder: auto, builtin, stored, clip or none"),
     clip_path: Path = typer.Option(None, "--clip-path", help="local CLIP text model folder (with --text clip)"),
     cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first)"),
     steps: int = typer.Option(None, "--steps", help="optimiser steps of stage latents"),
@@ -30,7 +32,6 @@ def pretrain(
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out"),
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
-    from geomola.errors import ConfigError
     from geomola.train.config import load_config, parse_override
     from geomola.train.distributed import cleanup
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
@@ -39,7 +40,7 @@ def pretrain(
         evaluate_pretrain(evaluate, log=console.print)
         return
     if data is None or out is None:
-        raise ConfigError("geomola pretrain needs --data OUT and --out RUN (or --eval RUN)")
+        usage_mistake("needs --data OUT and --out RUN (or --eval RUN)")
     values = dict(parse_override(o) for o in overrides)
     flags = {"options.init_vae": None if init_vae is None else str(init_vae),
              "options.cache_latents": cache_latents or None, "options.vae_run": None if vae_run is None else str(vae_run), "model.branches": parse_list(branches) or None,

@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from geomola.cli.options import SimTask, parse_size
 from geomola.errors import GeomolaError
 
 app = typer.Typer(help="Record demonstrations.", no_args_is_help=True)
@@ -22,7 +23,7 @@ def _group() -> None:
 @app.command("aloha-sim")
 def record_aloha_sim(
     out: Annotated[Path, typer.Argument(help="output folder (episode_N.hdf5, calibration.json, instructions.json)")],
-    task: Annotated[str, typer.Option(help="transfer-cube or insertion")] = "transfer-cube",
+    task: Annotated[SimTask, typer.Option(help="transfer-cube or insertion")] = "transfer-cube",
     episodes: Annotated[int, typer.Option(help="episodes to attempt (seeds seed, seed+1, ...)")] = 10,
     seed: Annotated[int, typer.Option(help="seed of the first episode's object poses")] = 0,
     camera: Annotated[str, typer.Option(help="MuJoCo camera to render")] = "top",
@@ -33,9 +34,9 @@ def record_aloha_sim(
     """Record scripted bimanual demonstrations of a gym-aloha end-effector task and print the success rate."""
     console = Console()
     try:
-        from geomola.sim.recorder import parse_size, record
+        from geomola.sim.recorder import record
 
-        height, width = parse_size(size)
+        height, width = parse_size(size, "--size")
         with Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal, Optional
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from geomola.cli.console import console
+from geomola.cli.options import Sampler, SimTask, parse_size
 
 app = typer.Typer(help="Closed-loop rollouts in simulation.", no_args_is_help=True)
 
@@ -44,16 +45,16 @@ def add_summary_row(table: Table, summary, name: str | None = None) -> None:
 @app.command("aloha-sim")
 def rollout_aloha_sim(
     policy: Annotated[Path, typer.Option("--policy", help="policy run folder (geomola train-policy --out)")],
-    task: Annotated[str, typer.Option(help="transfer-cube or insertion")] = "transfer-cube",
+    task: Annotated[SimTask, typer.Option(help="transfer-cube or insertion")] = "transfer-cube",
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 10,
     seed: Annotated[int, typer.Option(help="seed of the first episode; keep it away from the recorded demos' seeds")] = 100_000,
     max_steps: Annotated[int, typer.Option(help="control steps (50 Hz) per episode")] = 600,
     camera: Annotated[str, typer.Option(help="camera to render (default: the policy's)")] = None,
     size: Annotated[str, typer.Option(help="render size HxW (default: the policy's training camera size)")] = None,
     video: Annotated[Path, typer.Option("--video", help="folder for one video per episode")] = None,
-    video_format: Annotated[str, typer.Option(help="mp4 or gif")] = "mp4",
+    video_format: Annotated[Literal["mp4", "gif"], typer.Option(help="mp4 or gif")] = "mp4",
     json_path: Annotated[Path, typer.Option("--json", help="JSON report (default POLICY/rollout-TASK.json)")] = None,
-    sampler: Annotated[str, typer.Option(help="ddpm or ddim (default: the run's)")] = None,
+    sampler: Annotated[Optional[Sampler], typer.Option(help="ddpm or ddim (default: the run's)")] = None,
     sample_steps: Annotated[int, typer.Option(help="denoising steps per action (default: the run's)")] = None,
     gripper_threshold: Annotated[float, typer.Option(help="predicted gripper above it is commanded open, else closed")] = 0.5,
     settle_steps: Annotated[int, typer.Option(help="control steps to wait, at most, for the arms to arrive at each predicted pose (0: none)")] = 40,
@@ -63,7 +64,6 @@ def rollout_aloha_sim(
     geomola rollout aloha-sim --policy runs/policy --episodes 50 --video runs/videos"""
     import torch
 
-    from geomola.sim.recorder import parse_size
     from geomola.sim.rollout import Execution, load_policy, policy_env_settings, rollout
 
     torch.set_num_threads(max(1, threads))
@@ -73,7 +73,7 @@ def rollout_aloha_sim(
     if camera is not None:
         settings["camera"] = camera
     if size is not None:
-        settings["height"], settings["width"] = parse_size(size)
+        settings["height"], settings["width"] = parse_size(size, "--size")
     with Progress(TextColumn("[bold]rollout {task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("ok {task.fields[ok]}"), TimeRemainingColumn(), console=console,
                   disable=not console.is_terminal) as progress:

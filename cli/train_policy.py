@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal, Optional
 
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import parse_list
+from geomola.cli.options import PresetName, parse_list
 
 
 def train_policy(
@@ -15,8 +16,8 @@ def train_policy(
     out: Path = typer.Option(..., "--out", help="policy run folder to create (or resume)"),
     latents: Path = typer.Option(None, "--latents", help="pretraining run folder (frozen encoder + codebook)"),
     no_latents: bool = typer.Option(False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"),
-    preset: str = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
-    backbone: str = typer.Option(None, "--backbone", help="cnn (from scratch, default) or clip-rn50 (frozen)"),
+    preset: PresetName = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
+    backbone: Optional[Literal["cnn", "clip-rn50"]] = typer.Option(None, "--backbone", help="cnn (from scratch, default) or clip-rn50 (frozen)"),
     backbone_weights: Path = typer.Option(None, "--backbone-weights", help="local CLIP ResNet-50 weights file (with --backbone clip-rn50)"),
     cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first ones)"),
     steps: int = typer.Option(None, "--steps", help="optimiser steps (instead of the preset's epochs)"),

@@ -45,17 +45,6 @@ from geomola.sim.stages import SUCCESS_REWARD, stage_counts, success_rate
 CONTROL_HZ = round(1.0 / DT)  # 50
 
 
-def parse_size(size: str) -> tuple[int, int]:
-    """'HxW' (e.g. '240x320') -> (height, width); ConfigError on anything else."""
-    try:
-        h, w = (int(v) for v in size.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--size: expected HxW such as 240x320, got {size!r}") from None
-    if h <= 0 or w <= 0:
-        raise ConfigError(f"--size: height and width must be positive, got {size!r}")
-    return h, w
-
-
 def frame_stride(fps: int) -> int:
     """Control steps per recorded frame; fps must divide the 50 Hz control rate."""
     if fps <= 0 or CONTROL_HZ % fps:

@@ -121,9 +121,6 @@ def test_bad_arguments(tmp_path, recorded):
         recorder.record(tmp_path / "x", fps=7)
     with pytest.raises(ConfigError, match="already holds episode"):
         recorder.record(recorded[0], episodes=1)
-    with pytest.raises(ConfigError, match="HxW"):
-        recorder.parse_size("240by320")
-    assert recorder.parse_size("240x320") == (240, 320)
     assert [recorder.frame_stride(f) for f in (50, 25, 10)] == [1, 2, 5]
     with pytest.raises(ConfigError, match="moves with an arm"):
         recorder.record(tmp_path / "wrist", camera="left_wrist", height=H, width=W)

@@ -348,7 +348,7 @@ def test_cli_convert_calvin_end_to_end(split, tmp_path):
     assert sorted({e.task for e in ds.episodes}) == ["open_drawer", "turn_on_lightbulb"]
     assert ds.manifest.conversion["options"]["tasks"] == ["open_drawer", "turn_on_lightbulb"]
     r = runner.invoke(app, ["convert", "calvin", str(split.path), str(tmp_path / "x"), "--segments", "nonsense"])
-    assert r.exit_code != 0 and "--segments must be one of" in str(r.exception)
+    assert r.exit_code == 2 and "'nonsense' is not one of" in " ".join(r.output.split())
     assert not (tmp_path / "x").exists()
 
 

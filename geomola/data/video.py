@@ -1,0 +1,95 @@
+"""MP4 video files of RGB frames, written and read through the ffmpeg binary of `imageio-ffmpeg`.
+
+Used by the LeRobot export and import. The default codec is lossless (libx264rgb at qp 0: RGB
+without a YUV conversion), so a converted dataset survives the round trip bit for bit; `h264`
+and `av1` (LeRobot's own default) are lossy and far smaller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from geomola.errors import ConfigError, InputError
+
+VideoCodec = Literal["lossless", "h264", "av1"]
+
+# codec name, ffmpeg encoder, pixel format stored, extra encoder options
+_CODECS: dict[str, tuple[str, str, str, list[str]]] = {
+    "lossless": ("h264", "libx264rgb", "rgb24", ["-qp", "0", "-preset", "veryfast"]),
+    "h264": ("h264", "libx264", "yuv420p", ["-crf", "18", "-preset", "veryfast"]),
+    "av1": ("av1", "libsvtav1", "yuv420p", ["-crf", "30", "-preset", "8"]),
+}
+GOP = 2  # a key frame every 2 frames, as LeRobot writes them: cheap random access
+
+
+def _ffmpeg():
+    """The imageio_ffmpeg module, or a ConfigError naming the extra that brings it."""
+    try:
+        import imageio_ffmpeg
+    except ImportError as exc:
+        raise ConfigError(f"mp4 video needs imageio-ffmpeg (pip install 'geomola[ecosystem]'): {exc}") from None
+    return imageio_ffmpeg
+
+
+def codec_info(codec: str) -> tuple[str, str]:
+    """(codec name, pixel format) that a video written with `codec` declares."""
+    if codec not in _CODECS:
+        raise ConfigError(f"unknown video codec {codec!r}; expected one of {sorted(_CODECS)}")
+    name, _, pix_fmt, _ = _CODECS[codec]
+    return name, pix_fmt
+
+
+def write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[int, int], codec: str = "lossless") -> int:
+    """Encode (H, W, 3) uint8 RGB frames of `size` (H, W) into `path`; returns the frame count."""
+    codec_info(codec)
+    _, encoder, pix_fmt, options = _CODECS[codec]
+    h, w = size
+    if pix_fmt == "yuv420p" and (h % 2 or w % 2):
+        raise ConfigError(f"video codec {codec!r} needs even image sizes, got {h}x{w}: use --video lossless")
+    writer = _ffmpeg().write_frames(
+        str(path), (w, h), fps=fps, codec=encoder, pix_fmt_in="rgb24", pix_fmt_out=pix_fmt,
+        output_params=[*options, "-g", str(GOP)], macro_block_size=1, ffmpeg_log_level="error", quality=None,
+    )
+    writer.send(None)
+    n = 0
+    try:
+        for frame in frames:
+            frame = np.ascontiguousarray(frame, dtype=np.uint8)
+            if frame.shape != (h, w, 3):
+                raise ValueError(f"video frame {n} is {frame.shape}, expected {(h, w, 3)}")
+            writer.send(frame)
+            n += 1
+    finally:
+        writer.close()
+    return n
+
+
+def read_mp4(path: Path, start: int, count: int, fps: float, size: tuple[int, int]) -> np.ndarray:
+    """Frames start .. start+count-1 of `path` as (count, H, W, 3) uint8 RGB.
+
+    Seeks half a frame before the first wanted timestamp (ffmpeg's accurate seek then drops every
+    earlier frame), so timestamp rounding in the container never shifts the result by a frame.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "video file is missing")
+    h, w = size
+    seek = max(0.0, (start - 0.5) / fps)
+    try:
+        gen = _ffmpeg().read_frames(
+            str(path), pix_fmt="rgb24", input_params=["-ss", f"{seek:.6f}"] if start > 0 else None,
+            output_params=["-frames:v", str(count)],
+        )
+        meta = next(gen)
+        got = [np.frombuffer(b, np.uint8) for b in gen]
+    except (OSError, RuntimeError, StopIteration) as exc:
+        raise InputError(path, f"cannot be decoded as video ({exc})") from None
+    if tuple(meta.get("size", (w, h))) != (w, h):
+        raise InputError(path, f"video frames are {meta['size'][0]}x{meta['size'][1]}, expected {w}x{h}")
+    if len(got) != count:
+        raise InputError(path, f"holds {start + len(got)} frames or fewer; frames {start}..{start + count - 1} were asked for")
+    return np.stack(got).reshape(count, h, w, 3)

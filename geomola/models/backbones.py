@@ -212,8 +212,11 @@ def visual_state_dict(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
 
 
 def load_clip_rn50(path: str | Path) -> CLIPResNet50:
-    """A frozen CLIPResNet50 with weights from a local file (full CLIP or visual-only key names)."""
-    state = visual_state_dict(read_state_dict(path))
+    """A frozen CLIPResNet50 with weights from a local file (full CLIP or visual-only key names, or a
+    3D Diffuser Actor checkpoint)."""
+    from geomola.models.dda_weights import dda_backbone_state
+
+    state = dda_backbone_state(path) or visual_state_dict(read_state_dict(path))
     pos = state.get("attnpool.positional_embedding")
     if pos is None:
         raise InputError(path, "not a CLIP ResNet state dict: no attnpool.positional_embedding")

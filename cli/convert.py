@@ -54,8 +54,8 @@ def convert_rlbench(
 
 
 def _register_other_sources() -> None:
-    """CALVIN and ALOHA commands live in their own modules."""
-    for name in ("convert_calvin", "convert_aloha"):
+    """CALVIN, ALOHA, LeRobot and 3D Diffuser Actor commands live in their own modules."""
+    for name in ("convert_calvin", "convert_aloha", "convert_ecosystem"):
         try:
             module = __import__(f"geomola.cli.{name}", fromlist=["register"])
         except ModuleNotFoundError as exc:

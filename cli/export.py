@@ -65,4 +65,7 @@ def webdataset(
 
 def register(root: typer.Typer) -> None:
     """Attach the `geomola export` group to the app."""
+    from geomola.cli import export_ecosystem
+
+    export_ecosystem.register(app)  # lerobot, 3dda
     root.add_typer(app, name="export")

@@ -5,9 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-
 from geomola.cli.console import console
-from geomola.cli.convert import JOBS, ON_ERROR, OVERWRITE, PER_SHARD, QUIET, run_conversion
+from geomola.cli.convert import (
+    JOBS,
+    ON_ERROR,
+    OVERWRITE,
+    PER_SHARD,
+    QUIET,
+    run_conversion,
+)
 from geomola.cli.options import OnError, parse_list
 
 

@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
-from geomola.errors import InputError
-from geomola.geometry.camera_fit import fit_pinhole
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.safe_pickle import RefusedGlobal, RestrictedUnpickler
 from geomola.schemas.calibration import AlohaCalibration, load_calibration
 from geomola.schemas.models import CameraSpec, KeyposeMethod
+
+from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
+from geomola.errors import InputError
+from geomola.geometry.camera_fit import fit_pinhole
 
 MAX_FIT_RMS = 0.5  # pixels: a fitted camera worse than this is not a pinhole back-projection
 _EP = re.compile(r"ep(\d+)\.dat$")

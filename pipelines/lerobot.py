@@ -21,16 +21,16 @@ from typing import Any
 
 import cv2
 import numpy as np
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
+from geomola.pipelines.keyposes import gripper_change_keyposes
+from geomola.schemas.calibration import AlohaCalibration, load_calibration
+from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 from geomola.data import lerobot_format as lf
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.video import read_mp4
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache, quat_normalize
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.keyposes import gripper_change_keyposes
-from geomola.schemas.calibration import AlohaCalibration, load_calibration
-from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 DEPTH_KEYS = ("observation.depth.{cam}", "observation.images.{cam}_depth")
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
@@ -266,7 +266,7 @@ class LeRobotSource:
             for key, kind in ((cam.rgb_key, cam.rgb_kind), (cam.depth_key, cam.depth_kind)):
                 if kind == "video":
                     vpath, t0 = self._video_file(row, key)
-                    videos[key] = (str(vpath), int(round(t0 * fps)))
+                    videos[key] = (str(vpath), round(t0 * fps))
         ctx = _Context(root=str(self.root), data_path=str(path), episode_index=ep, row_start=int(arrays["index"][0]) if "index" in arrays else 0,
                        fps=fps, cameras=self._cams, videos=videos, **low_dim)
         return OpenedEpisode(meta=meta, context=ctx)

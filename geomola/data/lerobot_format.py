@@ -81,6 +81,6 @@ def read_info(root: Path) -> dict:
         if key not in info:
             raise InputError(path, f"lacks the key {key!r}")
     version = str(info["codebase_version"])
-    if not (version.startswith("v2.") or version.startswith("v3.")):
+    if not version.startswith(("v2.", "v3.")):
         raise InputError(path, f"codebase_version {version!r} is not supported (v2.x and v3.x are)")
     return info

@@ -28,6 +28,6 @@ def dda_backbone_state(path: str | Path) -> dict[str, torch.Tensor] | None:
     weight = obj.get("weight") if isinstance(obj, dict) else None
     if not isinstance(weight, dict):
         return None
-    state = {(k[len(DDP_PREFIX):] if k.startswith(DDP_PREFIX) else k): v for k, v in weight.items()}
+    state = {(k.removeprefix(DDP_PREFIX)): v for k, v in weight.items()}
     backbone = {k[len(BACKBONE_PREFIX):]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)}
     return backbone or None

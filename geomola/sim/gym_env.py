@@ -16,7 +16,7 @@ gym-aloha's stage 0-4; reaching 4 (success) terminates, 600 steps truncate.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -44,7 +44,7 @@ class PointmapBox(spaces.Box):
 class AlohaGymEnv(gymnasium.Env):
     """A gymnasium view of `AlohaSimEnv` (see the module doc)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(self, task: str = "transfer-cube", camera: str = "top", height: int = 240, width: int = 320,
                  render_mode: str | None = None, instruction: str | None = None):
@@ -55,7 +55,7 @@ class AlohaGymEnv(gymnasium.Env):
         self.camera = camera
         self._rays = RayCache()
         img = (height, width, 3)
-        per_cam = lambda space: spaces.Dict({camera: space})  # noqa: E731
+        per_cam = lambda space: spaces.Dict({camera: space})
         inf = np.float32(np.inf)
         self.observation_space = spaces.Dict({
             "rgb": per_cam(spaces.Box(0, 255, img, np.uint8)),

@@ -16,15 +16,21 @@ from typing import Any
 
 import numpy as np
 
-from geomola.sim.rollout import ClosedLoopPolicy, Execution, as_targets, load_policy, plan_targets
+from geomola.sim.rollout import (
+    ClosedLoopPolicy,
+    Execution,
+    as_targets,
+    load_policy,
+    plan_targets,
+)
 
 
 class SelectActionPolicy:
     """Wraps anything with `act(observation)` (a `geomola.Policy`, a scripted or foreign policy)."""
 
-    def __init__(self, policy: ClosedLoopPolicy, execution: Execution = Execution(), instruction: str | None = None):
+    def __init__(self, policy: ClosedLoopPolicy, execution: Execution | None = None, instruction: str | None = None):
         self.policy = policy
-        self.execution = execution
+        self.execution = execution or Execution()
         self.instruction = instruction
         self.calls = 0
         self._queue: deque[np.ndarray] = deque()

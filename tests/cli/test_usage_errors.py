@@ -59,6 +59,10 @@ BAD_VALUES = {
     "record aloha-sim": ["record", "aloha-sim", "o", "--size", "big"],
     "rollout aloha-sim": ["rollout", "aloha-sim", "--policy", "p", "--video-format", "avi"],
     "export webdataset": ["export", "webdataset", "d", "w", "--for", "everything"],
+    "export lerobot": ["export", "lerobot", "d", "w", "--video", "mpeg2"],
+    "export 3dda": ["export", "3dda", "d", "w"],  # d does not exist
+    "convert lerobot": ["convert", "lerobot", "r", "o", "--depth-scale", "deep"],
+    "convert 3dda": ["convert", "3dda", "r", "o", "--jobs", "many"],
 }
 
 

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from geomola.pipelines.dda import DDASource, read_dat
+from geomola.pipelines.driver import ConvertOptions, convert
 from numcodecs import blosc
 
 import geomola
@@ -15,8 +17,6 @@ from geomola.data.dda_export import blosc_compress, export_3dda, keyframes
 from geomola.errors import ConfigError, InputError
 from geomola.geometry.camera_fit import fit_pinhole
 from geomola.models.backbones import load_clip_rn50
-from geomola.pipelines.dda import DDASource, read_dat
-from geomola.pipelines.driver import ConvertOptions, convert
 from tests.fixtures.synthetic import write_synthetic_dataset
 
 OPTS = ConvertOptions(show_progress=False)

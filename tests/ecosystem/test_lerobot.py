@@ -13,18 +13,18 @@ pa = pytest.importorskip("pyarrow", reason="pyarrow is not installed (pip instal
 pytest.importorskip("pandas", reason="pandas is not installed (pip install 'geomola[ecosystem]')")
 pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is not installed (pip install 'geomola[ecosystem]')")
 
-import pyarrow.parquet as pq  # noqa: E402
+import pyarrow.parquet as pq
+from geomola.pipelines.driver import ConvertOptions, convert
+from geomola.pipelines.lerobot import LeRobotSource
 
-import geomola  # noqa: E402
-from geomola.data import lerobot_format as lf  # noqa: E402
-from geomola.data.lerobot_export import export_lerobot  # noqa: E402
-from geomola.data.video import read_mp4  # noqa: E402
-from geomola.errors import InputError  # noqa: E402
-from geomola.geometry import backproject_np  # noqa: E402
-from geomola.pipelines.driver import ConvertOptions, convert  # noqa: E402
-from geomola.pipelines.lerobot import LeRobotSource  # noqa: E402
-from tests.fixtures import lerobot_writer  # noqa: E402
-from tests.fixtures.synthetic import write_synthetic_dataset  # noqa: E402
+import geomola
+from geomola.data import lerobot_format as lf
+from geomola.data.lerobot_export import export_lerobot
+from geomola.data.video import read_mp4
+from geomola.errors import InputError
+from geomola.geometry import backproject_np
+from tests.fixtures import lerobot_writer
+from tests.fixtures.synthetic import write_synthetic_dataset
 
 ARRAYS = ("ee_pose", "gripper", "gripper_raw", "joints")
 OPTS = ConvertOptions(show_progress=False)
@@ -162,7 +162,10 @@ def test_hugging_face_datasets_and_pyav_read_the_export(ours, exported):
 def test_lerobot_reads_the_export(exported):
     """LeRobot's own LeRobotDatasetMetadata and LeRobotDataset, where lerobot installs."""
     try:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+        from lerobot.datasets.lerobot_dataset import (
+            LeRobotDataset,
+            LeRobotDatasetMetadata,
+        )
     except Exception as exc:  # noqa: BLE001 - lerobot 0.4 needs torch < 2.11 and a CPU torchvision, absent here
         pytest.skip(f"lerobot cannot be imported here ({type(exc).__name__}: {exc}); the pyarrow, datasets and PyAV checks stand in")
     meta = LeRobotDatasetMetadata("local/geomola", root=exported)

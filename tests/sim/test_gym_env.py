@@ -8,11 +8,11 @@ import pytest
 gymnasium = pytest.importorskip("gymnasium", reason="gymnasium is not installed (pip install 'geomola[ecosystem]')")
 pytest.importorskip("gym_aloha", reason="gym-aloha is not installed (pip install 'geomola[sim]')")
 
-import geomola.sim.gym_env  # noqa: E402,F401  (registers the ids)
-from geomola.sim.aloha_env import AlohaSimEnv  # noqa: E402
-from geomola.sim.gym_policy import SelectActionPolicy  # noqa: E402
-from geomola.sim.rollout import Execution, observe, plan_targets  # noqa: E402
-from geomola.sim.scripted import scripted_policy  # noqa: E402
+import geomola.sim.gym_env  # noqa: F401  (registers the ids)
+from geomola.sim.aloha_env import AlohaSimEnv
+from geomola.sim.gym_policy import SelectActionPolicy
+from geomola.sim.rollout import Execution, observe, plan_targets
+from geomola.sim.scripted import scripted_policy
 
 SMALL = {"height": 48, "width": 64}
 
@@ -69,10 +69,10 @@ def test_reset_is_seeded(env, gl_ok):
 
 
 def test_scripted_demo_succeeds_through_the_gym_api(env, gl_ok):
-    obs, _ = env.reset(seed=0)
+    env.reset(seed=0)
     script = scripted_policy(env.unwrapped.sim)
     for t in range(script.episode_steps):
-        obs, reward, terminated, truncated, info = env.step(script.act(t))
+        _, reward, terminated, _, info = env.step(script.act(t))
         if terminated:
             break
     assert terminated and reward == 4.0 and info["is_success"]

@@ -122,6 +122,8 @@ def _check_episode(ds: Dataset, index: int) -> list[Problem]:
     try:
         for cam in ds.manifest.cameras:
             E = ep.extrinsics(cam.name)
+            if not cam.has_depth and np.isnan(E).all() and np.isnan(ep.intrinsics(cam.name)).all():
+                continue  # an RGB-only camera without a camera model (LeRobot --rgb-only, uncalibrated)
             bad = np.flatnonzero(~np.asarray(is_rigid(E.astype(np.float64), atol=1e-3)))
             if bad.size:
                 problems.append(Problem(where, f"camera {cam.name}: extrinsics of {bad.size} frame(s) are not rigid transforms (first: frame {bad[0]})"))

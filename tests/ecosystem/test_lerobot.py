@@ -20,6 +20,7 @@ from geomola.pipelines.lerobot import LeRobotSource
 import geomola
 from geomola.data import lerobot_format as lf
 from geomola.data.lerobot_export import export_lerobot
+from geomola.data.validate import validate_dataset
 from geomola.data.video import read_mp4
 from geomola.errors import InputError
 from geomola.geometry import backproject_np
@@ -192,6 +193,7 @@ def test_rgb_only_dataset_converts_and_says_what_it_lacks(ours, exported, tmp_pa
     ep = ds.episode(1)
     np.testing.assert_array_equal(ep.rgb("front"), geomola.open_dataset(ours).episode(1).rgb("front"))
     assert np.isnan(ep.intrinsics("front")).all()
+    assert validate_dataset(tmp_path / "rgb") == []  # an uncalibrated RGB-only camera is sound
     np.testing.assert_array_equal(ep.get("extras/action"), pq.read_table(generic / "data/chunk-000/file-000.parquet").to_pydict()["action"][12:24])
 
 
@@ -216,6 +218,23 @@ def test_v21_with_depth_and_a_calibration_file(tmp_path):
         np.testing.assert_array_equal(ep.get("extras/action"), truth[e]["action"])
         np.testing.assert_allclose(ep.intrinsics("front")[0], K, rtol=1e-6)
     assert ds.episode(1).instructions == ["lift the box"]
+
+
+def test_v21_videos_and_end_effector_states(tmp_path):
+    raw = tmp_path / "v21video"
+    truth = lerobot_writer.write_v21(raw, video=True, with_depth=False)
+    convert(LeRobotSource(rgb_only=True, ee_key="observation.ee_state"), raw, tmp_path / "out", OPTS)
+    ds = geomola.open_dataset(tmp_path / "out")
+    assert ds.manifest.keypose_method.name == "gripper_change_and_last"
+    for e in (0, 1):
+        ep = ds.episode(e)
+        np.testing.assert_array_equal(ep.rgb("front"), truth[e]["rgb"])  # per-episode mp4 of v2.1
+        np.testing.assert_array_equal(ep.get("ee_pose")[:, 0], truth[e]["ee"][:, :7])
+        np.testing.assert_array_equal(ep.get("gripper")[:, 0], truth[e]["ee"][:, 7])
+        assert list(ep.keyposes) == [2, 4]  # the gripper closes at frame 2; the last frame
+    assert not any("end-effector" in s for s in ds.manifest.conversion["options"]["lacks"])
+    with pytest.raises(InputError, match="no feature 'observation.ee'"):
+        convert(LeRobotSource(rgb_only=True, ee_key="observation.ee"), raw, tmp_path / "bad", OPTS)
 
 
 def test_bad_inputs_name_the_file(tmp_path, ours, exported):

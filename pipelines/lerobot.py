@@ -34,6 +34,7 @@ from geomola.geometry import RayCache, quat_normalize
 
 DEPTH_KEYS = ("observation.depth.{cam}", "observation.images.{cam}_depth")
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+VIDEO_BLOCK = 64  # frames decoded per ffmpeg call: starting ffmpeg cost more than decoding 8 frames
 
 
 def _arrow():
@@ -69,6 +70,7 @@ class _Context:
     data_path: str
     episode_index: int
     row_start: int  # the `index` of the episode's first frame
+    length: int
     fps: float
     cameras: dict[str, _Camera]
     videos: dict[str, tuple[str, int]]  # video feature -> (mp4 path, first frame of the episode in it)
@@ -268,7 +270,7 @@ class LeRobotSource:
                     vpath, t0 = self._video_file(row, key)
                     videos[key] = (str(vpath), round(t0 * fps))
         ctx = _Context(root=str(self.root), data_path=str(path), episode_index=ep, row_start=int(arrays["index"][0]) if "index" in arrays else 0,
-                       fps=fps, cameras=self._cams, videos=videos, **low_dim)
+                       length=n, fps=fps, cameras=self._cams, videos=videos, **low_dim)
         return OpenedEpisode(meta=meta, context=ctx)
 
     def _geomola_episode(self, a: dict[str, np.ndarray], row: dict, path: Path, n: int) -> tuple[EpisodeMeta, dict]:
@@ -343,7 +345,8 @@ class LeRobotSource:
             keys += [k for k in (c.pointmap_key, *(c.camera_keys or ())) if k]
             keys += [k for k, kind in ((c.rgb_key, c.rgb_kind), (c.depth_key, c.depth_kind)) if k and kind in ("image", "array")]
         cols = _read_table(Path(context.data_path), keys, context.episode_index, (context.row_start + lo, context.row_start + hi)) if keys else {}
-        video = {k: read_mp4(Path(p), first + lo, hi - lo, context.fps, self._video_size(context, k)) for k, (p, first) in context.videos.items()}
+        video = {k: _VIDEO_BLOCKS.frames(Path(p), first, context.length, lo, hi, context.fps, self._video_size(context, k))
+                 for k, (p, first) in context.videos.items()}
         rays = RayCache()
         out = []
         for t in frames:
@@ -369,6 +372,32 @@ class LeRobotSource:
     @staticmethod
     def _video_size(context: _Context, key: str) -> tuple[int, int]:
         return next(c.size for c in context.cameras.values() if key in (c.rgb_key, c.depth_key))
+
+
+class _VideoBlocks:
+    """The last decoded block of VIDEO_BLOCK frames of each video segment (per process)."""
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, int], tuple[int, np.ndarray]] = {}
+
+    def frames(self, path: Path, first: int, length: int, lo: int, hi: int, fps: float, size: tuple[int, int]) -> np.ndarray:
+        """Frames lo..hi-1 of the episode segment starting at frame `first` (of `length` frames)."""
+        out = []
+        for block in range(lo // VIDEO_BLOCK, (hi - 1) // VIDEO_BLOCK + 1):
+            key = (str(path), first)
+            start = block * VIDEO_BLOCK
+            cached = self._last.get(key)
+            if cached is None or cached[0] != block:
+                count = min(VIDEO_BLOCK, length - start)
+                cached = (block, read_mp4(path, first + start, count, fps, size))
+                self._last = {k: v for k, v in self._last.items() if k[0] != key[0]}  # one block per file
+                self._last[key] = cached
+            a, b = max(lo, start) - start, min(hi, start + VIDEO_BLOCK) - start
+            out.append(cached[1][a:b])
+        return np.concatenate(out)
+
+
+_VIDEO_BLOCKS = _VideoBlocks()
 
 
 def _decode_image(value: Any, where: str) -> np.ndarray:

@@ -220,6 +220,18 @@ def test_v21_with_depth_and_a_calibration_file(tmp_path):
     assert ds.episode(1).instructions == ["lift the box"]
 
 
+def test_depth_video_with_a_depth_scale(tmp_path):
+    raw = tmp_path / "v21depthvideo"
+    truth = lerobot_writer.write_v21(raw, video=True, depth_video=True, n_episodes=1)
+    cal = lerobot_writer.calibration_json(tmp_path / "cal.json")
+    convert(LeRobotSource(calibration=cal, depth_scale=0.01), raw, tmp_path / "out", OPTS)
+    ep = geomola.open_dataset(tmp_path / "out").episode(0)
+    K, c2w = lerobot_writer.camera()
+    expected = np.stack([backproject_np(d, K, c2w) for d in truth[0]["depth"]]).astype(np.float16).astype(np.float32)
+    np.testing.assert_allclose(ep.pointmap("front"), expected, atol=2e-3, equal_nan=True)
+    np.testing.assert_array_equal(ep.rgb("front"), truth[0]["rgb"])
+
+
 def test_v21_videos_and_end_effector_states(tmp_path):
     raw = tmp_path / "v21video"
     truth = lerobot_writer.write_v21(raw, video=True, with_depth=False)

@@ -7,6 +7,7 @@ and `av1` (LeRobot's own default) are lossy and far smaller.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
@@ -50,6 +51,8 @@ def write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[
     h, w = size
     if pix_fmt == "yuv420p" and (h % 2 or w % 2):
         raise ConfigError(f"video codec {codec!r} needs even image sizes, got {h}x{w}: use --video lossless")
+    if encoder == "libsvtav1":
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration at every start otherwise
     writer = _ffmpeg().write_frames(
         str(path), (w, h), fps=fps, codec=encoder, pix_fmt_in="rgb24", pix_fmt_out=pix_fmt,
         output_params=[*options, "-g", str(GOP)], macro_block_size=1, ffmpeg_log_level="error", quality=None,

@@ -20,10 +20,11 @@ import numpy as np
 
 from geomola.data import lerobot_format as lf
 from geomola.data.dataset import Dataset, open_dataset
-from geomola.data.video import codec_info, write_mp4
+from geomola.data.video import Mp4Writer, codec_info
 from geomola.errors import ConfigError, InputError
 
 ROW_GROUP_FRAMES = 8  # frames per parquet row group: a reader decoding a few frames decompresses few others
+BLOCK_FRAMES = 32  # frames read from the store and written at once: memory stays flat however long an episode
 
 
 def _arrow():
@@ -155,39 +156,49 @@ def _write(ds: Dataset, root: Path, codec: str, per_file: int, progress, pa, pq,
         where = lf.chunk_file(f)
         data_path = root / lf.DATA_PATH.format(**where)
         data_path.parent.mkdir(parents=True, exist_ok=True)
-        writer, video_frames = None, {cam.name: [] for cam in m.cameras}
-        file_frames = 0
-        for e in range(f * per_file, min(len(ds), (f + 1) * per_file)):
-            ep = ds.episode(e)
-            columns, frames_rgb = _episode_columns(ds, ep, global_index, task_index[_episode_task(ds, e)])
-            for key, values in columns.items():
-                if key in stats:
-                    stats[key].add(values)
-            table = pa.table({k: arrow_column(v) for k, v in columns.items()})
-            writer = writer or pq.ParquetWriter(data_path, table.schema)
-            writer.write_table(table, row_group_size=ROW_GROUP_FRAMES)
-            row = {"episode_index": e, "tasks": [_episode_task(ds, e)], "length": ep.length,
-                   "data/chunk_index": where["chunk_index"], "data/file_index": where["file_index"],
-                   "dataset_from_index": global_index, "dataset_to_index": global_index + ep.length}
-            for cam in m.cameras:
-                key = lf.IMAGES + cam.name
-                stats[key].add(frames_rgb[cam.name])
-                row.update({f"videos/{key}/chunk_index": where["chunk_index"], f"videos/{key}/file_index": where["file_index"],
-                            f"videos/{key}/from_timestamp": file_frames / m.fps,
-                            f"videos/{key}/to_timestamp": (file_frames + ep.length) / m.fps})
-                video_frames[cam.name].append(frames_rgb[cam.name])
-            row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-                        lf.RECORD_COLUMN: json.dumps(_record(ep)),
-                        lf.LANG_COLUMN: None if ep.lang_embedding is None else np.asarray(ep.lang_embedding, np.float32).tolist()})
-            episodes_rows.append(row)
-            global_index += ep.length
-            file_frames += ep.length
-            progress(1)
-        writer.close()
+        videos = {}
         for cam in m.cameras:
             path = root / lf.VIDEO_PATH.format(video_key=lf.IMAGES + cam.name, **where)
             path.parent.mkdir(parents=True, exist_ok=True)
-            write_mp4(path, (fr for block in video_frames[cam.name] for fr in block), m.fps, (cam.height, cam.width), codec)
+            videos[cam.name] = Mp4Writer(path, m.fps, (cam.height, cam.width), codec)
+        writer, file_frames = None, 0
+        try:
+            for e in range(f * per_file, min(len(ds), (f + 1) * per_file)):
+                ep = ds.episode(e)
+                task = _episode_task(ds, e)
+                state = ep.get("ee_state").reshape(ep.length, -1).astype(np.float32)
+                for lo in range(0, ep.length, BLOCK_FRAMES):
+                    frames = slice(lo, min(ep.length, lo + BLOCK_FRAMES))
+                    columns, rgb = _block_columns(ds, ep, frames, state, global_index, task_index[task])
+                    for key, values in columns.items():
+                        if key in stats:
+                            stats[key].add(values)
+                    table = pa.table({k: arrow_column(v) for k, v in columns.items()})
+                    writer = writer or pq.ParquetWriter(data_path, table.schema)
+                    writer.write_table(table, row_group_size=ROW_GROUP_FRAMES)
+                    for cam, images in rgb.items():
+                        stats[lf.IMAGES + cam].add(images)
+                        videos[cam].write(images)
+                row = {"episode_index": e, "tasks": [task], "length": ep.length,
+                       "data/chunk_index": where["chunk_index"], "data/file_index": where["file_index"],
+                       "dataset_from_index": global_index, "dataset_to_index": global_index + ep.length}
+                for cam in m.cameras:
+                    key = lf.IMAGES + cam.name
+                    row.update({f"videos/{key}/chunk_index": where["chunk_index"], f"videos/{key}/file_index": where["file_index"],
+                                f"videos/{key}/from_timestamp": file_frames / m.fps,
+                                f"videos/{key}/to_timestamp": (file_frames + ep.length) / m.fps})
+                row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                            lf.RECORD_COLUMN: json.dumps(_record(ep)),
+                            lf.LANG_COLUMN: None if ep.lang_embedding is None else np.asarray(ep.lang_embedding, np.float32).tolist()})
+                episodes_rows.append(row)
+                global_index += ep.length
+                file_frames += ep.length
+                progress(1)
+        finally:
+            if writer is not None:
+                writer.close()
+            for video in videos.values():
+                video.close()
     _write_episodes(root, episodes_rows, pa, pq)
     tasks_path = root / lf.TASKS_PATH
     pd.DataFrame({"task_index": list(range(len(tasks)))}, index=pd.Index(tasks, name="task")).to_parquet(tasks_path)
@@ -222,31 +233,34 @@ def _record(ep) -> dict:
             "source_path": rec.source_path, "extra": rec.extra}
 
 
-def _episode_columns(ds: Dataset, ep, start: int, task: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """The parquet columns of one episode, and its RGB frames per camera (for the videos)."""
+def _block_columns(ds: Dataset, ep, frames: slice, state: np.ndarray, start: int, task: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The parquet columns of frames `frames` of one episode, and their RGB per camera (for the videos).
+
+    `state` is the whole episode's (T, n_arms * 8) state: a frame's action is the next frame's state.
+    """
     m = ds.manifest
-    n = ep.length
-    state = ep.get("ee_state").reshape(n, -1).astype(np.float32)
+    lo, hi = frames.start, frames.stop
     cols: dict[str, np.ndarray] = {}
     rgb = {}
     for cam in m.cameras:
-        rgb[cam.name] = ep.rgb(cam.name)
+        rgb[cam.name] = ep.rgb(cam.name, frames)
         if cam.has_depth:
-            cols[lf.POINTMAP + cam.name] = ep.pointmap(cam.name).astype(np.float32)
-        cols[lf.INTRINSICS + cam.name] = ep.intrinsics(cam.name).astype(np.float32)
-        cols[lf.EXTRINSICS + cam.name] = ep.extrinsics(cam.name).astype(np.float32)
-    cols[lf.STATE] = state
-    cols[lf.GRIPPER_RAW] = ep.get("gripper_raw").astype(np.float32)
+            cols[lf.POINTMAP + cam.name] = ep.pointmap(cam.name, frames).astype(np.float32)
+        cols[lf.INTRINSICS + cam.name] = ep.intrinsics(cam.name, frames).astype(np.float32)
+        cols[lf.EXTRINSICS + cam.name] = ep.extrinsics(cam.name, frames).astype(np.float32)
+    cols[lf.STATE] = state[lo:hi]
+    cols[lf.GRIPPER_RAW] = ep.get("gripper_raw", frames).astype(np.float32)
     if m.joint_dim:
-        cols[lf.JOINTS] = ep.get("joints").astype(np.float32)
+        cols[lf.JOINTS] = ep.get("joints", frames).astype(np.float32)
     for extra in m.extras:
-        cols[lf.EXTRAS + extra] = ep.get(f"extras/{extra}").astype(np.float32)
-    cols[lf.ACTION] = np.concatenate([state[1:], state[-1:]])
-    cols["timestamp"] = (np.arange(n) / m.fps).astype(np.float32)
-    cols["frame_index"] = np.arange(n, dtype=np.int64)
-    cols["episode_index"] = np.full(n, ep.index, np.int64)
-    cols["index"] = start + np.arange(n, dtype=np.int64)
-    cols["task_index"] = np.full(n, task, np.int64)
+        cols[lf.EXTRAS + extra] = ep.get(f"extras/{extra}", frames).astype(np.float32)
+    cols[lf.ACTION] = state[np.minimum(np.arange(lo, hi) + 1, len(state) - 1)]
+    t = np.arange(lo, hi)
+    cols["timestamp"] = (t / m.fps).astype(np.float32)
+    cols["frame_index"] = t.astype(np.int64)
+    cols["episode_index"] = np.full(hi - lo, ep.index, np.int64)
+    cols["index"] = (start + t).astype(np.int64)
+    cols["task_index"] = np.full(hi - lo, task, np.int64)
     return cols, rgb
 
 

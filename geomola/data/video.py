@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Self
 
 import numpy as np
 
@@ -44,31 +44,49 @@ def codec_info(codec: str) -> tuple[str, str]:
     return name, pix_fmt
 
 
-def write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[int, int], codec: str = "lossless") -> int:
-    """Encode (H, W, 3) uint8 RGB frames of `size` (H, W) into `path`; returns the frame count."""
-    codec_info(codec)
-    _, encoder, pix_fmt, options = _CODECS[codec]
-    h, w = size
-    if pix_fmt == "yuv420p" and (h % 2 or w % 2):
-        raise ConfigError(f"video codec {codec!r} needs even image sizes, got {h}x{w}: use --video lossless")
-    if encoder == "libsvtav1":
-        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration at every start otherwise
-    writer = _ffmpeg().write_frames(
-        str(path), (w, h), fps=fps, codec=encoder, pix_fmt_in="rgb24", pix_fmt_out=pix_fmt,
-        output_params=[*options, "-g", str(GOP)], macro_block_size=1, ffmpeg_log_level="error", quality=None,
-    )
-    writer.send(None)
-    n = 0
-    try:
+class Mp4Writer:
+    """An mp4 file being encoded: `write(frames)` as often as needed, then `close()` (or use `with`)."""
+
+    def __init__(self, path: Path, fps: float, size: tuple[int, int], codec: str = "lossless"):
+        codec_info(codec)
+        _, encoder, pix_fmt, options = _CODECS[codec]
+        h, w = self.size = size
+        if pix_fmt == "yuv420p" and (h % 2 or w % 2):
+            raise ConfigError(f"video codec {codec!r} needs even image sizes, got {h}x{w}: use --video lossless")
+        if encoder == "libsvtav1":
+            os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration at every start otherwise
+        self._gen = _ffmpeg().write_frames(
+            str(path), (w, h), fps=fps, codec=encoder, pix_fmt_in="rgb24", pix_fmt_out=pix_fmt,
+            output_params=[*options, "-g", str(GOP)], macro_block_size=1, ffmpeg_log_level="error", quality=None,
+        )
+        self._gen.send(None)
+        self.count = 0
+
+    def write(self, frames: Iterable[np.ndarray]) -> None:
+        """Append (H, W, 3) uint8 RGB frames."""
         for frame in frames:
             frame = np.ascontiguousarray(frame, dtype=np.uint8)
-            if frame.shape != (h, w, 3):
-                raise ValueError(f"video frame {n} is {frame.shape}, expected {(h, w, 3)}")
-            writer.send(frame)
-            n += 1
-    finally:
-        writer.close()
-    return n
+            if frame.shape != (*self.size, 3):
+                raise ValueError(f"video frame {self.count} is {frame.shape}, expected {(*self.size, 3)}")
+            self._gen.send(frame)
+            self.count += 1
+
+    def close(self) -> None:
+        """Finish the file (ffmpeg writes the index)."""
+        self._gen.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[int, int], codec: str = "lossless") -> int:
+    """Encode (H, W, 3) uint8 RGB frames of `size` (H, W) into `path`; returns the frame count."""
+    with Mp4Writer(path, fps, size, codec) as writer:
+        writer.write(frames)
+    return writer.count
 
 
 def read_mp4(path: Path, start: int, count: int, fps: float, size: tuple[int, int]) -> np.ndarray:

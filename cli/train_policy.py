@@ -18,7 +18,7 @@ def train_policy(
     no_latents: bool = typer.Option(False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"),
     preset: PresetName = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
     backbone: Optional[Literal["cnn", "clip-rn50"]] = typer.Option(None, "--backbone", help="cnn (from scratch, default) or clip-rn50 (frozen)"),
-    backbone_weights: Path = typer.Option(None, "--backbone-weights", help="local CLIP ResNet-50 weights file (with --backbone clip-rn50)"),
+    backbone_weights: Path = typer.Option(None, "--backbone-weights", help="local CLIP ResNet-50 weights (OpenAI CLIP .pt, a state dict, safetensors, or a 3D Diffuser Actor checkpoint) with --backbone clip-rn50"),
     cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first ones)"),
     steps: int = typer.Option(None, "--steps", help="optimiser steps (instead of the preset's epochs)"),
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),

@@ -27,23 +27,14 @@ from geomola.schemas.calibration import AlohaCalibration, load_calibration
 from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 from geomola.data import lerobot_format as lf
+from geomola.data.arrow_columns import arrow, read_columns
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
-from geomola.data.video import read_mp4
+from geomola.data.video import VideoBlocks
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache, quat_normalize
 
 DEPTH_KEYS = ("observation.depth.{cam}", "observation.images.{cam}_depth")
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-VIDEO_BLOCK = 64  # frames decoded per ffmpeg call: starting ffmpeg cost more than decoding 8 frames
-
-
-def _arrow():
-    """pyarrow.parquet, or a ConfigError naming the extra that brings it."""
-    try:
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise ConfigError(f"LeRobot datasets need pyarrow (pip install 'geomola[ecosystem]'): {exc}") from None
-    return pq
 
 
 @dataclass
@@ -79,6 +70,9 @@ class _Context:
     gripper_raw: np.ndarray
     joints: np.ndarray
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+_VIDEO = VideoBlocks()  # per process: the decode tasks of an episode share its decoded blocks
 
 
 class LeRobotSource:
@@ -139,7 +133,7 @@ class LeRobotSource:
             path = self.root / lf.TASKS_PATH
             if not path.is_file():
                 raise InputError(self.root, f"lacks {lf.TASKS_PATH}")
-            table = _arrow().read_table(path).to_pydict()
+            table = arrow()[1].read_table(path).to_pydict()
             text = table.get("task") or table.get("__index_level_0__")
             if text is None or "task_index" not in table:
                 raise InputError(path, "needs the columns task (or the index) and task_index")
@@ -156,8 +150,8 @@ class LeRobotSource:
                 raise InputError(self.root, f"holds no episode table under {lf.EPISODES_DIR}/")
             rows = []
             for f in files:
-                cols = [c for c in _arrow().read_schema(f).names if not c.startswith("stats/")]
-                t = _read_table(f, cols)
+                cols = [c for c in arrow()[1].read_schema(f).names if not c.startswith("stats/")]
+                t = read_columns(f, cols)
                 rows.extend(dict(zip(t, vals)) for vals in zip(*t.values()))
         for r in rows:
             for key in ("episode_index", "length"):
@@ -250,7 +244,7 @@ class LeRobotSource:
         feats = self.info["features"]
         low = [k for k, f in feats.items() if f.get("dtype") not in ("video", "image") and not k.startswith((lf.POINTMAP, "observation.depth."))
                and not k.endswith("_depth")]
-        cols = _read_table(path, low, ep)
+        cols = read_columns(path, low, ep)
         n = len(cols.get("frame_index", cols.get("index", [])))
         if n != int(row["length"]):
             raise InputError(path, f"holds {n} frames of episode {ep}, its episode entry says {row['length']}")
@@ -344,8 +338,8 @@ class LeRobotSource:
         for c in context.cameras.values():
             keys += [k for k in (c.pointmap_key, *(c.camera_keys or ())) if k]
             keys += [k for k, kind in ((c.rgb_key, c.rgb_kind), (c.depth_key, c.depth_kind)) if k and kind in ("image", "array")]
-        cols = _read_table(Path(context.data_path), keys, context.episode_index, (context.row_start + lo, context.row_start + hi)) if keys else {}
-        video = {k: _VIDEO_BLOCKS.frames(Path(p), first, context.length, lo, hi, context.fps, self._video_size(context, k))
+        cols = read_columns(Path(context.data_path), keys, context.episode_index, (context.row_start + lo, context.row_start + hi)) if keys else {}
+        video = {k: _VIDEO.frames(Path(p), first, context.length, lo, hi, context.fps, self._video_size(context, k))
                  for k, (p, first) in context.videos.items()}
         rays = RayCache()
         out = []
@@ -374,32 +368,6 @@ class LeRobotSource:
         return next(c.size for c in context.cameras.values() if key in (c.rgb_key, c.depth_key))
 
 
-class _VideoBlocks:
-    """The last decoded block of VIDEO_BLOCK frames of each video segment (per process)."""
-
-    def __init__(self) -> None:
-        self._last: dict[tuple[str, int], tuple[int, np.ndarray]] = {}
-
-    def frames(self, path: Path, first: int, length: int, lo: int, hi: int, fps: float, size: tuple[int, int]) -> np.ndarray:
-        """Frames lo..hi-1 of the episode segment starting at frame `first` (of `length` frames)."""
-        out = []
-        for block in range(lo // VIDEO_BLOCK, (hi - 1) // VIDEO_BLOCK + 1):
-            key = (str(path), first)
-            start = block * VIDEO_BLOCK
-            cached = self._last.get(key)
-            if cached is None or cached[0] != block:
-                count = min(VIDEO_BLOCK, length - start)
-                cached = (block, read_mp4(path, first + start, count, fps, size))
-                self._last = {k: v for k, v in self._last.items() if k[0] != key[0]}  # one block per file
-                self._last[key] = cached
-            a, b = max(lo, start) - start, min(hi, start + VIDEO_BLOCK) - start
-            out.append(cached[1][a:b])
-        return np.concatenate(out)
-
-
-_VIDEO_BLOCKS = _VideoBlocks()
-
-
 def _decode_image(value: Any, where: str) -> np.ndarray:
     """An image feature's cell ({bytes, path} as `datasets` stores it) as RGB uint8."""
     data = value.get("bytes") if isinstance(value, dict) else value
@@ -423,48 +391,3 @@ def _jsonl(path: Path) -> list[dict]:
     return out
 
 
-def _read_table(path: Path, columns: list[str], episode: int | None = None, index: tuple[int, int] | None = None) -> dict[str, list]:
-    """Columns of a parquet file as Python/numpy values, rows of one episode (and `index` range)."""
-    pq = _arrow()
-    if not path.is_file():
-        raise InputError(path, "parquet file is missing")
-    try:
-        names = set(pq.read_schema(path).names)
-        missing = [c for c in columns if c not in names]
-        if missing:
-            raise InputError(path, f"lacks the columns {missing}")
-        filters = []
-        if episode is not None and "episode_index" in names:
-            filters.append(("episode_index", "=", episode))
-        if index is not None and "index" in names:
-            filters += [("index", ">=", index[0]), ("index", "<", index[1])]
-        table = pq.read_table(path, columns=columns, filters=filters or None)
-    except InputError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - arrow raises many types on truncated files
-        raise InputError(path, f"cannot be read as parquet ({type(exc).__name__}: {exc})") from None
-    out = {}
-    for name in columns:
-        col = table.column(name)
-        out[name] = _to_numpy(col)
-    return out
-
-
-def _to_numpy(col) -> Any:
-    """A (nested) list column of fixed shapes as one numpy array; ragged or struct columns as Python lists."""
-    import pyarrow as pa
-
-    col = col.combine_chunks() if hasattr(col, "combine_chunks") else col
-    shape = [len(col)]
-    arr = col
-    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
-        if len(arr) == 0:
-            break
-        lengths = arr.value_lengths().to_numpy(zero_copy_only=False) if not pa.types.is_fixed_size_list(arr.type) else None
-        if lengths is not None and (len(set(lengths.tolist())) != 1 or arr.null_count):
-            return col.to_pylist()
-        shape.append(int(lengths[0]) if lengths is not None else arr.type.list_size)
-        arr = arr.flatten()
-    if pa.types.is_string(arr.type) or pa.types.is_struct(arr.type):
-        return col.to_pylist()
-    return np.array(arr.to_numpy(zero_copy_only=False)).reshape(shape)

@@ -19,40 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from geomola.data import lerobot_format as lf
+from geomola.data.arrow_columns import arrow, arrow_column
 from geomola.data.dataset import Dataset, open_dataset
 from geomola.data.video import Mp4Writer, codec_info
 from geomola.errors import ConfigError, InputError
 
 ROW_GROUP_FRAMES = 8  # frames per parquet row group: a reader decoding a few frames decompresses few others
 BLOCK_FRAMES = 32  # frames read from the store and written at once: memory stays flat however long an episode
-
-
-def _arrow():
-    """pyarrow and pandas, or a ConfigError naming the extra that brings them."""
-    try:
-        import pandas as pd
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise ConfigError(f"LeRobot datasets need pyarrow and pandas (pip install 'geomola[ecosystem]'): {exc}") from None
-    return pa, pq, pd
-
-
-def arrow_column(values: np.ndarray):
-    """A pyarrow column of (N, *shape) values: scalars plain, vectors fixed-size lists, more dims nested lists
-    (the storage that Hugging Face `datasets` gives Value, Sequence(length=n) and ArrayND features)."""
-    pa, _, _ = _arrow()
-    values = np.ascontiguousarray(values)
-    if values.ndim == 1:
-        return pa.array(values)
-    col = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1, values.shape[-1]).reshape(-1)), values.shape[-1])
-    if values.ndim == 2:
-        return col
-    for depth in range(values.ndim - 2, 0, -1):  # wrap the inner lists into variable lists, innermost first
-        n_outer = int(np.prod(values.shape[:depth]))
-        offsets = np.arange(0, n_outer * values.shape[depth] + 1, values.shape[depth], dtype=np.int32)
-        col = pa.ListArray.from_arrays(pa.array(offsets), col)
-    return col
 
 
 class _Stats:
@@ -123,7 +96,7 @@ def _episode_task(ds: Dataset, index: int) -> str:
 def export_lerobot(out: str | Path, dest: str | Path, codec: str = "lossless", episodes_per_file: int = 100,
                    progress: Callable[[int], None] | None = None) -> dict:
     """Write the dataset at `out` as a LeRobotDataset v3.0 at `dest` (which must not exist); returns info.json."""
-    pa, pq, pd = _arrow()
+    pa, pq, pd = arrow()
     codec_info(codec)
     if episodes_per_file < 1:
         raise ConfigError(f"--episodes-per-file must be at least 1, got {episodes_per_file}")

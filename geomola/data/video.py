@@ -25,6 +25,7 @@ _CODECS: dict[str, tuple[str, str, str, list[str]]] = {
     "av1": ("av1", "libsvtav1", "yuv420p", ["-crf", "30", "-preset", "8"]),
 }
 GOP = 2  # a key frame every 2 frames, as LeRobot writes them: cheap random access
+VIDEO_BLOCK = 64  # frames decoded per ffmpeg start
 
 
 def _ffmpeg():
@@ -114,3 +115,29 @@ def read_mp4(path: Path, start: int, count: int, fps: float, size: tuple[int, in
     if len(got) != count:
         raise InputError(path, f"holds {start + len(got)} frames or fewer; frames {start}..{start + count - 1} were asked for")
     return np.stack(got).reshape(count, h, w, 3)
+
+
+class VideoBlocks:
+    """Frames of video segments decoded VIDEO_BLOCK at a time, keeping the last block of each file.
+
+    Starting ffmpeg costs more than decoding a few frames, so consecutive small reads share a block.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, int], tuple[int, np.ndarray]] = {}
+
+    def frames(self, path: Path, first: int, length: int, lo: int, hi: int, fps: float, size: tuple[int, int]) -> np.ndarray:
+        """Frames lo..hi-1 of the episode segment starting at frame `first` (of `length` frames)."""
+        out = []
+        for block in range(lo // VIDEO_BLOCK, (hi - 1) // VIDEO_BLOCK + 1):
+            key = (str(path), first)
+            start = block * VIDEO_BLOCK
+            cached = self._last.get(key)
+            if cached is None or cached[0] != block:
+                count = min(VIDEO_BLOCK, length - start)
+                cached = (block, read_mp4(path, first + start, count, fps, size))
+                self._last = {k: v for k, v in self._last.items() if k[0] != key[0]}  # one block per file
+                self._last[key] = cached
+            a, b = max(lo, start) - start, min(hi, start + VIDEO_BLOCK) - start
+            out.append(cached[1][a:b])
+        return np.concatenate(out)

@@ -261,3 +261,16 @@ def test_bad_inputs_name_the_file(tmp_path, ours, exported):
     assert not (tmp_path / "out").exists()
     with pytest.raises(InputError, match="already exists"):
         export_lerobot(ours, exported)
+
+
+@pytest.mark.parametrize("shape", [(5,), (5, 3), (5, 2, 3), (5, 4, 2, 3)])
+def test_arrow_columns_round_trip(shape):
+    from geomola.data.arrow_columns import arrow_column, column_values
+
+    x = np.arange(np.prod(shape), dtype=np.float32).reshape(shape)
+    x.flat[1] = np.nan
+    col = arrow_column(x)
+    assert len(col) == 5
+    np.testing.assert_array_equal(column_values(col), x)
+    ragged = pa.array([[1.0, 2.0], [3.0]])
+    assert column_values(ragged) == [[1.0, 2.0], [3.0]]  # not one array: Python lists

@@ -274,3 +274,22 @@ def test_arrow_columns_round_trip(shape):
     np.testing.assert_array_equal(column_values(col), x)
     ragged = pa.array([[1.0, 2.0], [3.0]])
     assert column_values(ragged) == [[1.0, 2.0], [3.0]]  # not one array: Python lists
+
+
+def test_a_dataset_written_by_lerobot(tmp_path):
+    """Files that LeRobot's own writer made (tests/fixtures/lerobot_v3_by_lerobot/README.md gives the values)."""
+    raw = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_by_lerobot"
+    src = LeRobotSource(rgb_only=True)
+    convert(src, raw, tmp_path / "out", OPTS)
+    ds = geomola.open_dataset(tmp_path / "out")
+    assert ds.manifest.fps == 10 and len(ds) == 2 and [e.task for e in ds.episodes] == ["push", "lift"]
+    for e in range(2):
+        ep = ds.episode(e)
+        t = np.arange(7, dtype=np.float32)
+        np.testing.assert_array_equal(ep.get("joints"), np.repeat((t + 10 * e)[:, None], 6, 1))
+        np.testing.assert_array_equal(ep.get("extras/action"), np.repeat((t + 0.5)[:, None], 6, 1))
+        img = np.zeros((7, 24, 32, 3), np.uint8)
+        img[..., 0], img[..., 1] = (30 * t)[:, None, None], 100 + 50 * e
+        img[:, 4:12, 8:20, 2] = 200
+        assert np.abs(ep.rgb("front").astype(int) - img).mean() < 4  # AV1 is lossy; frames in the right order
+    assert "depth of camera 'front' (RGB only: no pointmaps)" in src.lacks

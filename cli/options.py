@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from geomola.errors import ConfigError
 
+MAX_IMAGE_SIDE = 4096  # larger sizes are typos (a converted frame would take gigabytes)
+
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
     """'256' -> (256, 256); '240x320' -> (240, 320) as (height, width); None stays None."""
@@ -18,6 +20,8 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
         values = values * 2
     if len(values) != 2 or min(values) <= 0:
         raise ConfigError(f"image size {text!r}: expected N or HxW with positive integers")
+    if max(values) > MAX_IMAGE_SIDE:
+        raise ConfigError(f"image size {text!r}: at most {MAX_IMAGE_SIDE} pixels a side")
     return values[0], values[1]
 
 

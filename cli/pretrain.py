@@ -30,6 +30,7 @@ def pretrain(
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out"),
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
+    from geomola.cli.run_lock import run_folder_lock
     from geomola.errors import ConfigError
     from geomola.train.config import load_config, parse_override
     from geomola.train.distributed import cleanup
@@ -50,7 +51,8 @@ def pretrain(
     if steps is not None:
         values["train.epochs"] = None
     cfg = load_config(f"pretrain/{preset}", config, values)
-    run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
+    with run_folder_lock(out):
+        run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
 
 

@@ -25,6 +25,7 @@ def train_policy(
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
 ) -> None:
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
+    from geomola.cli.run_lock import run_folder_lock
     from geomola.train.config import CONFIG_NAME, load_config, load_run_config, parse_override
     from geomola.train.distributed import cleanup
     from geomola.train.policy import run_train_policy
@@ -41,7 +42,8 @@ def train_policy(
         cfg = cfg.with_overrides(values) if values else cfg
     else:
         cfg = load_config(f"policy/{preset}", config, values)
-    result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
+    with run_folder_lock(out):
+        result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
     val = result.get("val") or {}
     console.print(f"policy trained to step {result['step']} -> {out}"

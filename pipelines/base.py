@@ -12,7 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
+
 from geomola.data.frames import EpisodeMeta, Frame
+from geomola.errors import InputError
 from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 
@@ -46,7 +49,11 @@ class OpenedEpisode:
 
 
 class Source(Protocol):
-    """The interface every source module (rlbench, calvin, aloha) implements."""
+    """The interface every source module (rlbench, calvin, aloha) implements.
+
+    A source may also define `input_files(item) -> list[Path]`, the raw files of an episode
+    whose sizes and mtimes a resume compares (default: every file at `item.path`).
+    """
 
     name: str
 
@@ -77,3 +84,27 @@ def frame_at(context: Any, t: int, cameras: dict) -> Frame:
         joints=context.joints[t],
         extras={k: v[t] for k, v in context.extras.items()},
     )
+
+
+LOW_DIM_FIELDS = ("ee_pose", "gripper", "gripper_raw", "joints")
+
+
+def check_finite(opened: OpenedEpisode) -> None:
+    """Refuse an opened episode whose poses, gripper, joints or extras hold NaN or Inf, naming the frame.
+
+    Non-finite values would reach the manifest's statistics (NaN is not valid JSON) and the
+    workspace bounds, and train a policy on garbage.
+    """
+    ctx = opened.context
+    arrays = {name: getattr(ctx, name) for name in LOW_DIM_FIELDS if hasattr(ctx, name)}
+    arrays.update({f"extras/{k}": v for k, v in getattr(ctx, "extras", {}).items()})
+    for name, values in arrays.items():
+        arr = np.asarray(values)
+        if not np.issubdtype(arr.dtype, np.floating):
+            continue
+        bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+        if bad.any():
+            t = int(np.argmax(bad))
+            frame_file = getattr(ctx, "paths", None)
+            where = f" ({frame_file[t]})" if frame_file is not None else ""
+            raise InputError(opened.meta.source_path, f"frame {t}{where}: {name} holds NaN or Inf ({int(bad.sum())} of {len(arr)} frames); source poses and joints must be finite")

@@ -400,6 +400,11 @@ class CalvinSource:
         if unknown:
             raise ConfigError(f"--tasks {unknown} not found in the annotations of {raw}; tasks present: {known}")
 
+    def input_files(self, item: EpisodeInput) -> list[Path]:
+        """The frame npz files of an episode (what a resume checks for changes)."""
+        info = item.info
+        return [frame_path(Path(info["split_dir"]), i, info["digits"]) for i in range(info["start"], info["end"] + 1)]
+
     # ------------------------------------------------------------------ open
     def open_episode(self, item: EpisodeInput) -> OpenedEpisode:
         """Read the low-dim arrays of every frame of the episode (checks that all files exist)."""

@@ -2,7 +2,9 @@
 
 OUT holds a plan file while a conversion runs; each shard is renamed into place when complete; the
 manifest is written last. A run that is killed resumes from its completed shards when started
-again with the same inputs and options. A run that fails on bad input removes what it wrote.
+again with the same inputs and options (shards whose raw files changed since are converted
+again). A run that fails removes what it wrote; `--overwrite` writes beside OUT and swaps the
+new dataset in only when complete. A lock beside OUT keeps a second conversion out.
 """
 
 from __future__ import annotations
@@ -21,12 +23,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 import geomola
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
+from geomola.data.locks import folder_lock
 from geomola.data.memory import limit_heap_fragmentation
 from geomola.data.stats import statistics_from_shards
 from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
 from geomola.schemas.models import Manifest, ShardInfo, SkippedInput
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, Source
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, Source, check_finite
+from geomola.pipelines.fingerprint import changed_shards, input_fingerprints
+from geomola.pipelines.outdir import check_paths, recover_swap, staging_path, swap_in
 
 PLAN_NAME = ".convert-plan.json"
 FRAMES_PER_TASK = 8
@@ -77,6 +82,8 @@ def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int], str
         encoded = [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
     except InputError as exc:
         return exc
+    except Exception as exc:  # noqa: BLE001 - a decoder's own failure (zlib, cv2, OS) is this episode's bad input
+        return _foreign(opened.meta.source_path, f"frames {frames[0]}-{frames[-1]} cannot be decoded", exc)
     if spill_dir is not None:
         _spill(encoded, Path(spill_dir) / f"{os.getpid()}-{frames[0]}-{uuid.uuid4().hex}.bin")
     return encoded
@@ -135,37 +142,79 @@ def _ordered_results(run: _Run, tasks: Iterator[tuple]) -> Iterator[list[Encoded
 
 
 def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> dict:
-    """The conversion plan: inputs grouped into shards, plus everything that changes the output."""
+    """The conversion plan: inputs grouped into shards, everything that changes the output, and
+    the fingerprints of the raw files (`inputs`, compared apart: a change redoes shards, not the run)."""
     keys = [it.key for it in items]
     groups = [keys[i : i + opts.episodes_per_shard] for i in range(0, len(keys), opts.episodes_per_shard)]
-    return {"source": source.name, "options": source.options(), "seed": opts.seed, "shards": groups, "version": geomola.__version__}
+    return {"source": source.name, "options": source.options(), "seed": opts.seed, "shards": groups, "version": geomola.__version__,
+            "inputs": input_fingerprints(source, items)}
 
 
-def _prepare_out(out: Path, plan: dict, overwrite: bool) -> bool:
-    """Make OUT ready; returns True when resuming a killed run with the same plan."""
-    plan_path = out / PLAN_NAME
+def _resumable(folder: Path, plan: dict) -> bool:
+    """Whether `folder` holds a killed conversion of the same plan; completed shards whose raw
+    files changed since are removed (to be converted again) and half-written ones cleared."""
+    plan_path = folder / PLAN_NAME
+    if not plan_path.is_file() or (folder / MANIFEST_NAME).exists():
+        return False
+    try:
+        saved = json.loads(plan_path.read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(saved, dict) or {k: v for k, v in saved.items() if k != "inputs"} != {k: v for k, v in plan.items() if k != "inputs"}:
+        return False
+    for index in changed_shards(plan["shards"], saved.get("inputs") or {}, plan["inputs"]):
+        shutil.rmtree(folder / "shards" / shard_name(index), ignore_errors=True)
+    for stale in (folder / "shards").glob("*.tmp-*"):  # half-written by the killed run
+        shutil.rmtree(stale, ignore_errors=True)
+    _atomic_write_json(plan_path, plan)
+    return True
+
+
+def _start(folder: Path, plan: dict) -> None:
+    """Create an empty conversion folder holding the plan."""
+    folder.mkdir(parents=True, exist_ok=True)
+    _atomic_write_json(folder / PLAN_NAME, plan)
+
+
+def _prepare_out(out: Path, plan: dict, overwrite: bool) -> tuple[Path, bool]:
+    """Where this run writes (OUT, or with --overwrite a staging folder beside it) and whether it resumes."""
     if out.exists() and any(out.iterdir()):
-        is_ours = (out / MANIFEST_NAME).exists() or plan_path.exists()
-        if plan_path.exists() and not (out / MANIFEST_NAME).exists() and json.loads(plan_path.read_text()) == plan:
-            for stale in (out / "shards").glob("*.tmp-*"):  # half-written by the killed run
-                shutil.rmtree(stale, ignore_errors=True)
-            return True
+        if _resumable(out, plan):
+            return out, True
+        is_ours = (out / MANIFEST_NAME).exists() or (out / PLAN_NAME).exists()
         if not overwrite:
             what = "a finished dataset" if (out / MANIFEST_NAME).exists() else "an unfinished conversion with other inputs or options" if is_ours else "other files"
             raise InputError(out, f"already holds {what}; pass --overwrite to replace it")
         if not is_ours:
-            raise InputError(out, "is not a GeoMoLa dataset folder; refusing to delete it with --overwrite")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _atomic_write_json(plan_path, plan)
-    return False
+            raise InputError(out, "is not a GeoMoLa dataset folder; refusing to replace it with --overwrite")
+        staging = staging_path(out)
+        if staging.exists():
+            if _resumable(staging, plan):
+                return staging, True
+            if not (staging / PLAN_NAME).exists() and any(staging.iterdir()):
+                raise InputError(staging, "is in the way of --overwrite's staging folder and is not a GeoMoLa conversion; remove it")
+            shutil.rmtree(staging)
+        _start(staging, plan)
+        return staging, False
+    _start(out, plan)
+    return out, False
 
 
 def _atomic_write_json(path: Path, payload: dict) -> None:
-    """Write JSON under a temporary name and rename it into place."""
+    """Write JSON under a temporary name and rename it into place (strict JSON: NaN is refused)."""
+    try:
+        text = json.dumps(payload, indent=1, allow_nan=False)
+    except ValueError as exc:
+        raise InputError(path, f"would hold a non-finite number ({exc}); the inputs hold NaN or Inf") from None
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def _foreign(path: str | Path, what: str, exc: Exception) -> InputError:
+    """An InputError for a failure that is not a converter's own (zlib, cv2, OS), naming the file."""
+    detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    return InputError(path, f"{what} ({type(exc).__name__}: {detail})")
 
 
 def _skipped(item: EpisodeInput, exc: InputError) -> SkippedInput:
@@ -177,7 +226,14 @@ def _skipped(item: EpisodeInput, exc: InputError) -> SkippedInput:
 def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
     """Open an episode; under --on-error skip a bad one is recorded and None returned."""
     try:
-        return run.source.open_episode(item)
+        try:
+            opened = run.source.open_episode(item)
+        except InputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a reader's own failure (zlib, OS, h5py) is this episode's bad input
+            raise _foreign(item.path, "cannot be read", exc) from None
+        check_finite(opened)
+        return opened
     except InputError as exc:
         if run.opts.on_error == "fail":
             raise
@@ -273,31 +329,55 @@ def _finish(run: _Run, plan: dict) -> Manifest:
 
 
 def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = None) -> Manifest:
-    """Convert every episode under `raw` into the dataset folder `out`; returns its manifest."""
+    """Convert every episode under `raw` into the dataset folder `out`; returns its manifest.
+
+    RAW and OUT are checked before any work; OUT is locked for the whole run, so a second
+    conversion into it fails at once and leaves this one's output alone.
+    """
     opts = opts or ConvertOptions()
     limit_heap_fragmentation()  # flat RSS however many episodes stream through (workers inherit it)
     raw, out = Path(raw), Path(out)
     if not raw.exists():
         raise InputError(raw, "does not exist")
-    items = source.discover(raw)
-    if not items:
-        raise InputError(raw, f"holds no {source.name} episodes")
-    plan = _plan(source, items, opts)
-    resuming = _prepare_out(out, plan, opts.overwrite)
-    run = _Run(source=source, out=out, opts=opts)
+    check_paths(raw, out)
+    with folder_lock(out, "conversion"):
+        recover_swap(out, MANIFEST_NAME)
+        try:
+            items = source.discover(raw)
+        except OSError as exc:
+            raise _foreign(getattr(exc, "filename", None) or raw, "cannot be listed", exc) from None
+        if not items:
+            raise InputError(raw, f"holds no {source.name} episodes")
+        plan = _plan(source, items, opts)
+        work, resuming = _prepare_out(out, plan, opts.overwrite)
+        manifest = _convert_into(source, raw, work, items, plan, resuming, opts)
+        if work != out:
+            swap_in(work, out)
+        return manifest
+
+
+def _convert_into(source: Source, raw: Path, work: Path, items: list[EpisodeInput], plan: dict, resuming: bool,
+                  opts: ConvertOptions) -> Manifest:
+    """Run the plan into the folder `work`; on failure remove it (a kill leaves it to resume)."""
+    run = _Run(source=source, out=work, opts=opts)
     by_key = {it.key: it for it in items}
     try:
         for item in items:  # the layout comes from the first episode that opens
             first = _open(run, item)
             if first is not None:
-                run.layout = source.layout(first)
+                try:
+                    run.layout = source.layout(first)
+                except InputError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - e.g. a first image that cv2 cannot read
+                    raise _foreign(item.path, "cannot be read", exc) from None
                 lay = run.layout
                 run.encoder = FrameEncoder(lay.cameras, lay.n_arms, lay.joint_dim, lay.extras, seed=opts.seed)
                 break
         if run.layout is None:
             raise InputError(raw, "no episode could be opened: " + "; ".join(f"{s.path}: {s.reason}" for s in run.skipped[:5]))
         run.skipped.clear()
-        (out / "shards").mkdir(exist_ok=True)
+        (work / "shards").mkdir(exist_ok=True)
         if opts.jobs > 1:
             run.pool = mp.get_context("fork").Pool(opts.jobs)
         with Progress(
@@ -306,15 +386,18 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
         ) as progress:
             task = progress.add_task("episodes", total=len(items))
             for index, keys in enumerate(plan["shards"]):
-                final = out / "shards" / shard_name(index)
+                final = work / "shards" / shard_name(index)
                 if resuming and final.exists():
                     progress.advance(task, len(keys))
                     continue
                 _write_shard(run, index, [by_key[k] for k in keys], progress, task)
         return _finish(run, plan)
     except GeomolaError:
-        shutil.rmtree(out, ignore_errors=True)  # OUT is ours from here on: leave nothing half-made
+        shutil.rmtree(work, ignore_errors=True)  # the folder is ours from here on: leave nothing half-made
         raise
+    except OSError as exc:  # writing failed (disk full, permissions changed): one clear line, nothing half-made
+        shutil.rmtree(work, ignore_errors=True)
+        raise _foreign(getattr(exc, "filename", None) or work, "cannot be written", exc) from None
     finally:
         if run.pool is not None:
             run.pool.terminate()

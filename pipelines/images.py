@@ -24,6 +24,18 @@ def read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def png_size(path: Path) -> tuple[int, int]:
+    """(height, width) of a PNG from its IHDR header, without decoding; InputError when not a PNG."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as exc:
+        raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise InputError(path, "is not a PNG (no IHDR header)")
+    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+
+
 def decode_image_bytes(data: np.ndarray, path: str | Path) -> np.ndarray:
     """Decode an encoded image buffer (PNG, JPEG) to RGB uint8; `path` names it in errors."""
     bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None

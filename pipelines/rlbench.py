@@ -19,7 +19,7 @@ from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import InputError
 from geomola.geometry import RayCache, decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.images import read_image, resize_camera_frame
+from geomola.pipelines.images import png_size, read_image, resize_camera_frame
 from geomola.pipelines.keyposes import peract_keyposes
 from geomola.pipelines.safe_pickle import load_restricted
 from geomola.schemas.models import CameraSpec, KeyposeMethod
@@ -206,11 +206,11 @@ class RLBenchSource:
         for t in frames:
             cams = {}
             for cam in context.cameras:
-                rgb = read_image(ep / f"{cam}_rgb" / f"{t}.png")
-                depth_png = ep / f"{cam}_depth" / f"{t}.png"
+                rgb_png, depth_png = ep / f"{cam}_rgb" / f"{t}.png", ep / f"{cam}_depth" / f"{t}.png"
+                rgb = read_image(rgb_png)
                 d01 = decode_rlbench_depth_png(read_image(depth_png))
                 if d01.shape != rgb.shape[:2]:
-                    raise InputError(depth_png, f"is {d01.shape[1]}x{d01.shape[0]} but the RGB frame is {rgb.shape[1]}x{rgb.shape[0]}")
+                    raise _size_mismatch(ep, cam, t, rgb.shape[:2], d01.shape)
                 metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
                 # A pixel at the far plane saw nothing: it has no valid point.
                 pm = rays.backproject(metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0)
@@ -229,3 +229,26 @@ def _field(obs: Any, name: str, path: Path, index: int, shape: tuple[int, ...]) 
     if arr.shape != shape:
         raise InputError(path, f"observation {index}: {name} has shape {arr.shape}, expected {shape}")
     return arr
+
+
+def _size_mismatch(ep: Path, cam: str, t: int, rgb_hw: tuple[int, ...], depth_hw: tuple[int, ...]) -> InputError:
+    """The error for frame t's RGB and depth PNGs of different sizes, blaming the one that differs
+    from another frame of the episode (both when neither matches it)."""
+    rgb_png, depth_png = ep / f"{cam}_rgb" / f"{t}.png", ep / f"{cam}_depth" / f"{t}.png"
+    sizes = f"RGB {rgb_hw[1]}x{rgb_hw[0]}, depth {depth_hw[1]}x{depth_hw[0]}"
+    for ref in (0, 1):
+        if ref == t:
+            continue
+        try:
+            ref_rgb, ref_depth = (png_size(ep / f"{cam}_{kind}" / f"{ref}.png") for kind in ("rgb", "depth"))
+        except InputError:
+            continue
+        if ref_rgb != ref_depth:
+            continue
+        hw = f"{ref_rgb[1]}x{ref_rgb[0]}"
+        if tuple(depth_hw) == ref_rgb:
+            return InputError(rgb_png, f"is {rgb_hw[1]}x{rgb_hw[0]} but the episode's frames (and this frame's depth) are {hw}")
+        if tuple(rgb_hw) == ref_rgb:
+            return InputError(depth_png, f"is {depth_hw[1]}x{depth_hw[0]} but the episode's frames (and this frame's RGB) are {hw}")
+        return InputError(ep, f"frame {t} of camera {cam!r}: {sizes}, the episode's frames are {hw}")
+    return InputError(ep, f"frame {t} of camera {cam!r}: the RGB and depth PNGs differ in size ({sizes})")

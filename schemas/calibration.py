@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from geomola.errors import InputError
 
@@ -30,6 +30,9 @@ CALIBRATION_EXAMPLE = {
         }
     },
 }
+
+
+PRINCIPAL_MARGIN = 0.1  # cx, cy may lie this fraction of the image size outside it (cropped calibrations)
 
 
 def _check_rigid(value: list[list[float]], name: str) -> list[list[float]]:
@@ -48,9 +51,13 @@ def _check_rigid(value: list[list[float]], name: str) -> list[list[float]]:
 
 
 class CameraCalibration(BaseModel):
-    """One camera: OpenCV pinhole intrinsics at the stored image size and its camera-to-world pose."""
+    """One camera: OpenCV pinhole intrinsics at the stored image size and its camera-to-world pose.
 
-    model_config = ConfigDict(extra="forbid")
+    Values must be JSON numbers (strict: `"fx": "148"` is refused, not read as 148), finite, and
+    the principal point must lie in the image (or within 10% of its size outside it).
+    """
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     fx: float = Field(gt=0, description="focal length along x (columns), pixels")
     fy: float = Field(gt=0, description="focal length along y (rows), pixels")
@@ -68,6 +75,14 @@ class CameraCalibration(BaseModel):
     def _rigid(cls, v: list[list[float]]) -> list[list[float]]:
         return _check_rigid(v, "c2w")
 
+    @model_validator(mode="after")
+    def _principal_point_in_image(self) -> "CameraCalibration":
+        for name, value, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
+            margin = PRINCIPAL_MARGIN * size
+            if not -margin <= value <= size + margin:
+                raise ValueError(f"principal point {name}={value} lies outside the {self.width}x{self.height} image")
+        return self
+
     def intrinsics(self) -> np.ndarray:
         """3x3 intrinsics matrix K (float64)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
@@ -80,7 +95,7 @@ class CameraCalibration(BaseModel):
 class AlohaCalibration(BaseModel):
     """All cameras of an ALOHA recording set, keyed by the camera name used in the HDF5 files."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     world_frame: str = Field(default="world", description="name of the frame c2w maps into, e.g. mujoco_world or base")
     cameras: dict[str, CameraCalibration] = Field(min_length=1)

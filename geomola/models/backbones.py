@@ -7,6 +7,7 @@ attention pooling) written so that a state dict with OpenAI CLIP's visual key na
 
 from __future__ import annotations
 
+import zipfile
 from collections import OrderedDict
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from torch import nn
 
 from geomola.errors import InputError
 
+TORCHSCRIPT_MEMBERS = ("constants.pkl", "code")  # entries torch.jit.save writes and torch.save never does
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
@@ -181,8 +183,26 @@ class CLIPResNet50(nn.Module):
         return self.attnpool(self.features(rgb, "layer4"))
 
 
+def _refuse_torchscript(path: Path) -> None:
+    """InputError when a zip weights file is a TorchScript archive (its code would run on load)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError):
+        return  # not a zip: torch.load's weights_only reader judges it
+    scripted = [n for n in names if n.split("/", 1)[-1] in TORCHSCRIPT_MEMBERS or "/code/" in f"/{n}"]
+    if scripted:
+        raise InputError(
+            path,
+            f"is a TorchScript archive (holds {scripted[0]}), which runs code when loaded; refused. "
+            "Save a plain state dict instead: safetensors, or torch.save(model.state_dict(), FILE)",
+        )
+
+
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """Tensors of a weights file: safetensors, a torch state dict, or a TorchScript archive (CLIP's .pt)."""
+    """Tensors of a weights file holding a plain state dict: safetensors, or torch.save's zip read
+    with weights_only=True. TorchScript archives (OpenAI CLIP's own .pt) are refused before any
+    of their content is unpickled: loading one runs code from the file."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "backbone weights file not found")
@@ -191,10 +211,10 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             from safetensors.torch import load_file
 
             return load_file(str(path))
-        try:
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:  # noqa: BLE001 - CLIP's own .pt files are TorchScript archives
-            obj = torch.jit.load(str(path), map_location="cpu").state_dict()
+        _refuse_torchscript(path)
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except InputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad weights file
         raise InputError(path, f"cannot read backbone weights ({exc.__class__.__name__}: {exc})") from exc
     if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):

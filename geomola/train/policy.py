@@ -153,6 +153,7 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
     from geomola.data.sampling import split_episodes
     from geomola.data.wds_input import is_webdataset_path, open_export
     from geomola.train import Trainer, init_distributed
+    from geomola.train.checkpoint import seed_everything
 
     out = Path(out)
     init_distributed(cfg.train.device)
@@ -178,6 +179,7 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
     else:
         train_set = sample_dataset(cfg, ds, train_eps, augment=cfg.options.augment)
         val_set = sample_dataset(cfg, ds, val_eps, augment=False, keyframes_only=True) if val_eps else None
+    seed_everything(cfg.train.seed)  # before the weights are drawn: fresh runs with one seed start alike
     policy = build_policy(cfg)
     if run is not None:
         policy.set_codebook(run.model.nsvq.codebook)

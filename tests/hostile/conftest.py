@@ -40,3 +40,60 @@ def one_line_error(code: int, err: str) -> str:
 def tree(folder: Path) -> dict[str, bytes]:
     """Every file under `folder` with its bytes (to show a folder was not touched)."""
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+# A conversion in a child process that stops after `pause_after` frames: it writes READY, waits for GO
+# (or dies with os._exit(137) when GO is "kill"), then goes on. argv: raw out pause_after workdir overwrite
+PAUSED_CONVERSION = '''
+import os, sys, time
+from pathlib import Path
+from geomola.data import store
+from geomola.pipelines.driver import ConvertOptions, convert
+from geomola.pipelines.rlbench import RLBenchSource
+raw, out, pause_after, work, overwrite = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]), sys.argv[5] == "1"
+original, count = store.ShardWriter._append, [0]
+def paused_append(self, frame):
+    count[0] += 1
+    if count[0] == pause_after:
+        (work / "READY").write_text("")
+        deadline = time.time() + 120
+        while not (work / "GO").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        if (work / "GO").read_text() == "kill":
+            os._exit(137)
+    original(self, frame)
+store.ShardWriter._append = paused_append
+convert(RLBenchSource(), raw, out, ConvertOptions(show_progress=False, episodes_per_shard=1, overwrite=overwrite))
+'''
+
+
+class PausedConversion:
+    """A real conversion in a child process, held mid-run until released (or killed)."""
+
+    def __init__(self, raw: Path, out: Path, work: Path, pause_after: int = 3, overwrite: bool = False):
+        import subprocess
+        import time
+
+        work.mkdir(parents=True, exist_ok=True)
+        self.work = work
+        self.proc = subprocess.Popen([sys.executable, "-c", PAUSED_CONVERSION, str(raw), str(out), str(pause_after), str(work), "1" if overwrite else "0"], cwd=REPO)
+        deadline = time.time() + 120
+        while not (work / "READY").exists():
+            assert self.proc.poll() is None, "the paused conversion ended before it paused"
+            assert time.time() < deadline, "the paused conversion never paused"
+            time.sleep(0.05)
+
+    def release(self, how: str = "go") -> int:
+        """Let it go on ("go") or die as if killed ("kill"); its exit code."""
+        (self.work / "GO").write_text(how)
+        return self.proc.wait(timeout=120)
+
+
+def rlbench_task(root: Path, n_episodes: int = 2, seed: int = 0) -> Path:
+    """A tiny RLBench task folder (6 frames of 8x8 per episode, all five cameras recorded)."""
+    from tests.fixtures.rlbench_writer import write_rlbench_task
+
+    task = write_rlbench_task(root, n_episodes=n_episodes, n_frames=6, size=8)
+    return task

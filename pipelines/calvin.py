@@ -15,6 +15,7 @@ import io
 import os
 import re
 import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -512,5 +513,5 @@ def _read_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndar
             return {k: z[k] for k in keys}
     except FileNotFoundError:
         raise InputError(split, f"{name} is missing ({what})") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:  # zlib: a corrupt deflate stream
         raise InputError(split, f"{name} cannot be read as a CALVIN frame npz ({type(exc).__name__}: {exc})") from None

@@ -214,7 +214,10 @@ def _atomic_write_json(path: Path, payload: dict) -> None:
 def _foreign(path: str | Path, what: str, exc: Exception) -> InputError:
     """An InputError for a failure that is not a converter's own (zlib, cv2, OS), naming the file."""
     detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-    return InputError(path, f"{what} ({type(exc).__name__}: {detail})")
+    kind = type(exc).__name__ if type(exc).__module__ == "builtins" else f"{type(exc).__module__}.{type(exc).__name__}"
+    if isinstance(exc, OSError) and exc.filename and str(exc.filename) != str(path):
+        detail = f"{exc.filename}: {detail}"
+    return InputError(path, f"{what} ({kind}: {detail})")
 
 
 def _skipped(item: EpisodeInput, exc: InputError) -> SkippedInput:

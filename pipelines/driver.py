@@ -191,7 +191,8 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> tuple[Path, bool]:
         if staging.exists():
             if _resumable(staging, plan):
                 return staging, True
-            if not (staging / PLAN_NAME).exists() and any(staging.iterdir()):
+            ours = (staging / PLAN_NAME).exists() or (staging / MANIFEST_NAME).exists()  # a manifest: complete, swap cut off
+            if not ours and any(staging.iterdir()):
                 raise InputError(staging, "is in the way of --overwrite's staging folder and is not a GeoMoLa conversion; remove it")
             shutil.rmtree(staging)
         _start(staging, plan)

@@ -43,7 +43,7 @@ def test_second_overwrite_fails_and_out_survives(tmp_path, capsys):
 
 def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path, capsys):
     raw, out = rlbench_task(tmp_path / "raw"), tmp_path / "out"
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
     lock_path(out).write_text(dead.stdout)  # left behind by a conversion that was killed
     assert run_cli(["convert", "rlbench", raw, out, "-q"], capsys)[0] == 0
     assert len(geomola.open_dataset(out)) == 2 and not lock_path(out).exists()
@@ -55,7 +55,7 @@ def test_killed_conversion_with_workers_leaves_no_live_lock(tmp_path, capsys):
               "from geomola.pipelines.driver import ConvertOptions, convert; from geomola.pipelines.rlbench import RLBenchSource;"
               "store.ShardWriter._append = lambda self, frame: os._exit(137);"
               "convert(RLBenchSource(), Path(sys.argv[1]), Path(sys.argv[2]), ConvertOptions(show_progress=False, jobs=2))")
-    assert subprocess.run([sys.executable, "-c", script, str(raw), str(out)]).returncode == 137  # its workers outlive it
+    assert subprocess.run([sys.executable, "-c", script, str(raw), str(out)], check=False).returncode == 137  # its workers outlive it
     assert run_cli(["convert", "rlbench", raw, out, "-q"], capsys)[0] == 0
     assert len(geomola.open_dataset(out)) == 2
 

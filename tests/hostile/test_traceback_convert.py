@@ -20,7 +20,7 @@ from tests.fixtures.calvin_writer import frame_file, write_calvin_split
 from tests.fixtures.synthetic import SyntheticSource
 from tests.hostile.conftest import one_line_error, rlbench_task, run_cli
 
-SMALL = dict(static_size=16, gripper_size=8, tactile_size=(4, 4))
+SMALL = {"static_size": 16, "gripper_size": 8, "tactile_size": (4, 4)}
 
 
 def corrupt_member(npz: Path, member: str) -> None:

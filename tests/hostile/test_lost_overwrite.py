@@ -9,7 +9,7 @@ from __future__ import annotations
 import shutil
 
 import geomola
-from geomola.pipelines.outdir import staging_path
+from geomola.pipelines.outdir import recover_swap, retired_path, staging_path
 from tests.hostile.conftest import PausedConversion, one_line_error, rlbench_task, run_cli, tree
 
 
@@ -72,3 +72,28 @@ def test_out_equal_to_raw_is_refused(tmp_path, capsys):
     line = one_line_error(*_convert_cli(raw, raw, capsys, "--overwrite"))
     assert "is RAW itself" in line
     assert tree(raw) == before
+
+
+def _folder(path, manifest: str | None):
+    path.mkdir(parents=True)
+    (path / "data").write_text(str(path.name))
+    if manifest is not None:
+        (path / "manifest.json").write_text(manifest)
+    return path
+
+
+def test_swap_cut_between_its_renames_is_finished_by_the_next_run(tmp_path):
+    out = tmp_path / "out"
+    _folder(retired_path(out), "old")
+    _folder(staging_path(out), "new")  # complete: it has its manifest
+    recover_swap(out, "manifest.json")
+    assert (out / "manifest.json").read_text() == "new"
+    assert not retired_path(out).exists() and not staging_path(out).exists()
+
+
+def test_swap_cut_before_the_new_dataset_was_complete_restores_the_old(tmp_path):
+    out = tmp_path / "out"
+    _folder(retired_path(out), "old")
+    _folder(staging_path(out), None)
+    recover_swap(out, "manifest.json")
+    assert (out / "manifest.json").read_text() == "old"

@@ -3,7 +3,8 @@
 Layout of an export folder WDS:
   WDS/train-000000.tar, train-000001.tar, ...   one tar per shard, entries `KEY.NAME.npy` + `KEY.meta.json`
   WDS/val-000000.tar, ...                       the held-out episodes' samples (when there are any)
-  WDS/index.json                                format, kind, options, per split: shard names and sample counts
+  WDS/index.json                                format, kind, options, per split: shard names and sample counts,
+                                                and every sample field's kind, dtype and shape (checked on read)
   WDS/manifest.json, WDS/statistics.json        the source dataset's manifest and statistics
   WDS/episodes.json [, lang_embeddings.npy]     episode records (tasks, instructions, keyposes, lengths)
 
@@ -31,6 +32,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset as TorchDataset
 
+from geomola.data.wds_checks import written_fields
 from geomola.data.wds_codec import encode_sample
 from geomola.errors import ConfigError, InputError
 
@@ -204,6 +206,7 @@ def export_split(
             if progress:
                 progress(len(idx))
     return {"samples": plan.n_samples, "samples_per_shard": plan.samples_per_shard,
+            "fields": written_fields(out / shards[0][0]),  # what readers check every sample against
             "shards": [{"name": name, "samples": int(len(idx)), "bytes": (out / name).stat().st_size}
                        for name, idx in shards]}
 

@@ -40,7 +40,7 @@ import torch
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import IterableDataset, get_worker_info
 
-from geomola.data.wds_codec import decode_sample
+from geomola.data.wds_checks import check_all_shards, check_split_shards, decode_checked, tar_samples
 from geomola.data.wds_export import INDEX_NAME, read_index, webdataset
 from geomola.errors import ConfigError, InputError
 from geomola.schemas.models import EpisodeRecord, Manifest, Statistics
@@ -69,6 +69,7 @@ class ShardSource:
     base: str
     index: dict[str, Any] | None
     index_url: str | None = None
+    fields: dict[str, Any] | None = None  # the split's sample fields (dtype, shape) from the index, when recorded
 
     def beside(self, name: str) -> str:
         """Path or URL of file `name` in the export folder (next to index.json)."""
@@ -119,7 +120,7 @@ def _index_at(where: str, text: str) -> dict[str, Any]:
         index = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(where, f"is not valid JSON ({exc})") from None
-    if not isinstance(index, dict) or "splits" not in index:
+    if not isinstance(index, dict) or not isinstance(index.get("splits"), dict):
         raise InputError(where, "is not an index.json of `geomola export webdataset`")
     return index
 
@@ -140,9 +141,9 @@ def resolve_shards(data: str, split: str = "train", index: str | None = None) ->
         idx = _index_at(text, raw)
         if split not in idx["splits"]:
             raise InputError(text, f"has no split {split!r} (it has {sorted(idx['splits'])})")
-        shards = idx["splits"][split]["shards"]
-        return ShardSource([_join(base, s["name"], suffix) for s in shards], [int(s["samples"]) for s in shards], base,
-                           idx, text)
+        shards = check_split_shards(idx, split, text)
+        return ShardSource([_join(base, name, suffix) for name, _ in shards], [n for _, n in shards], base,
+                           idx, text, _split_fields(idx, split))
     urls = webdataset().shardlists.expand_urls(text)
     if not urls:
         raise InputError(text, "names no shards")
@@ -151,13 +152,20 @@ def resolve_shards(data: str, split: str = "train", index: str | None = None) ->
     idx = None if raw is None else _index_at(index_url, raw)
     if idx is not None and split != "train":
         return resolve_shards(index_url, split)
-    counts = None
+    counts, fields = None, None
     if idx is not None:
-        by_name = {s["name"]: int(s["samples"]) for sp in idx["splits"].values() for s in sp["shards"]}
+        by_name = check_all_shards(idx, index_url)
         names = [_split_url(u)[1] for u in urls]
         if all(n in by_name for n in names):
             counts = [by_name[n] for n in names]
-    return ShardSource(urls, counts, base, idx, index_url if idx is not None else None)
+            fields = _split_fields(idx, split)
+    return ShardSource(urls, counts, base, idx, index_url if idx is not None else None, fields)
+
+
+def _split_fields(index: dict[str, Any], split: str) -> dict[str, Any] | None:
+    """The sample fields the index records for `split` (None for exports made before they were recorded)."""
+    entry = index["splits"].get(split)
+    return entry.get("fields") if isinstance(entry, dict) else None
 
 
 # --- who reads what ----------------------------------------------------------------------------
@@ -337,10 +345,10 @@ class ShardSamples(IterableDataset):
         """
         items: list[dict[str, Any]] = []
         for url in self.source.urls:
-            for raw in webdataset().tariterators.tarfile_samples([{"url": url}]):
+            for raw in tar_samples(url):
                 if len(items) >= n:
                     return SampleList(items)
-                items.append(decode_sample(raw))
+                items.append(decode_checked(raw, self.source.fields))
         return SampleList(items)
 
     def reader_units(self, epoch: int, worker: int, n_workers: int) -> list[Unit]:
@@ -359,7 +367,7 @@ class ShardSamples(IterableDataset):
                 order = [units[i] for i in _seed(self.seed, epoch, self.rank, worker, cycle).permutation(len(units))]
             seen = 0
             for unit in order:
-                samples = webdataset().tariterators.tarfile_samples([{"url": unit.url}])
+                samples = tar_samples(unit.url, unit.count)
                 for p, raw in enumerate(samples):
                     if p % unit.every == unit.offset:
                         seen += 1
@@ -396,7 +404,7 @@ class ShardSamples(IterableDataset):
             if quota is not None and i >= quota:
                 break
             if i >= skip:
-                item = decode_sample(raw)
+                item = decode_checked(raw, self.source.fields)
                 yield item if self.transform is None else self.transform(item, int(raw["__key__"]), epoch)
 
 

@@ -18,20 +18,9 @@ import torch
 
 from geomola.data.keypose_samples import resize_views
 from geomola.errors import InputError
+from geomola.eval.policy_inputs import camera_array as _camera_array
+from geomola.eval.policy_inputs import check_observation
 from geomola.models.policy import Policy3D
-
-
-def _camera_array(obs: Mapping[str, Any], cam: str, field: str) -> np.ndarray:
-    """obs[field][cam] or obs[f"{cam}/{field}"] (a dataset frame's naming), without a frame axis."""
-    if isinstance(obs.get(field), Mapping) and cam in obs[field]:
-        arr = obs[field][cam]
-    elif f"{cam}/{field}" in obs:
-        arr = obs[f"{cam}/{field}"]
-    else:
-        raise InputError(None, f"observation has no {field} of camera {cam!r} (give obs[{field!r}][{cam!r}] "
-                         f"or obs['{cam}/{field}'])")
-    arr = np.asarray(arr)
-    return arr[0] if arr.ndim == 4 else arr
 
 
 def observation_views(obs: Mapping[str, Any], cameras: list[str], size: int | None) -> dict[str, np.ndarray]:
@@ -149,11 +138,7 @@ class Policy:
         (A, 8) = xyz, quaternion xyzw, gripper (1 open), "instruction" (str), optional "lang_embedding".
         """
         m = self.model.config
-        if "ee_state" not in observation:
-            raise InputError(None, "observation has no 'ee_state' (n_arms, 8)")
-        state = np.asarray(observation["ee_state"], np.float32).reshape(-1, 8)
-        if state.shape[0] != m.n_arms:
-            raise InputError(None, f"ee_state has {state.shape[0]} arm(s), the policy drives {m.n_arms}")
+        state = check_observation(observation, m.n_arms, self.cameras)
         instruction = str(observation.get("instruction", ""))
         batch: dict[str, Any] = policy_inputs(observation, self.cameras, m.image_size)
         k = m.history

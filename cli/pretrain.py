@@ -24,7 +24,7 @@ def pretrain(
     clip_path: Path = typer.Option(None, "--clip-path", help="local CLIP text model folder (with --text clip)"),
     cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first)"),
     steps: int = typer.Option(None, "--steps", help="optimiser steps of stage latents"),
-    vae_steps: int = typer.Option(None, "--vae-steps", help="optimiser steps of each VAE"),
+    vae_steps: int = typer.Option(None, "--vae-steps", help="optimiser steps of each VAE (the RGB VAE's too, also with --init-vae)"),
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.codebook.num_codes=32"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out"),
@@ -45,6 +45,7 @@ def pretrain(
              "options.cache_latents": cache_latents or None, "options.vae_run": None if vae_run is None else str(vae_run), "model.branches": parse_list(branches) or None,
              "model.text.kind": text, "model.text.clip_path": None if clip_path is None else str(clip_path),
              "model.cameras": parse_list(cameras) or None, "train.steps": steps, "vae_train.steps": vae_steps,
+             "options.rgb_vae_steps": vae_steps,  # each VAE: the RGB one too (the tiny preset sets its own)
              "data.val_episodes": val_episodes}
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:

@@ -43,9 +43,12 @@ def info(
 
 def validate(data: Path = typer.Argument(..., help="a converted dataset folder")) -> None:
     """Check every record and array; exit 1 listing each problem. Example: geomola validate out/open_drawer"""
-    from geomola.data.validate import validate_dataset
+    from geomola.data.validate import checksum_note, validate_dataset
 
     problems = validate_dataset(data)
+    note = checksum_note(data)
+    if note:
+        console.print(f"[yellow]note[/] {data}: {note}", highlight=False)
     if problems:
         for p in problems:
             console.print(f"[red]problem[/] {p}", highlight=False)

@@ -2,7 +2,7 @@
 
 Images and pointmaps are stored with one inner chunk per frame (random access to any frame)
 inside zarr shards of `block` frames (few files on disk); low-dimensional arrays are one chunk
-per block. A shard is written under a temporary name and renamed into place when complete, so a
+per block. Every chunk and every shard file's index carry a crc32c (geomola.data.checksums). A shard is written under a temporary name and renamed into place when complete, so a
 reader never sees a half-written shard.
 """
 
@@ -16,13 +16,13 @@ from pathlib import Path
 import zlib
 from dataclasses import dataclass
 
-import google_crc32c
 import numcodecs
 import numpy as np
 import torch
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
+from geomola.data.checksums import CRC_BYTES, has_chunk_checksums, seal, unseal
 from geomola.data.frames import EpisodeMeta, Frame
 from geomola.errors import InputError
 from geomola.schemas.models import CameraSpec, EpisodeRecord, ShardMeta
@@ -112,7 +112,7 @@ class FrameEncoder:
                 raise InputError(source, f"frame {index}: {name} has shape {value.shape}, expected {shape}")
             value = _as_dtype(value, dtype)
             if is_image_array(name):
-                images[name] = self._blosc.encode(value)
+                images[name] = seal(self._blosc.encode(value))  # zarr's crc32c codec layout
                 if name.endswith("/pointmap"):
                     samples.append(self._sample(value, source, index))
             else:
@@ -192,8 +192,7 @@ class ShardWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "wb") as f:
             f.write(b"".join(chunks))
-            f.write(index_bytes)
-            f.write(np.uint32(google_crc32c.value(index_bytes)).astype("<u4").tobytes())
+            f.write(seal(index_bytes))
 
     def _read_block(self, name: str, block: int, count: int) -> list[bytes]:
         """The first `count` inner chunks of a written block (to roll back into its middle)."""
@@ -272,7 +271,7 @@ class ShardWriter:
             for name in self.image_names:
                 self._write_block(name, self.blocks_written, self.pending[name])
         group = zarr.open_group(str(self.tmp_path), mode="a", zarr_format=3)
-        lowdim_codec = BloscCodec(**LOWDIM_BLOSC)
+        lowdim_codec = (BloscCodec(**LOWDIM_BLOSC), Crc32cCodec())
         for name, (shape, dtype) in self.encoder.shapes.items():
             if is_image_array(name):
                 group.create_array(
@@ -281,7 +280,7 @@ class ShardWriter:
                     dtype=dtype,
                     chunks=(1, *shape),
                     shards=(self.block, *shape),
-                    compressors=BloscCodec(**IMAGE_BLOSC),
+                    compressors=(BloscCodec(**IMAGE_BLOSC), Crc32cCodec()),
                     fill_value=0,
                 )
             else:
@@ -326,7 +325,7 @@ class ShardReader:
             raise InputError(self.path, f"not a readable GeoMoLa shard ({exc})") from None
         self._arrays: dict[str, zarr.Array] = {}
         self._low_dim: dict[str, np.ndarray] = {}
-        self._fast: dict[str, tuple[int, tuple[int, ...], np.dtype] | None] = {}
+        self._fast: dict[str, tuple[int, tuple[int, ...], np.dtype, bool] | None] = {}
         self._index: dict[tuple[str, int], np.ndarray] = {}
 
     def __getstate__(self) -> dict:
@@ -353,8 +352,9 @@ class ShardReader:
             return False
         return True
 
-    def _fast_layout(self, name: str) -> tuple[int, tuple[int, ...], np.dtype] | None:
-        """(frames per shard file, frame shape, dtype) when `name` is in ShardWriter's layout."""
+    def _fast_layout(self, name: str) -> tuple[int, tuple[int, ...], np.dtype, bool] | None:
+        """(frames per shard file, frame shape, dtype, chunks checksummed) when `name` is in ShardWriter's layout
+        (with a crc32c per inner chunk since schema 1.1, without before)."""
         if name not in self._fast:
             arr = self.array(name)
             layout = None
@@ -364,37 +364,66 @@ class ShardReader:
                 inner = getattr(codecs[0], "codecs", ())
                 index_codecs = [type(c).__name__ for c in getattr(codecs[0], "index_codecs", ())]
                 loc = str(getattr(getattr(codecs[0], "index_location", None), "value", ""))
-                if len(inner) == 2 and type(inner[1]).__name__ == "BloscCodec" and index_codecs == ["BytesCodec", "Crc32cCodec"] and loc == "end":
-                    layout = (shards[0], tuple(arr.shape[1:]), np.dtype(arr.dtype))
+                sealed = has_chunk_checksums(inner)
+                if len(inner) == 2 + sealed and type(inner[1]).__name__ == "BloscCodec" and index_codecs == ["BytesCodec", "Crc32cCodec"] and loc == "end":
+                    layout = (shards[0], tuple(arr.shape[1:]), np.dtype(arr.dtype), sealed)
             self._fast[name] = layout
         return self._fast[name]
 
-    def _read_frame(self, name: str, row: int, layout: tuple[int, tuple[int, ...], np.dtype]) -> np.ndarray:
-        """One frame of an image array decoded from its shard file."""
-        per_file, shape, dtype = layout
+    def locate(self, row: int) -> str:
+        """Shard row `row` as 'episode E frame F (shard row R)', for error messages."""
+        for rec in self.meta.episodes:
+            if rec.frame_start <= row < rec.frame_start + rec.length:
+                return f"episode {rec.index} frame {row - rec.frame_start} (shard row {row})"
+        return f"shard row {row}"
+
+    def _read_frame(self, name: str, row: int, layout: tuple[int, tuple[int, ...], np.dtype, bool]) -> np.ndarray:
+        """One frame of an image array decoded from its shard file, the crc32c of its index and chunk checked."""
+        per_file, shape, dtype, sealed = layout
         block, within = divmod(row, per_file)
         path = self.path / name / "c" / str(block) / "0" / "0" / "0"
         key = (name, block)
-        with open(path, "rb") as f:
-            index = self._index.get(key)
-            if index is None:
-                f.seek(-(16 * per_file + 4), os.SEEK_END)
-                index = np.frombuffer(f.read(16 * per_file), dtype="<u8").reshape(per_file, 2).copy()
-                self._index[key] = index
-            offset, nbytes = index[within]
-            if offset == _EMPTY:
-                return np.zeros(shape, dtype)
-            f.seek(int(offset))
-            data = f.read(int(nbytes))
+        try:
+            with open(path, "rb") as f:
+                index = self._index.get(key)
+                if index is None:
+                    index = self._block_index(f, path, name, block, per_file)
+                    self._index[key] = index
+                offset, nbytes = index[within]
+                if offset == _EMPTY:
+                    return np.zeros(shape, dtype)
+                f.seek(int(offset))
+                data = f.read(int(nbytes))
+        except OSError as exc:
+            raise InputError(path, f"{name} {self.locate(row)}: cannot be read ({exc.strerror or exc})") from None
+        if sealed:
+            data = unseal(data, path, f"{name} {self.locate(row)}")
         out = np.empty(shape, dtype)
-        numcodecs.blosc.decompress(data, out)
+        try:
+            numcodecs.blosc.decompress(data, out)
+        except (RuntimeError, ValueError) as exc:
+            raise InputError(path, f"{name} {self.locate(row)}: cannot be decompressed ({exc}; the file is corrupt)") from None
         return out
+
+    def _block_index(self, f, path: Path, name: str, block: int, per_file: int) -> np.ndarray:
+        """The (offset, nbytes) chunk index at the end of an open shard file, its crc32c checked."""
+        size = f.seek(0, os.SEEK_END)
+        want = 16 * per_file + CRC_BYTES
+        what = f"{name} chunk index of {self.locate(block * per_file)} onwards"
+        if size < want:
+            raise InputError(path, f"{what}: the file has {size} bytes, fewer than its index (truncated file)")
+        f.seek(size - want)
+        index = np.frombuffer(unseal(f.read(want), path, what), dtype="<u8").reshape(per_file, 2).copy()
+        used = index[index[:, 0] != _EMPTY]
+        if used.size and int((used[:, 0] + used[:, 1]).max()) > size - want:
+            raise InputError(path, f"{what}: points past the end of the file (truncated file)")
+        return index
 
     def read(self, name: str, rows) -> np.ndarray:
         """Rows of an array by shard-level frame indices (int, slice or index array)."""
         if not is_image_array(name):
             if name not in self._low_dim:
-                self._low_dim[name] = np.asarray(self.array(name)[:])
+                self._low_dim[name] = self._read_whole(name)
             return self._low_dim[name][rows]
         layout = self._fast_layout(name)
         n = self.array(name).shape[0]
@@ -412,3 +441,25 @@ class ShardReader:
         for k, r in enumerate(idx):
             out[k] = self._read_frame(name, int(r), layout)
         return out
+
+    def _read_whole(self, name: str) -> np.ndarray:
+        """A whole array through zarr (which checks its chunks' crc32c); a bad chunk is an InputError naming its rows."""
+        arr = self.array(name)
+        try:
+            return np.asarray(arr[:])
+        except Exception:  # noqa: BLE001 -- zarr raises ValueError, blosc RuntimeError: find the chunk to name it
+            pass
+        step = arr.chunks[0]
+        for k, start in enumerate(range(0, arr.shape[0], step)):
+            try:
+                arr[start : start + step]
+            except Exception as exc:  # noqa: BLE001
+                rows = f"{self.locate(start)} to {self.locate(min(start + step, arr.shape[0]) - 1)}"
+                why = "crc32c checksum mismatch" if "checksum" in str(exc) else f"cannot be decoded ({exc})"
+                chunk = self.path.joinpath(name, "c", str(k), *["0"] * (arr.ndim - 1))  # zarr v3's default chunk key
+                raise InputError(chunk, f"{name} chunk of {rows}: {why} (the file is corrupt)") from None
+        raise InputError(self.path / name, f"{name}: cannot be read")
+
+    def has_checksums(self, name: str) -> bool:
+        """Whether array `name`'s chunks carry a crc32c (shards written since schema 1.1)."""
+        return has_chunk_checksums(self.array(name).metadata.codecs)

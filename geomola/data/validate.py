@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from geomola.data.array_checks import checksum_note as array_checksum_note
+from geomola.data.array_checks import corrupt_arrays
 from geomola.data.dataset import MANIFEST_NAME, Dataset
 from geomola.errors import GeomolaError
 from geomola.geometry import is_rigid
@@ -44,14 +46,25 @@ def validate_dataset(root: Path) -> list[Problem]:
     except GeomolaError as exc:
         return [Problem(str(root), str(exc))]
     problems += _check_shards(ds)
+    corrupt, bad = corrupt_arrays(ds)  # reads every chunk of every array (RGB too), checking its crc32c
+    problems += [Problem(where, problem) for where, problem in corrupt]
     for rec in ds.episodes:
-        problems += _check_episode(ds, rec.index)
+        problems += _check_episode(ds, rec.index, bad)
     total = sum(r.length for r in ds.episodes)
     if total != ds.manifest.num_frames:
         problems.append(Problem(str(manifest_path), f"num_frames is {ds.manifest.num_frames} but the episodes hold {total}"))
     if len(ds.episodes) != ds.manifest.num_episodes:
         problems.append(Problem(str(manifest_path), f"num_episodes is {ds.manifest.num_episodes} but the shards hold {len(ds.episodes)}"))
     return problems
+
+
+def checksum_note(root: Path) -> str | None:
+    """A sentence when the dataset at `root` has arrays without chunk checksums (written before schema 1.1),
+    None when all have them or the dataset cannot be opened (then `validate_dataset` says why)."""
+    try:
+        return array_checksum_note(Dataset(root))
+    except GeomolaError:
+        return None
 
 
 def _check_shards(ds: Dataset) -> list[Problem]:
@@ -107,8 +120,9 @@ def _expected_shapes(ds: Dataset) -> dict[str, tuple[tuple[int, ...], str]]:
     return shapes
 
 
-def _check_episode(ds: Dataset, index: int) -> list[Problem]:
-    """Shapes, dtypes, NaN fraction, rigid extrinsics, unit quaternions, keypose range."""
+def _check_episode(ds: Dataset, index: int, unreadable: set[tuple[int, str]] = frozenset()) -> list[Problem]:
+    """Shapes, dtypes, NaN fraction, rigid extrinsics, unit quaternions, keypose range (the values of
+    `unreadable` (shard, array) pairs, already reported as corrupt, are not checked)."""
     ep = ds.episode(index)
     where = f"{ds.path / ds.manifest.shards[ep.record.shard].path} episode {index} ({ep.record.source_path})"
     problems = []
@@ -119,8 +133,11 @@ def _check_episode(ds: Dataset, index: int) -> list[Problem]:
         arr = reader.array(name)
         if tuple(arr.shape[1:]) != shape or str(arr.dtype) != dtype:
             problems.append(Problem(where, f"{name} is {tuple(arr.shape[1:])} {arr.dtype}, expected {shape} {dtype}"))
+    corrupt = {name for shard, name in unreadable if shard == ep.record.shard}
     try:
         for cam in ds.manifest.cameras:
+            if corrupt & {f"cameras/{cam.name}/{f}" for f in ("extrinsics", "intrinsics", "pointmap")}:
+                continue
             E = ep.extrinsics(cam.name)
             bad = np.flatnonzero(~np.asarray(is_rigid(E.astype(np.float64), atol=1e-3)))
             if bad.size:
@@ -132,14 +149,14 @@ def _check_episode(ds: Dataset, index: int) -> list[Problem]:
                 frac = float(np.isnan(ep.pointmap(cam.name)[..., 0]).mean())
                 if frac > MAX_NAN_FRACTION:
                     problems.append(Problem(where, f"camera {cam.name}: {frac:.1%} of pointmap pixels are NaN"))
-        pose = ep["ee_pose"]
-        if not np.all(np.isfinite(pose)):
+        pose = None if "ee_pose" in corrupt else ep["ee_pose"]
+        if pose is not None and not np.all(np.isfinite(pose)):
             problems.append(Problem(where, "ee_pose holds non-finite values"))
-        norms = np.linalg.norm(pose[..., 3:7], axis=-1)
-        if np.any(np.abs(norms - 1.0) > 1e-2):
+        norms = None if pose is None else np.linalg.norm(pose[..., 3:7], axis=-1)
+        if norms is not None and np.any(np.abs(norms - 1.0) > 1e-2):
             problems.append(Problem(where, f"ee_pose quaternions are not unit length (max deviation {np.abs(norms - 1).max():.3g})"))
-        g = ep["gripper"]
-        if np.any((g < 0) | (g > 1)):
+        g = None if "gripper" in corrupt else ep["gripper"]
+        if g is not None and np.any((g < 0) | (g > 1)):
             problems.append(Problem(where, "gripper values outside [0, 1] (1 open, 0 closed)"))
     except GeomolaError as exc:
         problems.append(Problem(where, str(exc)))

@@ -12,11 +12,8 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Sequence
-from typing import Any
 
 import google_crc32c
-
-from geomola.errors import InputError
 
 CRC_BYTES = 4
 
@@ -31,14 +28,18 @@ def seal(data: bytes) -> bytes:
     return data + crc32c_bytes(data)
 
 
-def unseal(data: bytes, where: Any, what: str) -> memoryview:
-    """The payload of sealed `data` after checking its crc32c; InputError(where, what: ...) when it differs."""
+class ChecksumMismatch(ValueError):
+    """Sealed bytes whose crc32c differs from the one stored with them (the caller names file, array, frame)."""
+
+
+def unseal(data: bytes) -> memoryview:
+    """The payload of sealed `data` after checking its crc32c; ChecksumMismatch when it differs or is missing."""
     if len(data) < CRC_BYTES:
-        raise InputError(where, f"{what}: {len(data)} bytes, too short to hold a checksum (truncated file)")
+        raise ChecksumMismatch(f"{len(data)} bytes, too short to hold a checksum (truncated file)")
     view = memoryview(data)
     payload = view[:-CRC_BYTES]
-    if crc32c_bytes(payload) != bytes(view[-CRC_BYTES:]):
-        raise InputError(where, f"{what}: crc32c checksum mismatch (the file is corrupt)")
+    if crc32c_bytes(payload) != view[-CRC_BYTES:]:
+        raise ChecksumMismatch("crc32c checksum mismatch (the file is corrupt)")
     return payload
 
 

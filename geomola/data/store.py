@@ -22,7 +22,7 @@ import torch
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from geomola.data.checksums import CRC_BYTES, has_chunk_checksums, seal, unseal
+from geomola.data.checksums import CRC_BYTES, ChecksumMismatch, has_chunk_checksums, seal, unseal
 from geomola.data.frames import EpisodeMeta, Frame
 from geomola.errors import InputError
 from geomola.schemas.models import CameraSpec, EpisodeRecord, ShardMeta
@@ -396,11 +396,11 @@ class ShardReader:
                 data = f.read(int(nbytes))
         except OSError as exc:
             raise InputError(path, f"{name} {self.locate(row)}: cannot be read ({exc.strerror or exc})") from None
-        if sealed:
-            data = unseal(data, path, f"{name} {self.locate(row)}")
         out = np.empty(shape, dtype)
         try:
-            numcodecs.blosc.decompress(data, out)
+            numcodecs.blosc.decompress(unseal(data) if sealed else data, out)
+        except ChecksumMismatch as exc:
+            raise InputError(path, f"{name} {self.locate(row)}: {exc}") from None
         except (RuntimeError, ValueError) as exc:
             raise InputError(path, f"{name} {self.locate(row)}: cannot be decompressed ({exc}; the file is corrupt)") from None
         return out
@@ -413,7 +413,10 @@ class ShardReader:
         if size < want:
             raise InputError(path, f"{what}: the file has {size} bytes, fewer than its index (truncated file)")
         f.seek(size - want)
-        index = np.frombuffer(unseal(f.read(want), path, what), dtype="<u8").reshape(per_file, 2).copy()
+        try:
+            index = np.frombuffer(unseal(f.read(want)), dtype="<u8").reshape(per_file, 2).copy()
+        except ChecksumMismatch as exc:
+            raise InputError(path, f"{what}: {exc}") from None
         used = index[index[:, 0] != _EMPTY]
         if used.size and int((used[:, 0] + used[:, 1]).max()) > size - want:
             raise InputError(path, f"{what}: points past the end of the file (truncated file)")

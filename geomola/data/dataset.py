@@ -130,7 +130,7 @@ class Episode:
             return None
         shard_meta = self._reader.meta
         local = next(i for i, r in enumerate(shard_meta.episodes) if r.frame_start == self.record.frame_start)
-        return np.asarray(self._reader.array("lang_embedding")[local], np.float32)
+        return np.asarray(self._reader.read_part("lang_embedding", local), np.float32)
 
     def _rows(self, frames: FrameSelection):
         """Shard-level rows of an episode-level frame selection, checked against the length."""

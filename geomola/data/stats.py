@@ -68,7 +68,7 @@ def statistics_from_shards(readers: list, names: list[str]) -> Statistics:
         del values
     total = sum(r.array("scene_sample").shape[0] for r in readers)
     stride = max(1, -(-total // MAX_SCENE_POINTS))
-    scene = np.concatenate([np.asarray(r.array("scene_sample")[::stride]) for r in readers]) if readers else np.zeros((0, 3))
+    scene = np.concatenate([r.read_part("scene_sample", slice(None, None, stride)) for r in readers]) if readers else np.zeros((0, 3))
     return Statistics(arrays=stats, workspace_bounds=bounds, scene_bounds=scene_bounds(scene), scene_points_sampled=int(scene.shape[0]))
 
 

@@ -447,9 +447,14 @@ class ShardReader:
 
     def _read_whole(self, name: str) -> np.ndarray:
         """A whole array through zarr (which checks its chunks' crc32c); a bad chunk is an InputError naming its rows."""
+        return self.read_part(name, slice(None))
+
+    def read_part(self, name: str, selection) -> np.ndarray:
+        """`array(name)[selection]` through zarr, uncached (e.g. scene_sample, lang_embedding); a chunk failing its
+        crc32c or decoding is an InputError naming the chunk file, the array and its frames."""
         arr = self.array(name)
         try:
-            return np.asarray(arr[:])
+            return np.asarray(arr[selection])
         except Exception:  # noqa: BLE001 -- zarr raises ValueError, blosc RuntimeError: find the chunk to name it
             pass
         step = arr.chunks[0]
@@ -457,7 +462,9 @@ class ShardReader:
             try:
                 arr[start : start + step]
             except Exception as exc:  # noqa: BLE001
-                rows = f"{self.locate(start)} to {self.locate(min(start + step, arr.shape[0]) - 1)}"
+                end = min(start + step, arr.shape[0]) - 1
+                per_frame = arr.shape[0] == self.meta.num_frames  # else rows are points (scene_sample) or episodes
+                rows = f"{self.locate(start)} to {self.locate(end)}" if per_frame else f"rows {start} to {end}"
                 why = "crc32c checksum mismatch" if "checksum" in str(exc) else f"cannot be decoded ({exc})"
                 chunk = self.path.joinpath(name, "c", str(k), *["0"] * (arr.ndim - 1))  # zarr v3's default chunk key
                 raise InputError(chunk, f"{name} chunk of {rows}: {why} (the file is corrupt)") from None

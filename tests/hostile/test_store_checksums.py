@@ -80,9 +80,13 @@ def test_flipped_byte_in_a_low_dim_chunk(dataset_copy, name):
     chunk = dataset_copy / SHARD / name / "c" / "0"
     path = chunk if chunk.is_file() else next(p for p in sorted(chunk.rglob("*")) if p.is_file())
     flip(path, path.stat().st_size // 2)
+    rows = "rows 0 to " if name == "scene_sample" else "episode 0 frame 0 (shard row 0) to "  # points, not frames
     problems = problems_of(dataset_copy)
-    assert any(p.startswith(f"{path}: {name} chunk of episode 0 frame 0 (shard row 0) to ") and "crc32c checksum mismatch" in p
-               for p in problems), problems
+    assert len(problems) == 1 and problems[0].startswith(f"{path}: {name} chunk of {rows}"), problems
+    assert problems[0].endswith("crc32c checksum mismatch (the file is corrupt)")
+    reader = geomola.open_dataset(dataset_copy).shard(0)
+    with pytest.raises(InputError, match="crc32c checksum mismatch"):  # the read itself refuses it
+        reader.read_part(name, slice(None)) if name == "scene_sample" else reader.read(name, slice(None))
 
 
 def test_flipped_byte_in_a_shard_index(dataset_copy):

@@ -158,7 +158,8 @@ def resolve_shards(data: str, split: str = "train", index: str | None = None) ->
         names = [_split_url(u)[1] for u in urls]
         if all(n in by_name for n in names):
             counts = [by_name[n] for n in names]
-            fields = _split_fields(idx, split)
+            splits = {n.rsplit("-", 1)[0] for n in names}  # checked index names: SPLIT-NNNNNN.tar
+            fields = _split_fields(idx, splits.pop()) if len(splits) == 1 else None
     return ShardSource(urls, counts, base, idx, index_url if idx is not None else None, fields)
 
 

@@ -144,6 +144,9 @@ def test_member_of_another_shape_is_refused(export_copy):
         c[f"{k}.{name}.npy"] = npy(np.concatenate([stored, stored]))
     key = tamper(export_copy, edit)
     expect_error(export_copy, rf": sample {key}: field '\w+' is float32 \[.*\], the export's index says float32 \[")
+    pattern = f"pipe:cat {export_copy}/train-{{000000..000001}}.tar"  # shards named by a pattern: same check
+    with pytest.raises(InputError, match=rf"pipe:cat {re.escape(str(export_copy / SHARD))}: sample {key}: field"):
+        list(ShardSamples(pattern, resample=False, shuffle_buffer=0))
 
 
 def test_member_of_another_dtype_is_refused(export_copy):

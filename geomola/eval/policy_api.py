@@ -136,6 +136,8 @@ class Policy:
         observation: per-camera "rgb" uint8 (H, W, 3) and "pointmap" (H, W, 3) world metres with NaN
         invalid (as dicts by camera name, or as "CAM/rgb" keys like a dataset frame), "ee_state"
         (A, 8) = xyz, quaternion xyzw, gripper (1 open), "instruction" (str), optional "lang_embedding".
+        A NaN/Inf or wrongly shaped ee_state, or pointmaps without one valid point, are InputErrors
+        (`geomola.eval.policy_inputs.check_observation`).
         """
         m = self.model.config
         state = check_observation(observation, m.n_arms, self.cameras)

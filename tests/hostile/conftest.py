@@ -1,16 +1,21 @@
-"""Helpers of the hostile-input suite: run the real `geomola` entry point and read its one-line error.
+"""Helpers and fixtures of the hostile-input suite: run the real `geomola` entry point and read its one-line
+error; a small converted dataset and a webdataset export of it to tamper with.
 
-Files are grouped by what a hostile input achieved before the fix: test_code_* (code executed
-from a file), test_lost_* (data lost), test_traceback_* (a raw traceback instead of one clear
-line), test_silent_* (a silently wrong result).
+Files are grouped by what a hostile input achieved before the fix: test_code_* (code executed from a file),
+test_lost_* (data lost), test_traceback_* (a raw traceback instead of one clear line), test_silent_* (a
+silently wrong result); test_wds_*, test_store_checksums and test_policy_act_inputs mix the kinds and name
+each case's kind in its docstring or comment.
 """
 
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
 import pytest
+
+import geomola
 
 
 def run_cli(args: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str]:
@@ -97,3 +102,41 @@ def rlbench_task(root: Path, n_episodes: int = 2, seed: int = 0) -> Path:
 
     task = write_rlbench_task(root, n_episodes=n_episodes, n_frames=6, size=8)
     return task
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> Path:
+    """A valid two-camera converted dataset (3 episodes of 8 frames, 16x16, 2 shards), written once per session."""
+    from tests.fixtures.synthetic import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("hostile") / "ds", n_episodes=3, length=8,
+                                   cameras=("front", "wrist"), size=(16, 16))
+
+
+@pytest.fixture
+def dataset_copy(small_dataset, tmp_path) -> Path:
+    """A private copy of `small_dataset` a test may corrupt."""
+    return Path(shutil.copytree(small_dataset, tmp_path / "ds"))
+
+
+@pytest.fixture(scope="session")
+def small_export(small_dataset, tmp_path_factory) -> Path:
+    """The frame-window sampler of `small_dataset` exported as train (episodes 0, 1) and val (2), 4 samples a shard."""
+    pytest.importorskip("webdataset")
+    from geomola.data.wds_codec import encode_sample
+    from geomola.data.wds_export import entry_bytes, export_training_samples
+    from geomola.data.windows import FrameWindowDataset
+
+    ds = geomola.open_dataset(small_dataset)
+    train = FrameWindowDataset(ds, episodes=[0, 1], window=2, cameras=["front"])
+    val = FrameWindowDataset(ds, episodes=[2], window=2, cameras=["front"])
+    out = tmp_path_factory.mktemp("hostile") / "wds"
+    export_training_samples(ds, out, "pretrain", {"train": train, "val": val},
+                            4 * entry_bytes(encode_sample(train[0])) + 2 * 10240)
+    return out
+
+
+@pytest.fixture
+def export_copy(small_export, tmp_path) -> Path:
+    """A private copy of `small_export` a test may tamper with."""
+    return Path(shutil.copytree(small_export, tmp_path / "wds"))

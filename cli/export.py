@@ -63,6 +63,46 @@ def webdataset(
     console.print(f"wrote {wds} (train with --data {wds})")
 
 
+def _scene_file(out: Path, file: Path | None, episode: int, frame: int, fmt: str, cameras: str | None,
+                max_points: int | None, voxel: float | None, clean: bool) -> None:
+    """Shared body of `export ply` and `export glb`: one frame's points, frusta and end-effector path."""
+    import geomola
+    from geomola.cli.view import check_episode
+    from geomola.eval.outliers import make_point_filter
+    from geomola.eval.scene_export import export_scene
+
+    ds = geomola.open_dataset(out)
+    check_episode(ds, episode)
+    path = file or Path(out) / "views" / f"episode_{episode}_frame_{frame}.{fmt}"
+    export_scene(ds, episode, frame, path, fmt, cameras=parse_list(cameras) or None, max_points=max_points,
+                 point_filter=make_point_filter(voxel, clean))
+    console.print(f"wrote {path}")
+
+
+def _scene_command(fmt: str):
+    """`geomola export ply|glb OUT --episode K --frame T`."""
+
+    def command(
+        out: Path = typer.Argument(..., help="converted dataset folder"),
+        episode: int = typer.Option(0, "--episode", help="episode index"),
+        frame: int = typer.Option(0, "--frame", help="frame index within the episode"),
+        file: Path = typer.Option(None, "--file", help=f"file to write (default: OUT/views/episode_K_frame_T.{fmt})"),
+        cameras: str = typer.Option(None, "--cameras", help="comma-separated cameras (default: all)"),
+        max_points: int = typer.Option(None, "--max-points", min=1, help="at most this many scene points"),
+        voxel: float = typer.Option(None, "--voxel", min=0.0, help="voxel downsampling edge in metres (open3d)"),
+        clean: bool = typer.Option(False, "--clean", help="drop flying points by statistical outlier removal (open3d)"),
+    ) -> None:
+        _scene_file(out, file, episode, frame, fmt, cameras, max_points, voxel, clean)
+
+    command.__doc__ = (f"One frame's coloured scene points, camera frusta and end-effector path as {fmt.upper()} "
+                       f"(any 3D viewer). Example: geomola export {fmt} out/rlbench --episode 0 --frame 10")
+    return command
+
+
+for _fmt in ("ply", "glb"):
+    app.command(_fmt)(_scene_command(_fmt))
+
+
 def register(root: typer.Typer) -> None:
     """Attach the `geomola export` group to the app."""
     root.add_typer(app, name="export")

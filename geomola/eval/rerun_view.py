@@ -155,6 +155,12 @@ def _log_codes(rec: Any, rr: Any, codes: np.ndarray) -> None:
         rec.log(f"latents/position_{j}", rr.Scalars(float(c)))
 
 
+def recorded_frames(episode: Episode, every: int = 1, predictions: Sequence[KeyposePrediction] = ()) -> list[int]:
+    """The frames a recording logs: every k-th one, plus every keypose and every prediction frame."""
+    return sorted(set(range(0, episode.length, every)) | {int(k) for k in episode.keyposes}
+                  | {p.frame for p in predictions})
+
+
 def write_recording(ds: Dataset, episode: int, out: str | Path, *, cameras: Sequence[str] | None = None,
                     max_points: int | None = None, every: int = 1, point_filter: PointFilter | None = None,
                     predictions: Sequence[KeyposePrediction] = (), codes: np.ndarray | None = None,
@@ -179,7 +185,7 @@ def write_recording(ds: Dataset, episode: int, out: str | Path, *, cameras: Sequ
     rr.set_log_time_enabled(False, recording=rec)
     _log_static(rec, rr, ep)
     by_frame = {p.frame: p for p in predictions}
-    frames = sorted(set(range(0, ep.length, every)) | {int(k) for k in ep.keyposes} | set(by_frame))
+    frames = recorded_frames(ep, every, predictions)
     fps = float(ds.manifest.fps)
     for t in frames:
         _set_frame(rec, rr, t, fps)

@@ -70,3 +70,15 @@ def render_preview(ds: Dataset, episode: int, out: Path) -> Path:
     plt.close(fig)
     tmp.replace(out)
     return out
+
+
+def height_image(points: np.ndarray, lo: float, hi: float, cmap: str = "viridis") -> np.ndarray:
+    """RGB image (H, W, 3) in [0, 1] of a pointmap (H, W, 3) coloured by z between lo and hi; invalid (NaN) grey."""
+    from matplotlib import colormaps
+
+    z = points[..., 2]
+    valid = np.isfinite(z)
+    t = np.clip((np.where(valid, z, lo) - lo) / max(hi - lo, 1e-6), 0, 1)
+    img = colormaps[cmap](t)[..., :3]
+    img[~valid] = 0.5
+    return img

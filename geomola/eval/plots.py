@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from geomola.data.preview import height_image
 from geomola.eval.code_motion import LabelingMotion
 from geomola.eval.codebook_stats import CodebookStats
 
@@ -103,18 +104,6 @@ def plot_code_motion(labelings: Sequence[LabelingMotion], path: str | Path, min_
             fig.colorbar(q, ax=list(row), label="consistency")
     fig.suptitle("Mean end-effector translation over the horizon, per code")
     return _save(fig, path)
-
-
-def height_image(points: np.ndarray, lo: float, hi: float, cmap: str = "viridis") -> np.ndarray:
-    """RGB image (H, W, 3) in [0, 1] of a pointmap (H, W, 3) coloured by z between lo and hi; invalid (NaN) grey."""
-    from matplotlib import colormaps
-
-    z = points[..., 2]
-    valid = np.isfinite(z)
-    t = np.clip((np.where(valid, z, lo) - lo) / max(hi - lo, 1e-6), 0, 1)
-    img = colormaps[cmap](t)[..., :3]
-    img[~valid] = 0.5
-    return img
 
 
 def plot_transfer_grid(rows: Sequence[dict], codes: Sequence[int], path: str | Path, z_range: tuple[float, float]) -> Path:

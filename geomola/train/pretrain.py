@@ -447,6 +447,11 @@ def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> di
     report["codebook"] = model.nsvq.metrics()
     (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
     _log_future(report, model, log)
+    from geomola.train import future_figures
+
+    future_figures.write_future_figures(model, _windows(ds, val_eps or train_eps, m, m.window, opts.stride),
+                                        run / LATENT_DIR / future_figures.FUTURES_DIR, steps=opts.eval_steps,
+                                        split="val" if val_eps else "train", log=log)
     return report
 
 

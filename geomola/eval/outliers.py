@@ -63,7 +63,9 @@ def remove_outliers(xyz: np.ndarray, rgb: np.ndarray, neighbours: int = NEIGHBOU
 
 
 def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per occupied voxel of edge `voxel` metres: the mean position and mean colour of its points."""
+    """One point per occupied voxel of edge `voxel` metres: the mean position and mean colour of its points.
+
+    open3d lays the grid from half a voxel below the cloud's minimum corner."""
     if voxel <= 0:
         raise ConfigError(f"voxel size must be positive, got {voxel}")
     down = _cloud(xyz, rgb).voxel_down_sample(float(voxel))

@@ -107,7 +107,7 @@ def write_future_figures(model: LatentModel, windows: torch.utils.data.Dataset, 
         frames = window_panels(model, sample, steps, seed + i)
         ep, t = int(sample["episode"]), int(sample["frame"])
         fig = future_figure(frames, cams, z_range, f"{split} window {i}: episode {ep}, t = {t} "
-                            f"(past {model.cfg.window} | predicted | true; height {z_range[0]:.2f}..{z_range[1]:.2f} m)")
+                            f"(past {model.cfg.window} | predicted | true; height {z_range[0]:.3f}..{z_range[1]:.3f} m)")
         paths.append(_save(fig, Path(out) / f"{split}_episode{ep}_t{t}.png"))
     if log is not None and paths:
         log(f"predicted futures: {len(paths)} PNGs in {Path(out)}")

@@ -52,3 +52,25 @@ def test_point_filter_composes_and_is_none_when_unused():
     # open3d's voxels start half a voxel below the minimum: x, y in [-5, 5), [5, 15), [15, 25), [25, 35) cm
     assert len(out) == 16 and out[:, 2].max() < 1e-6  # 4 x 4 voxels of the plane, no flyer left
     np.testing.assert_allclose(np.unique(out[:, 0]), [0.02, 0.095, 0.2, 0.275], atol=1e-6)
+
+
+def test_chamfer_with_and_without_flying_points_known_answer():
+    """A 20 x 20 plane at 1 cm; the prediction has one interior pixel flown 3 m up.
+
+    raw: pred -> true 3000 mm / 400, true -> pred 10 mm / 400 (the grid neighbour): (7.5 + 0.025) / 2.
+    cleaned: the flyer goes, pred -> true 0, true -> pred still 0.025: 0.0125 mm. A std ratio of 8
+    keeps the plane's own edge and corner points (their neighbours are farther than the interior's).
+    """
+    import torch
+
+    from geomola.eval.future_chamfer import pair_chamfer
+
+    g = torch.stack(torch.meshgrid(torch.arange(20) * 0.01, torch.arange(20) * 0.01, indexing="ij"), -1)
+    target = torch.cat([g, torch.zeros(20, 20, 1)], -1).double()
+    pred = target.clone()
+    pred[7, 11, 2] = 3.0
+    valid = torch.ones(20, 20, dtype=torch.bool)
+    r = pair_chamfer(pred, valid, target, valid, max_points=4096, neighbours=8, std_ratio=8.0)
+    assert r["removed_pred"] == pytest.approx(1 / 400) and r["removed_true"] == 0.0
+    assert r["raw"] == pytest.approx(3.7625, abs=0.01)  # torch.cdist (float32, matmul form) is good to ~10 um here
+    assert r["clean"] == pytest.approx(0.0125, abs=0.01)

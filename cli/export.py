@@ -84,7 +84,7 @@ def _scene_command(fmt: str):
 
     def command(
         out: Path = typer.Argument(..., help="converted dataset folder"),
-        episode: int = typer.Option(0, "--episode", help="episode index"),
+        episode: int = typer.Option(0, "--episode", "-e", help="episode index"),
         frame: int = typer.Option(0, "--frame", help="frame index within the episode"),
         file: Path = typer.Option(None, "--file", help=f"file to write (default: OUT/views/episode_K_frame_T.{fmt})"),
         cameras: str = typer.Option(None, "--cameras", help="comma-separated cameras (default: all)"),

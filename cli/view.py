@@ -19,7 +19,7 @@ def check_episode(ds, episode: int) -> None:
 
 def view(
     out: Path = typer.Argument(..., help="converted dataset folder"),
-    episode: int = typer.Option(0, "--episode", help="episode index"),
+    episode: int = typer.Option(0, "--episode", "-e", help="episode index"),
     rrd: Path = typer.Option(None, "--rrd", help="recording to write (default: OUT/views/episode_K.rrd)"),
     policy: Path = typer.Option(None, "--policy", help="policy run: add its predicted next keyposes beside the true ones"),
     latents: Path = typer.Option(None, "--latents", help="pretraining run: add the motion-latent code tuple per frame"),

@@ -3,11 +3,8 @@ recording read back with rerun's chunk API, and the `view` / `export ply|glb` co
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from geomola.data.dataset import open_dataset
 from geomola.eval import scene_points as sp

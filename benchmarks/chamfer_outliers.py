@@ -4,8 +4,8 @@
                                           [--neighbours 20] [--std-ratio 2.0] [--max-points 2048]
 
 Prints (1) the data's own copy-last figure: Chamfer between stored frames t and t + gap of every
-depth camera (at the model's image size when --latents is given, else at the stored size), raw and
-with outliers removed from both point sets, and the share of points removed; (2) with --latents:
+depth camera at the stored image size, raw and with outliers removed from both point sets, and the
+share of points removed, on the held-out episodes (the run's split, else a third); (2) with --latents:
 the model's predicted futures against copy-last-frame on the run's held-out windows, raw and cleaned.
 """
 

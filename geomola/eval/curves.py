@@ -53,7 +53,7 @@ PANELS = (
 
 def _panel_of(key: str) -> str:
     """The panel title of a metric key (the Trainer's and the models' naming)."""
-    if key.startswith("loss"):
+    if key.startswith("loss") or key in ("rec", "kl"):  # the VAEs log their terms as rec and kl
         return "losses"
     if key == "lr":
         return "learning rate"
@@ -138,10 +138,13 @@ def curves_figure(records: Sequence[dict[str, Any]], title: str) -> Figure:
     fig = Figure(figsize=(4.6 * cols, 3.2 * rows + 0.5), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, panel in zip(axes, used):
-        for (split, key), (xs, ys) in sorted(data.items()):
+        keys = sorted({key for _, key in data if panel.takes(key)})
+        for (split, key), (xs, ys) in sorted(data.items(), key=lambda item: (item[0][1], item[0][0] != "train")):
             if not panel.takes(key):
                 continue
-            ax.plot(xs, ys, linestyle="-" if split == "train" else "--", marker="." if len(xs) < 30 else None,
+            colour = f"C{keys.index(key) % 10}"  # a key keeps its colour across splits
+            ax.plot(xs, ys, color=colour, linestyle="-" if split == "train" else "--",
+                    marker="." if len(xs) < 30 or split != "train" else None,
                     label=f"{key} ({split})" if split != "train" else key)
         if panel.log and all(y > 0 for line in ax.get_lines() for y in line.get_ydata()):
             ax.set_yscale("log")
@@ -149,7 +152,7 @@ def curves_figure(records: Sequence[dict[str, Any]], title: str) -> Figure:
         ax.set_xlabel("step")
         ax.set_ylabel(panel.ylabel)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6 if len(keys) > 4 else 7)
     for ax in axes[len(used):]:
         ax.set_visible(False)
     fig.suptitle(title)

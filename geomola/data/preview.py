@@ -82,3 +82,16 @@ def height_image(points: np.ndarray, lo: float, hi: float, cmap: str = "viridis"
     img = colormaps[cmap](t)[..., :3]
     img[~valid] = 0.5
     return img
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Render a matplotlib Figure (no pyplot state) to PNG at `path` atomically: a temporary name, then a rename."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=dpi, format="png")
+    tmp.replace(path)
+    return path

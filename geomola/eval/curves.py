@@ -17,8 +17,8 @@ from typing import Any
 
 from matplotlib.figure import Figure
 
+from geomola.data.preview import save_figure
 from geomola.errors import ConfigError, InputError
-from geomola.eval.plots import _save
 
 METRICS_NAME = "metrics.jsonl"
 NOT_PLOTTED = ("step", "epoch", "split")
@@ -178,7 +178,7 @@ def plot_run(run: str | Path, out: str | Path | None = None) -> list[Path]:
             fig = curves_figure(records, f"{name}: {path}")
         except ValueError as exc:
             raise InputError(path, str(exc)) from None
-        written.append(_save(fig, out / f"{name}.png"))
+        written.append(save_figure(fig, out / f"{name}.png"))
     return written
 
 

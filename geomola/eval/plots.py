@@ -10,23 +10,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from geomola.data.preview import height_image
+from geomola.data.preview import height_image, save_figure
 from geomola.eval.code_motion import LabelingMotion
 from geomola.eval.codebook_stats import CodebookStats
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
-    """Render a figure to PNG atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, format="png")
-    tmp.replace(path)
-    return path
+    """Render a figure to PNG atomically (at 110 dpi)."""
+    return save_figure(fig, path, dpi=110)
 
 
 def plot_usage(stats: CodebookStats, path: str | Path) -> Path:

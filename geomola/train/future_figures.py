@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from geomola.data.preview import height_image
+from geomola.data.preview import height_image, save_figure
 from geomola.data.windows import collate_windows
 from geomola.models.latent_model import LatentModel
 from geomola.models.vae import input_to_rgb
@@ -64,16 +63,6 @@ def future_figure(frames: dict[str, np.ndarray], cameras: Sequence[str], z_range
     return fig
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    """PNG written to a temporary name and renamed into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=100, format="png")
-    tmp.replace(path)
-    return path
-
-
 @torch.no_grad()
 def window_panels(model: LatentModel, sample: dict, steps: int | None, seed: int) -> dict[str, np.ndarray]:
     """Past, predicted and true frames of one window sample, per enabled branch, as numpy arrays."""
@@ -108,7 +97,7 @@ def write_future_figures(model: LatentModel, windows: torch.utils.data.Dataset, 
         ep, t = int(sample["episode"]), int(sample["frame"])
         fig = future_figure(frames, cams, z_range, f"{split} window {i}: episode {ep}, t = {t} "
                             f"(past {model.cfg.window} | predicted | true; height {z_range[0]:.3f}..{z_range[1]:.3f} m)")
-        paths.append(_save(fig, Path(out) / f"{split}_episode{ep}_t{t}.png"))
+        paths.append(save_figure(fig, Path(out) / f"{split}_episode{ep}_t{t}.png", dpi=100))
     if log is not None and paths:
         log(f"predicted futures: {len(paths)} PNGs in {Path(out)}")
     return paths

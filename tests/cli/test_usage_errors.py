@@ -59,6 +59,10 @@ BAD_VALUES = {
     "record aloha-sim": ["record", "aloha-sim", "o", "--size", "big"],
     "rollout aloha-sim": ["rollout", "aloha-sim", "--policy", "p", "--video-format", "avi"],
     "export webdataset": ["export", "webdataset", "d", "w", "--for", "everything"],
+    "export ply": ["export", "ply", "d", "--frame", "last"],
+    "export glb": ["export", "glb", "d", "--max-points", "0"],
+    "view": ["view", "d", "--every", "0"],
+    "plot": ["plot", "r", "--log", "wandb"],
 }
 
 

@@ -182,21 +182,25 @@ def write_recording(ds: Dataset, episode: int, out: str | Path, *, cameras: Sequ
     tmp = out.with_name(f".{out.name}.tmp")
     rec = rr.RecordingStream("geomola", recording_id=f"{ds.path.name}-episode-{episode}")
     rec.save(tmp)
-    rr.set_log_time_enabled(False, recording=rec)
-    _log_static(rec, rr, ep)
-    by_frame = {p.frame: p for p in predictions}
-    frames = recorded_frames(ep, every, predictions)
-    fps = float(ds.manifest.fps)
-    for t in frames:
-        _set_frame(rec, rr, t, fps)
-        _log_frame(rec, rr, ep, t, cams, max_points, point_filter)
-        if t in by_frame:
-            _log_prediction(rec, rr, by_frame[t])
-        if codes is not None:
-            _log_codes(rec, rr, codes[t])
-        if progress is not None:
-            progress(1)
-    rec.flush()
+    try:
+        rr.set_log_time_enabled(False, recording=rec)
+        _log_static(rec, rr, ep)
+        by_frame = {p.frame: p for p in predictions}
+        fps = float(ds.manifest.fps)
+        for t in recorded_frames(ep, every, predictions):
+            _set_frame(rec, rr, t, fps)
+            _log_frame(rec, rr, ep, t, cams, max_points, point_filter)
+            if t in by_frame:
+                _log_prediction(rec, rr, by_frame[t])
+            if codes is not None:
+                _log_codes(rec, rr, codes[t])
+            if progress is not None:
+                progress(1)
+        rec.flush()
+    except BaseException:  # no half-written recording left behind, whatever stopped it
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
     rec.disconnect()
     tmp.replace(out)
     return out

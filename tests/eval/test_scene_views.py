@@ -245,3 +245,29 @@ def test_view_cli_with_open3d_clean_and_voxel(ds, tmp_path):
     assert 0 < len(got) < len(full)
     occupied = np.unique(np.floor(np.array(got) / 0.05), axis=0)
     assert len(occupied) >= 0.9 * len(got)  # about one point per 5 cm voxel
+
+
+def test_failed_recording_leaves_nothing_and_spawn_needs_a_viewer(ds, tmp_path, monkeypatch):
+    pytest.importorskip("rerun", reason="rerun-sdk (the viz extra) is not installed")
+    from geomola.errors import ConfigError, InputError
+    from geomola.eval import rerun_view
+
+    def broken(xyz, rgb):
+        raise InputError("x", "filter failed")
+
+    with pytest.raises(InputError, match="filter failed"):
+        rerun_view.write_recording(ds, 0, tmp_path / "bad.rrd", point_filter=broken)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(InputError, match="codes for 3 frames"):
+        rerun_view.write_recording(ds, 0, tmp_path / "bad.rrd", codes=np.zeros((3, 4), int))
+
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    with pytest.raises(ConfigError, match="no rerun viewer found"):
+        rerun_view.spawn_viewer(tmp_path / "x.rrd")
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "rerun").write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path / 'spawned.txt'}\n")
+    (fake / "rerun").chmod(0o755)
+    monkeypatch.setenv("PATH", str(fake))
+    rerun_view.spawn_viewer(tmp_path / "x.rrd").wait(timeout=30)
+    assert (tmp_path / "spawned.txt").read_text().strip() == str(tmp_path / "x.rrd")

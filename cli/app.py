@@ -6,6 +6,7 @@ import sys
 
 import typer
 import typer.main
+from rich.markup import escape
 
 from geomola.cli.console import err_console
 from geomola.cli.usage import ClickException, UsageError
@@ -52,7 +53,7 @@ def main(args: list[str] | None = None) -> None:
         if isinstance(code, int) and code:
             sys.exit(code)
     except GeomolaError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)  # brackets in the text stay text
         sys.exit(1)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)

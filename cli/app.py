@@ -6,6 +6,7 @@ import sys
 
 import typer
 import typer.main
+from rich.markup import escape
 
 from geomola.cli.console import err_console
 from geomola.cli.usage import ClickException, UsageError
@@ -26,7 +27,7 @@ def _register() -> None:
 
     app.add_typer(convert.app, name="convert")
     inspect_dataset.register(app)
-    for module_name in ("pretrain", "train_policy", "evaluate", "inspect_codes", "record", "rollout", "demo", "export"):
+    for module_name in ("pretrain", "train_policy", "evaluate", "inspect_codes", "record", "rollout", "demo", "export", "view", "plot"):
         try:
             module = __import__(f"geomola.cli.{module_name}", fromlist=["register"])
         except ModuleNotFoundError as exc:
@@ -52,7 +53,7 @@ def main(args: list[str] | None = None) -> None:
         if isinstance(code, int) and code:
             sys.exit(code)
     except GeomolaError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)  # brackets in the text stay text
         sys.exit(1)
     except OSError as exc:  # the file system refused (permissions, disk full): say which file, no traceback
         where = f"{exc.filename}: " if exc.filename else ""

@@ -70,3 +70,28 @@ def render_preview(ds: Dataset, episode: int, out: Path) -> Path:
     plt.close(fig)
     tmp.replace(out)
     return out
+
+
+def height_image(points: np.ndarray, lo: float, hi: float, cmap: str = "viridis") -> np.ndarray:
+    """RGB image (H, W, 3) in [0, 1] of a pointmap (H, W, 3) coloured by z between lo and hi; invalid (NaN) grey."""
+    from matplotlib import colormaps
+
+    z = points[..., 2]
+    valid = np.isfinite(z)
+    t = np.clip((np.where(valid, z, lo) - lo) / max(hi - lo, 1e-6), 0, 1)
+    img = colormaps[cmap](t)[..., :3]
+    img[~valid] = 0.5
+    return img
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Render a matplotlib Figure (no pyplot state) to PNG at `path` atomically: a temporary name, then a rename."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=dpi, format="png")
+    tmp.replace(path)
+    return path

@@ -27,7 +27,7 @@ def _register() -> None:
 
     app.add_typer(convert.app, name="convert")
     inspect_dataset.register(app)
-    for module_name in ("pretrain", "train_policy", "evaluate", "inspect_codes", "record", "rollout", "demo", "export"):
+    for module_name in ("pretrain", "train_policy", "evaluate", "inspect_codes", "record", "rollout", "demo", "export", "view", "plot"):
         try:
             module = __import__(f"geomola.cli.{module_name}", fromlist=["register"])
         except ModuleNotFoundError as exc:
@@ -53,7 +53,11 @@ def main(args: list[str] | None = None) -> None:
         if isinstance(code, int) and code:
             sys.exit(code)
     except GeomolaError as exc:
-        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)  # "geomola[sim]" is not markup
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)  # brackets in the text stay text
+        sys.exit(1)
+    except OSError as exc:  # the file system refused (permissions, disk full): say which file, no traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        err_console.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", highlight=False)
         sys.exit(1)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)

@@ -6,6 +6,8 @@ from typing import Literal
 
 from geomola.cli.usage import bad_value
 
+MAX_IMAGE_SIDE = 4096  # larger sizes are typos (a converted frame would take gigabytes)
+
 
 def parse_size(text: str | None, option: str = "--image-size") -> tuple[int, int] | None:
     """'256' -> (256, 256); '240x320' -> (240, 320) as (height, width); None stays None.
@@ -23,6 +25,8 @@ def parse_size(text: str | None, option: str = "--image-size") -> tuple[int, int
         values = values * 2
     if len(values) != 2 or min(values) <= 0:
         bad_value(f"{text!r} is not N or HxW with positive integers", option)
+    if max(values) > MAX_IMAGE_SIDE:
+        bad_value(f"{text!r} is more than {MAX_IMAGE_SIDE} pixels a side", option)
     return values[0], values[1]
 
 

@@ -15,6 +15,7 @@ import io
 import os
 import re
 import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -400,6 +401,11 @@ class CalvinSource:
         if unknown:
             raise ConfigError(f"--tasks {unknown} not found in the annotations of {raw}; tasks present: {known}")
 
+    def input_files(self, item: EpisodeInput) -> list[Path]:
+        """The frame npz files of an episode (what a resume checks for changes)."""
+        info = item.info
+        return [frame_path(Path(info["split_dir"]), i, info["digits"]) for i in range(info["start"], info["end"] + 1)]
+
     # ------------------------------------------------------------------ open
     def open_episode(self, item: EpisodeInput) -> OpenedEpisode:
         """Read the low-dim arrays of every frame of the episode (checks that all files exist)."""
@@ -507,5 +513,5 @@ def _read_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndar
             return {k: z[k] for k in keys}
     except FileNotFoundError:
         raise InputError(split, f"{name} is missing ({what})") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:  # zlib: a corrupt deflate stream
         raise InputError(split, f"{name} cannot be read as a CALVIN frame npz ({type(exc).__name__}: {exc})") from None

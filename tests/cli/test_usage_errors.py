@@ -63,6 +63,10 @@ BAD_VALUES = {
     "export 3dda": ["export", "3dda", "d", "w"],  # d does not exist
     "convert lerobot": ["convert", "lerobot", "r", "o", "--depth-scale", "deep"],
     "convert 3dda": ["convert", "3dda", "r", "o", "--jobs", "many"],
+    "export ply": ["export", "ply", "d", "--frame", "last"],
+    "export glb": ["export", "glb", "d", "--max-points", "0"],
+    "view": ["view", "d", "--every", "0"],
+    "plot": ["plot", "r", "--log", "wandb"],
 }
 
 

@@ -50,6 +50,7 @@ def test_mistakes_and_bad_input(ds, tmp_path):
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 1 and "not a LeRobot dataset: meta/info.json is missing" in proc.stderr
     assert not (tmp_path / "o").exists()
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "3dda", str(tmp_path), str(tmp_path / "o")],
+    (tmp_path / "empty").mkdir()
+    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "3dda", str(tmp_path / "empty"), str(tmp_path / "o")],
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 1 and "holds no 3dda episodes" in proc.stderr

@@ -66,7 +66,7 @@ def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[P
 
 def pretrain(work: Path, data: Path, steps: int) -> tuple[Path, float]:
     """Tiny pretraining with `steps` steps per VAE and for the latent model (reused when done)."""
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.pretrain import run_pretrain
 
     run = work / "pretrain"
@@ -84,7 +84,7 @@ def training_rate(out: Path) -> float:
     """Optimiser steps per second of the run's last logged training window (pure training time)."""
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
     train = [r for r in rows if r.get("split") == "train" and r.get("samples_per_s")]
-    from geomola.train.config import load_run_config
+    from geomola.runs.config import load_run_config
 
     batch = load_run_config(out).train.batch_size
     return float(train[-1]["samples_per_s"]) / batch
@@ -97,7 +97,7 @@ def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: floa
     A first short run measures the training rate (steps/s, from metrics.jsonl) and the set-up time
     (latent codes, dataset, model); the run is then resumed for the steps that fit in what is left.
     """
-    from geomola.train.config import load_config, load_run_config
+    from geomola.runs.config import load_config, load_run_config
     from geomola.train.policy import run_train_policy
 
     log = lambda m: print(m, flush=True)  # noqa: E731
@@ -170,7 +170,7 @@ def main() -> None:
     import torch
 
     from geomola.sim.recorder import parse_size
-    from geomola.train.config import parse_override
+    from geomola.runs.config import parse_override
 
     torch.set_num_threads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)

@@ -35,7 +35,7 @@ def tiny_run(ds, run_dir: Path, device: str):
     """A LoadedRun with a fresh `tiny`-preset latent model for the dataset's first camera."""
     from dataclasses import replace
 
-    from geomola.eval.inspect_codes import LoadedRun
+    from geomola.runs.latent_run import LoadedRun
     from geomola.models.latent_model import LatentModel
     from geomola.models.pretrain_presets import get_preset
     from geomola.models.text import WordTokenizer
@@ -69,7 +69,8 @@ def main() -> None:
 
     from geomola.data.dataset import open_dataset
     from geomola.data.windows import FrameWindowDataset, collate_windows
-    from geomola.eval.inspect_codes import encode_frames, load_run
+    from geomola.runs.codes import encode_frames
+    from geomola.runs.latent_run import load_run
 
     with tempfile.TemporaryDirectory() as tmp:
         if args.data is None:

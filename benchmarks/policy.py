@@ -41,7 +41,7 @@ DEFAULT_RLBENCH = REPO.parent / "shared" / "data" / "rlbench" / "open_drawer"
 
 def preset_batch(name: str, ds: Any, batch: int) -> tuple[Any, dict[str, Any]]:
     """A fresh policy of preset `name` (bounds from `ds`) and a batch of its keypose samples with latent codes."""
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.policy import build_policy, fill_from_dataset, sample_dataset
 
     cfg = fill_from_dataset(load_config(f"policy/{name}"), ds, None)
@@ -108,7 +108,7 @@ def convert_rlbench(raw: Path, out: Path) -> Path:
 
 def train_tiny(data: Path, out: Path, steps: int, batch: int) -> Path:
     """Overfit the tiny no-latents preset on every episode of `data` for `steps` steps into `out`."""
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.policy import run_train_policy
 
     values = {"model.no_latents": True, "train.steps": steps, "train.batch_size": batch,

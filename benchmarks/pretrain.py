@@ -40,7 +40,7 @@ from benchmarks.timing import best_time  # noqa: E402
 def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
     """The preset's latent-model config (filled from `ds`) and its frame windows over every episode."""
     from geomola.data.windows import FrameWindowDataset
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.pretrain import fill_from_dataset
 
     cfg = fill_from_dataset(load_config(f"pretrain/{name}"), ds)

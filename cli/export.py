@@ -31,26 +31,22 @@ def webdataset(
     geomola export webdataset out/calvin wds/calvin --for policy --preset calvin --shard-size 1GB"""
     import geomola
     from geomola.data.wds_export import export_training_samples, parse_bytes
-    from geomola.train.config import load_config, parse_override
+    from geomola.runs.config import load_config, parse_override
     from geomola.errors import ConfigError
-    from geomola.train.progress import Progress
-    from geomola.train.wds_sets import KINDS, training_sets
+    from geomola.runs.progress import Progress
+    from geomola.runs.sample_spec import KINDS, export_sets
 
     if kind not in KINDS:
         raise ConfigError(f"--for must be one of {', '.join(KINDS)}, got {kind!r}")
     shard_bytes = parse_bytes(shard_size)
-    if kind == "pretrain":
-        import geomola.train.pretrain  # noqa: F401  (registers the presets)
-    else:
-        import geomola.train.policy  # noqa: F401
     values = dict(parse_override(o) for o in overrides)
     if cameras:
-        values["model.cameras" if kind == "pretrain" else "options.cameras"] = parse_list(cameras)
+        values["model.cameras"] = parse_list(cameras)
     if no_latents:
         values["model.no_latents"] = True
     cfg = load_config(f"{kind}/{preset}", config, values)
     ds = geomola.open_dataset(out)
-    train, val, spec = training_sets(kind, cfg, ds, None if latents is None else str(latents))
+    train, val, spec = export_sets(kind, cfg, ds, None if latents is None else str(latents))
     total = len(train) + (len(val) if val is not None else 0)
     options = {"preset": preset, "sampler": spec}
     with Progress(total, f"export {kind}") as bar:

@@ -27,11 +27,11 @@ def pretrain(
     vae_steps: int = typer.Option(None, "--vae-steps", help="optimiser steps of each VAE"),
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.codebook.num_codes=32"),
-    resume: bool = typer.Option(False, "--resume", help="continue the run in --out"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
     from geomola.errors import ConfigError
-    from geomola.train.config import load_config, parse_override
+    from geomola.runs.config import command_config, parse_override
     from geomola.train.distributed import cleanup
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
@@ -49,7 +49,7 @@ def pretrain(
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:
         values["train.epochs"] = None
-    cfg = load_config(f"pretrain/{preset}", config, values)
+    cfg = command_config("pretrain", preset, config, values, out, resume)
     run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
 

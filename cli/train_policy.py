@@ -25,22 +25,18 @@ def train_policy(
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
 ) -> None:
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
-    from geomola.train.config import CONFIG_NAME, load_config, load_run_config, parse_override
+    from geomola.runs.config import command_config, parse_override
     from geomola.train.distributed import cleanup
     from geomola.train.policy import run_train_policy
 
     values = dict(parse_override(o) for o in overrides)
     flags = {"model.no_latents": True if no_latents else None, "model.backbone": backbone,
              "model.backbone_weights": None if backbone_weights is None else str(backbone_weights.resolve()),
-             "options.cameras": parse_list(cameras) or None, "train.steps": steps}
+             "model.cameras": parse_list(cameras) or None, "train.steps": steps}
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:
         values["train.epochs"] = None
-    if resume and (out / CONFIG_NAME).is_file():
-        cfg = load_run_config(out)
-        cfg = cfg.with_overrides(values) if values else cfg
-    else:
-        cfg = load_config(f"policy/{preset}", config, values)
+    cfg = command_config("policy", preset, config, values, out, resume)
     result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
     val = result.get("val") or {}

@@ -141,7 +141,7 @@ def stage_convert(out: Path, log: Log, show_progress: bool) -> StageResult:
 
 def stage_pretrain(out: Path, scale: DemoScale, log: Log) -> StageResult:
     """Tiny pretraining: RGB and pointmap VAEs, then the motion-latent model."""
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.pretrain import run_pretrain
 
     data, run = out / STAGE_DIRS["convert"], out / STAGE_DIRS["pretrain"]
@@ -162,7 +162,7 @@ def stage_pretrain(out: Path, scale: DemoScale, log: Log) -> StageResult:
 
 def stage_policy(out: Path, scale: DemoScale, log: Log) -> StageResult:
     """Tiny latent-conditioned policy on the converted demos and the pretraining run."""
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.policy import run_train_policy
 
     data, run, pol = out / STAGE_DIRS["convert"], out / STAGE_DIRS["pretrain"], out / STAGE_DIRS["policy"]

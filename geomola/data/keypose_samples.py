@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import Dataset as TorchDataset
 
 from geomola.errors import ConfigError, InputError
-from geomola.models.trajectory import PositionNormalizer, resample_path
+from geomola.geometry.trajectory import PositionNormalizer, resample_path
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,17 @@ def resize_views(rgb: np.ndarray, pointmap: np.ndarray, size: int) -> tuple[np.n
         cv2.resize(rgb, (size, size), interpolation=interp),
         cv2.resize(pointmap, (size, size), interpolation=cv2.INTER_NEAREST),
     )
+
+
+def policy_views(rgbs: Sequence[np.ndarray], pointmaps: Sequence[np.ndarray]) -> dict[str, torch.Tensor]:
+    """The policy's view input from per-camera uint8 RGB (H, W, 3) and metric pointmaps (H, W, 3, NaN
+    invalid): rgb float32 (n_cams, 3, H, W) in [0, 1], pointmap (n_cams, 3, H, W) with 0 where invalid,
+    valid bool (n_cams, H, W). The one conversion training, the webdataset augmentation and
+    `Policy.act` share."""
+    rgb = torch.from_numpy(np.stack(rgbs)).permute(0, 3, 1, 2).float() / 255.0
+    pm = torch.from_numpy(np.stack(pointmaps)).permute(0, 3, 1, 2)
+    valid = torch.isfinite(pm).all(dim=1)
+    return {"rgb": rgb, "pointmap": torch.nan_to_num(pm, nan=0.0, posinf=0.0, neginf=0.0), "valid": valid}
 
 
 def rescale_crop(rgb: np.ndarray, pointmap: np.ndarray, scale: float, rng: np.random.Generator):
@@ -155,11 +166,7 @@ class KeyposeSampleDataset(TorchDataset):
             pms.append(pm)
         if len({r.shape for r in rgbs}) > 1:
             raise InputError(self.ds.path, f"cameras {self.cameras} differ in size; set image_size")
-        rgb = torch.from_numpy(np.stack(rgbs)).permute(0, 3, 1, 2).float() / 255.0
-        pm = torch.from_numpy(np.stack(pms)).permute(0, 3, 1, 2)
-        valid = torch.isfinite(pm).all(dim=1)
-        return {"rgb": rgb, "pointmap": torch.nan_to_num(pm, nan=0.0, posinf=0.0, neginf=0.0),
-                "valid": valid}
+        return policy_views(rgbs, pms)
 
     def _target(self, states: np.ndarray, ref: SampleRef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.mode == "keypose":

@@ -10,18 +10,8 @@ import numpy as np
 import torch
 from torch.utils.data import Sampler
 
+from geomola.data.dist_env import rank_and_world
 from geomola.errors import ConfigError
-
-
-def _dist_default(rank: int | None, world_size: int | None) -> tuple[int, int]:
-    """Rank and world size, defaulting to the initialised process group (or a single process)."""
-    if rank is None or world_size is None:
-        ready = torch.distributed.is_available() and torch.distributed.is_initialized()
-        rank = (torch.distributed.get_rank() if ready else 0) if rank is None else rank
-        world_size = (torch.distributed.get_world_size() if ready else 1) if world_size is None else world_size
-    if world_size < 1 or not 0 <= rank < world_size:
-        raise ValueError(f"invalid rank {rank} for world size {world_size}")
-    return rank, world_size
 
 
 class ResumableSampler(Sampler[int]):
@@ -51,7 +41,7 @@ class ResumableSampler(Sampler[int]):
         self.dataset_len = int(dataset_len)
         self.shuffle = shuffle
         self.seed = int(seed)
-        self.rank, self.world_size = _dist_default(rank, world_size)
+        self.rank, self.world_size = rank_and_world(rank, world_size)
         self.drop_last = drop_last
         if drop_last and dataset_len < self.world_size:
             raise ValueError(f"drop_last with {dataset_len} samples leaves nothing for {self.world_size} ranks")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from geomola.data.keypose_samples import rescale_crop
+from geomola.data.keypose_samples import policy_views, rescale_crop
 
 
 class KeyposeAugment:
@@ -43,8 +43,5 @@ class KeyposeAugment:
             rgb, pm = rescale_crop(rgb, pm, float(rng.uniform(*self.scale_range)), rng)
             rgbs.append(rgb)
             pms.append(pm)
-        rgb = torch.from_numpy(np.stack(rgbs)).permute(0, 3, 1, 2).float() / 255.0
-        pm = torch.from_numpy(np.stack(pms)).permute(0, 3, 1, 2)
-        item["valid"] = torch.isfinite(pm).all(dim=1)
-        item["rgb"], item["pointmap"] = rgb, torch.nan_to_num(pm, nan=0.0, posinf=0.0, neginf=0.0)
+        item.update(policy_views(rgbs, pms))
         return item

@@ -25,139 +25,21 @@ shared-memory tensor, and each worker then skips the batches it had delivered be
 
 from __future__ import annotations
 
-import io
-import json
 import math
-import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import IterableDataset, get_worker_info
 
+from geomola.data.dist_env import rank_and_world
 from geomola.data.wds_codec import decode_sample
-from geomola.data.wds_export import INDEX_NAME, read_index, webdataset
+from geomola.data.wds_export import INDEX_NAME, webdataset
+from geomola.data.wds_shards import ShardSource, resolve_shards
 from geomola.errors import ConfigError, InputError
-from geomola.schemas.models import EpisodeRecord, Manifest, Statistics
-
-URL_SCHEMES = ("pipe", "http", "https", "s3", "gs", "ais", "hf", "file", "sftp", "scp", "ftps")
-
-
-def is_webdataset_path(data: str) -> bool:
-    """True when `data` names webdataset shards: an export folder, a .tar file, a brace pattern or a URL."""
-    text = str(data)
-    if urlparse(text).scheme in URL_SCHEMES or ("{" in text and ".." in text and "}" in text):
-        return True
-    path = Path(text)
-    return (path / INDEX_NAME).is_file() or (path.suffix == ".tar" and path.is_file()) or path.name == INDEX_NAME
-
-
-# --- where the shards are ----------------------------------------------------------------------
-
-
-@dataclass
-class ShardSource:
-    """The shard URLs of one split, their sample counts when an index is known, and the export's metadata."""
-
-    urls: list[str]
-    counts: list[int] | None
-    base: str
-    index: dict[str, Any] | None
-    index_url: str | None = None
-
-    def beside(self, name: str) -> str:
-        """Path or URL of file `name` in the export folder (next to index.json)."""
-        if self.index_url is None:
-            return _join(self.base, name)
-        base, _, suffix = _split_url(self.index_url)
-        return _join(base, name, suffix)
-
-    @property
-    def total(self) -> int | None:
-        """Samples over all shards (None without an index)."""
-        return None if self.counts is None else int(sum(self.counts))
-
-
-def _read_bytes(url: str) -> bytes | None:
-    """Contents of a local path or a URL webdataset can open (pipe:, http, ...), or None when unreadable."""
-    if urlparse(url).scheme in ("", "file"):
-        path = Path(urlparse(url).path if url.startswith("file:") else url)
-        return path.read_bytes() if path.is_file() else None
-    try:
-        with webdataset().gopen(url, "rb") as f:
-            data = f.read()
-        return data or None
-    except Exception:  # noqa: BLE001 -- a missing remote file just means "not there"
-        return None
-
-
-def _read_text(url: str) -> str | None:
-    """`_read_bytes` as text."""
-    data = _read_bytes(url)
-    return None if data is None else data.decode()
-
-
-def _split_url(url: str) -> tuple[str, str, str]:
-    """(base, file name, suffix) of a shard URL: 'pipe:cat /d/x-{0..3}.tar -' -> ('pipe:cat /d', 'x-{0..3}.tar', ' -')."""
-    base, tail = url.rsplit("/", 1) if "/" in url else ("", url)
-    name, sep, rest = tail.partition(" ")
-    return base, name, sep + rest
-
-
-def _join(base: str, name: str, suffix: str = "") -> str:
-    return (f"{base.rstrip('/')}/{name}" if base else name) + suffix
-
-
-def _index_at(where: str, text: str) -> dict[str, Any]:
-    """Parse an index.json text, with an error naming where it came from."""
-    try:
-        index = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(where, f"is not valid JSON ({exc})") from None
-    if not isinstance(index, dict) or "splits" not in index:
-        raise InputError(where, "is not an index.json of `geomola export webdataset`")
-    return index
-
-
-def resolve_shards(data: str, split: str = "train", index: str | None = None) -> ShardSource:
-    """The shards of `split` of an export, given as its folder, its index.json (path or URL), or a brace
-    pattern / URL of shards (counts then come from the index.json beside them, or at `index`, if readable)."""
-    text = str(data)
-    if Path(text).is_dir():
-        text = str(Path(text) / INDEX_NAME)
-        if not Path(text).is_file():
-            read_index(Path(data))  # raises the clear "not an export" error
-    base, name, suffix = _split_url(text)
-    if name == INDEX_NAME:
-        raw = _read_text(text)
-        if raw is None:
-            raise InputError(text, "cannot be read")
-        idx = _index_at(text, raw)
-        if split not in idx["splits"]:
-            raise InputError(text, f"has no split {split!r} (it has {sorted(idx['splits'])})")
-        shards = idx["splits"][split]["shards"]
-        return ShardSource([_join(base, s["name"], suffix) for s in shards], [int(s["samples"]) for s in shards], base,
-                           idx, text)
-    urls = webdataset().shardlists.expand_urls(text)
-    if not urls:
-        raise InputError(text, "names no shards")
-    index_url = index or _join(base, INDEX_NAME, suffix)
-    raw = _read_text(index_url)
-    idx = None if raw is None else _index_at(index_url, raw)
-    if idx is not None and split != "train":
-        return resolve_shards(index_url, split)
-    counts = None
-    if idx is not None:
-        by_name = {s["name"]: int(s["samples"]) for sp in idx["splits"].values() for s in sp["shards"]}
-        names = [_split_url(u)[1] for u in urls]
-        if all(n in by_name for n in names):
-            counts = [by_name[n] for n in names]
-    return ShardSource(urls, counts, base, idx, index_url if idx is not None else None)
 
 
 # --- who reads what ----------------------------------------------------------------------------
@@ -266,18 +148,6 @@ class EpochPosition:
 # --- the dataset -------------------------------------------------------------------------------
 
 
-def _dist_env(rank: int | None, world_size: int | None) -> tuple[int, int]:
-    """Rank and world size: given, else the process group's, else torchrun's environment, else (0, 1)."""
-    ready = torch.distributed.is_available() and torch.distributed.is_initialized()
-    if rank is None:
-        rank = torch.distributed.get_rank() if ready else int(os.environ.get("RANK", 0))
-    if world_size is None:
-        world_size = torch.distributed.get_world_size() if ready else int(os.environ.get("WORLD_SIZE", 1))
-    if world_size < 1 or not 0 <= rank < world_size:
-        raise ValueError(f"invalid rank {rank} for world size {world_size}")
-    return rank, world_size
-
-
 class ShardSamples(IterableDataset):
     """Decoded samples from webdataset shards, split by rank and worker, shuffled, of fixed length per rank.
 
@@ -302,7 +172,7 @@ class ShardSamples(IterableDataset):
             raise ConfigError(f"batch_size ({batch_size}) must be >= 1 and shuffle_buffer ({shuffle_buffer}) >= 0")
         self.source = resolve_shards(data, split, index)
         self.batch_size, self.shuffle_buffer, self.seed, self.resample = batch_size, shuffle_buffer, seed, resample
-        self.rank, self.world_size = _dist_env(rank, world_size)
+        self.rank, self.world_size = rank_and_world(rank, world_size)
         total = samples_per_epoch if samples_per_epoch is not None else self.source.total
         if resample and total is None:
             raise ConfigError(f"{data}: no {INDEX_NAME} found beside the shards, so the epoch length is unknown; "
@@ -411,125 +281,3 @@ class SampleList(TorchDataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         return self.items[index]
-
-
-# --- metadata of an export, shaped like a Dataset's --------------------------------------------
-
-
-class ExportedEpisode:
-    """An episode's record (and sentence embedding) from an export; its frames live only in the shards."""
-
-    def __init__(self, record: EpisodeRecord, lang_embedding: np.ndarray | None, where: str):
-        self.record, self.lang_embedding, self._where = record, lang_embedding, where
-
-    index = property(lambda self: self.record.index, doc="global episode index")
-    length = property(lambda self: self.record.length, doc="number of frames")
-    task = property(lambda self: self.record.task, doc="task name")
-    instructions = property(lambda self: list(self.record.instructions), doc="instruction paraphrases")
-    keyposes = property(lambda self: np.asarray(self.record.keyposes, dtype=np.int64), doc="keypose frame indices")
-
-    def __len__(self) -> int:
-        return self.record.length
-
-    def get(self, name: str, frames: Any = None) -> np.ndarray:
-        """Frame arrays are not available from an export: a clear error instead."""
-        raise InputError(self._where, f"is a webdataset export: it holds training samples, not episode arrays "
-                                      f"({name!r}); read the converted dataset for that")
-
-    __getitem__ = get
-
-
-class ExportedDataset:
-    """The manifest, statistics and episode records stored beside an export (no frame access).
-
-    Offers the metadata part of `geomola.data.dataset.Dataset` (path, manifest, statistics,
-    camera_names, episodes, episode(i).lang_embedding / task / instructions, len) so model set-up
-    code can take either.
-    """
-
-    def __init__(self, source: ShardSource):
-        self.path = source.base
-        self.data = source.index_url or source.urls[0]  # where ShardSamples(self.data, split) finds each split
-        manifest = _read_text(source.beside("manifest.json"))
-        if manifest is None:
-            raise InputError(source.beside("manifest.json"), "is missing (export with `geomola export webdataset`)")
-        self.manifest = Manifest.model_validate_json(manifest)
-        episodes = _read_text(source.beside("episodes.json"))
-        self.episodes = [EpisodeRecord.model_validate(e) for e in json.loads(episodes)] if episodes else []
-        self.index = source.index or {}
-        table = _read_bytes(source.beside("lang_embeddings.npy"))
-        self._lang = None if table is None else np.load(io.BytesIO(table), allow_pickle=False)
-
-    @property
-    def statistics(self) -> Statistics:
-        """Statistics and bounds computed at conversion."""
-        return self.manifest.statistics
-
-    @property
-    def camera_names(self) -> list[str]:
-        """Names of the stored cameras, in manifest order."""
-        return [c.name for c in self.manifest.cameras]
-
-    @property
-    def num_episodes(self) -> int:
-        """Number of episodes of the source dataset."""
-        return len(self.episodes)
-
-    def episode(self, index: int) -> ExportedEpisode:
-        """Episode `index`'s record and sentence embedding (no frames)."""
-        if not 0 <= index < len(self.episodes):
-            raise IndexError(f"episode {index} out of range (the export lists {len(self.episodes)})")
-        rec = self.episodes[index]
-        lang = None if self._lang is None or not rec.has_lang_embedding else self._lang[index]
-        return ExportedEpisode(rec, lang, str(self.path))
-
-    def __len__(self) -> int:
-        return len(self.episodes)
-
-
-def open_export(data: str, index: str | None = None) -> ExportedDataset:
-    """The metadata (manifest, statistics, episode records) of the export at `data` (folder or pattern)."""
-    return ExportedDataset(resolve_shards(data, "train", index))
-
-
-@dataclass
-class TrainingData:
-    """What a trainer trains on: the dataset (or an export's metadata), the train set and the val set (or None)."""
-
-    dataset: Any
-    train: TorchDataset
-    val: TorchDataset | None
-    webdataset: bool
-
-
-def open_training_data(
-    data: str, kind: str = "policy", *, batch_size: int = 1, seed: int = 0, shuffle_buffer: int = 64,
-    samples_per_epoch: int | None = None, build_store_sets: Any = None,
-) -> TrainingData:
-    """Either the random-access datasets of a converted dataset or the shard streams of an export of it.
-
-    data: a converted dataset folder, or an export folder / pattern / URL (see `is_webdataset_path`).
-    kind: "pretrain" or "policy" (an export must have been made for the same kind).
-    batch_size: per-rank batch (so every worker yields whole batches). build_store_sets(ds) ->
-        (train, val): how the trainer builds its map-style sets from a converted dataset.
-    """
-    if kind not in ("pretrain", "policy"):
-        raise ConfigError(f"kind must be 'pretrain' or 'policy', got {kind!r}")
-    if not is_webdataset_path(data):
-        from geomola.data.dataset import open_dataset
-
-        if build_store_sets is None:
-            raise ConfigError("open_training_data: pass build_store_sets(ds) -> (train, val) for a converted dataset")
-        ds = open_dataset(data)
-        train, val = build_store_sets(ds)
-        return TrainingData(ds, train, val, webdataset=False)
-    train = ShardSamples(data, "train", batch_size=batch_size, shuffle_buffer=shuffle_buffer, seed=seed,
-                         samples_per_epoch=samples_per_epoch)
-    made_for = (train.source.index or {}).get("kind")
-    if made_for is not None and made_for != kind:
-        raise ConfigError(f"{data}: was exported for {made_for!r}, not {kind!r} (re-export with --for {kind})")
-    meta = ExportedDataset(train.source)
-    val = None
-    if "val" in meta.index.get("splits", {}):
-        val = ShardSamples(meta.data, "val", batch_size=batch_size, shuffle_buffer=0, resample=False)
-    return TrainingData(meta, train, val, webdataset=True)

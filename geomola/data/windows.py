@@ -62,6 +62,22 @@ def _resize(frames: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndar
     return np.stack([cv2.resize(f, (size[1], size[0]), interpolation=interp) for f in frames])
 
 
+def encoder_rgb(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The motion encoder's RGB input: uint8 (F, H, W, 3) frames of one camera -> float32 (F, 3, H', W') in [-1, 1]."""
+    img = _resize(frames, size, nearest=False)
+    return img.astype(np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0
+
+
+def encoder_pointmap(frames: np.ndarray, size: tuple[int, int], lo: Sequence[float],
+                     hi: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The motion encoder's pointmap input: metric (F, H, W, 3) pointmaps of one camera (NaN invalid) ->
+    float32 (F, 3, H', W') normalised to [-1, 1] by the box [lo, hi], 0 where invalid, and valid (F, 1, H', W')."""
+    pm = _resize(frames.astype(np.float32), size, nearest=True)
+    valid = np.isfinite(pm).all(-1)
+    pm = np.where(valid[..., None], normalize_points(pm, lo, hi), 0.0).astype(np.float32)
+    return pm.transpose(0, 3, 1, 2), valid[:, None]
+
+
 class FrameWindowDataset(TorchDataset):
     """Past/future RGB and pointmap windows for every frame of `episodes` of a converted dataset.
 
@@ -135,14 +151,11 @@ class FrameWindowDataset(TorchDataset):
         out: dict[str, list[np.ndarray]] = {"rgb": [], "pointmap": [], "valid": []}
         for cam in self.cameras:
             if self.with_rgb:
-                img = _resize(arrays[f"{cam}/rgb"], self.size, nearest=False)
-                out["rgb"].append(img.astype(np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0)
+                out["rgb"].append(encoder_rgb(arrays[f"{cam}/rgb"], self.size))
             if self.with_pointmap:
-                pm = _resize(arrays[f"{cam}/pointmap"].astype(np.float32), self.size, nearest=True)
-                valid = np.isfinite(pm).all(-1)
-                pm = np.where(valid[..., None], normalize_points(pm, self.lo, self.hi), 0.0).astype(np.float32)
-                out["pointmap"].append(pm.transpose(0, 3, 1, 2))
-                out["valid"].append(valid[:, None])
+                pm, valid = encoder_pointmap(arrays[f"{cam}/pointmap"], self.size, self.lo, self.hi)
+                out["pointmap"].append(pm)
+                out["valid"].append(valid)
         axis = None if self.single_camera else 1
         return {k: (v[0] if axis is None else np.stack(v, axis=1)) for k, v in out.items() if v}
 

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geomola.models.nsvq import perplexity
+
 
 def _check_codes(codes: np.ndarray, num_codes: int | None = None) -> np.ndarray:
     """Validate an (N, n_s) integer code array (values in [0, num_codes) when given)."""
@@ -47,11 +49,6 @@ def entropy(counts: np.ndarray) -> float:
         return 0.0
     p = counts[counts > 0] / total
     return float(-(p * np.log(p)).sum())
-
-
-def perplexity(counts: np.ndarray) -> float:
-    """exp(entropy) of a code histogram: the effective number of codes in use (K if uniform, 1 if constant)."""
-    return float(np.exp(entropy(counts)))
 
 
 def utilisation(counts: np.ndarray) -> float:

@@ -18,8 +18,15 @@ from typing import Any
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
+from torch.utils.data import Dataset as TorchDataset
 
+from geomola.data.dataset import Dataset
+from geomola.data.keypose_samples import KeyposeSampleDataset
+from geomola.eval.inspect_codes import select_episodes
+from geomola.eval.policy_api import Policy
 from geomola.geometry import geodesic_angle_torch, quat_xyzw_to_matrix_torch
+from geomola.runs.progress import Progress
+from geomola.runs.samples import WithLatentCodes, latent_codes, sample_dataset
 
 WITHIN_CM, WITHIN_DEG = 1.0, 5.0
 
@@ -94,11 +101,9 @@ def summarize(rows: Sequence[dict[str, Any]]) -> Metrics:
                    float(within.mean()), float(t.mean()))
 
 
-def evaluation_samples(policy: Any, ds: Any, which: str = "val", show_progress: bool = True) -> Any:
+def evaluation_samples(policy: Policy, ds: Dataset, which: str = "val",
+                       show_progress: bool = True) -> KeyposeSampleDataset | WithLatentCodes:
     """Keypose samples (no augmentation) of the run's train/val split or all episodes, with codes if needed."""
-    from geomola.eval.inspect_codes import select_episodes
-    from geomola.train.policy import WithLatentCodes, latent_codes, sample_dataset
-
     cfg = policy.cfg
     episodes = select_episodes(len(ds), which, cfg.data.val_episodes, cfg.data.val_seed)
     samples = sample_dataset(cfg, ds, episodes, augment=False, keyframes_only=True)
@@ -107,10 +112,9 @@ def evaluation_samples(policy: Any, ds: Any, which: str = "val", show_progress: 
     return WithLatentCodes(samples, latent_codes(policy.latent_run, ds, episodes, show_progress))
 
 
-def evaluate_offline(policy: Any, dataset: Any, batch_size: int = 16, show_progress: bool = True) -> OfflineReport:
+def evaluate_offline(policy: Policy, dataset: TorchDataset, batch_size: int = 16,
+                     show_progress: bool = True) -> OfflineReport:
     """Run `policy.predict` over a keypose-sample dataset (with latent codes when the policy needs them)."""
-    from geomola.train.progress import Progress
-
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     rows: list[dict[str, Any]] = []
     with Progress(len(dataset), "evaluating", enabled=show_progress) as bar:

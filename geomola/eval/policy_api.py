@@ -1,8 +1,9 @@
 """Closed-loop use of a trained policy: `geomola.Policy.load(RUN)` and `policy.act(observation)`.
 
 Everything comes from the run folder (config.yaml and the latest checkpoint); a latent-conditioned
-policy also reloads its pretraining run (path in the config) to encode each observation into
-motion-latent codes. The policy keeps the keypose history itself: each call after the first is
+policy also reloads the frozen pretraining run copied into it (POLICY/latent_run/; runs trained
+before that copy existed: the path in options.latents) to encode each observation into
+motion-latent codes, with the instruction the observation gives. The policy keeps the keypose history itself: each call after the first is
 taken to happen at a reached keypose, whose end-effector state becomes history for later calls.
 Call `reset()` at the start of every episode.
 """
@@ -16,9 +17,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from geomola.data.keypose_samples import resize_views
+from geomola.data.keypose_samples import policy_views, resize_views
+from geomola.data.windows import encoder_pointmap, encoder_rgb
 from geomola.errors import InputError
 from geomola.models.policy import Policy3D
+from geomola.models.pretrain_presets import LatentModelConfig
+from geomola.runs.checkpoint import load_checkpoint
+from geomola.runs.codes import current_frame_batch
+from geomola.runs.config import load_run_config
+from geomola.runs.latent_run import LoadedRun, load_run, policy_latent_run
+from geomola.runs.policy_config import PolicyRunConfig
 
 
 def _camera_array(obs: Mapping[str, Any], cam: str, field: str) -> np.ndarray:
@@ -52,31 +60,26 @@ def observation_views(obs: Mapping[str, Any], cameras: list[str], size: int | No
 def policy_inputs(obs: Mapping[str, Any], cameras: list[str], size: int) -> dict[str, torch.Tensor]:
     """The policy's view tensors (1, n_cams, ...) of one observation: RGB in [0, 1], pointmap, valid."""
     v = observation_views(obs, cameras, size)
-    pm = torch.from_numpy(v["pointmap"]).permute(0, 3, 1, 2)
-    valid = torch.isfinite(pm).all(dim=1)
-    rgb = torch.from_numpy(v["rgb"]).permute(0, 3, 1, 2).float() / 255.0
-    return {"rgb": rgb[None], "pointmap": torch.nan_to_num(pm, nan=0.0, posinf=0.0, neginf=0.0)[None],
-            "valid": valid[None]}
+    return {key: value[None] for key, value in policy_views(list(v["rgb"]), list(v["pointmap"])).items()}
 
 
-def latent_window_batch(obs: Mapping[str, Any], latent_cfg: Any) -> dict[str, Any]:
+def latent_window_batch(obs: Mapping[str, Any], latent_cfg: LatentModelConfig) -> dict[str, Any]:
     """A window-1 frame batch of one observation in the motion encoder's layout (see FrameWindowDataset)."""
-    from geomola.data.windows import normalize_points
-
     cams = list(latent_cfg.cameras)
-    h, w = tuple(latent_cfg.image_size)
-    if h != w:
-        raise InputError(None, f"motion encoder image size {h}x{w} is not square")
-    v = observation_views(obs, cams, h)
-    valid = np.isfinite(v["pointmap"]).all(-1)
-    pm = normalize_points(v["pointmap"], latent_cfg.bounds_lo, latent_cfg.bounds_hi)
-    pm = np.where(valid[..., None], pm, 0.0).astype(np.float32)
-    rgb = v["rgb"].astype(np.float32) / 127.5 - 1.0
+    size = tuple(int(v) for v in latent_cfg.image_size)
+    rgbs, pms, valids = [], [], []
+    for cam in cams:  # each view at its stored size, resized by the encoder's own input functions
+        v = observation_views(obs, [cam], None)
+        rgbs.append(encoder_rgb(v["rgb"], size))
+        pm, valid = encoder_pointmap(v["pointmap"], size, latent_cfg.bounds_lo, latent_cfg.bounds_hi)
+        pms.append(pm)
+        valids.append(valid)
+    rgb, pm, valid = np.concatenate(rgbs), np.concatenate(pms), np.concatenate(valids)
     lang = obs.get("lang_embedding")
     return {
-        "rgb_past": torch.from_numpy(rgb.transpose(0, 3, 1, 2))[None, None],
-        "pointmap_past": torch.from_numpy(pm.transpose(0, 3, 1, 2))[None, None],
-        "valid_past": torch.from_numpy(valid[:, None])[None, None],
+        "rgb_past": torch.from_numpy(rgb)[None, None],
+        "pointmap_past": torch.from_numpy(pm)[None, None],
+        "valid_past": torch.from_numpy(valid)[None, None],
         "lang_embedding": torch.zeros(1, 0) if lang is None else torch.as_tensor(np.asarray(lang, np.float32))[None],
     }
 
@@ -84,14 +87,14 @@ def latent_window_batch(obs: Mapping[str, Any], latent_cfg: Any) -> dict[str, An
 class Policy:
     """A trained policy ready for closed-loop control (one episode at a time)."""
 
-    def __init__(self, model: Policy3D, cfg: Any, latent_run: Any | None = None, sampler: str | None = None,
+    def __init__(self, model: Policy3D, cfg: PolicyRunConfig, latent_run: LoadedRun | None = None, sampler: str | None = None,
                  steps: int | None = None, seed: int = 0):
         self.model = model.eval()
         self.cfg = cfg
         self.latent_run = latent_run
         self.sampler = sampler or cfg.options.eval_sampler
         self.steps = steps if steps is not None or sampler is not None else cfg.options.eval_steps
-        self.cameras = list(cfg.options.cameras)
+        self.cameras = list(cfg.model.cameras)
         self.generator = torch.Generator().manual_seed(seed)
         self.reset()
 
@@ -99,9 +102,6 @@ class Policy:
     def load(cls, run_dir: str | Path, device: str | torch.device | None = None, sampler: str | None = None,
              steps: int | None = None, seed: int = 0) -> Policy:
         """Rebuild the policy of a `geomola train-policy` run folder at its latest checkpoint."""
-        from geomola.train import load_checkpoint, load_run_config
-        from geomola.train.policy import PolicyRunConfig, build_policy, load_latent_run
-
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
             raise InputError(run_dir, "no such policy run folder")
@@ -109,14 +109,12 @@ class Policy:
         if not isinstance(cfg, PolicyRunConfig):
             raise InputError(run_dir / "config.yaml", f"is a {cfg.kind!r} run, not a policy run")
         dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        model = build_policy(cfg)
+        model = Policy3D(cfg.model)
         load_checkpoint(run_dir, {"policy": model})
         model.to(dev)
         run = None
         if not cfg.model.no_latents:
-            if not cfg.options.latents:
-                raise InputError(run_dir / "config.yaml", "latent-conditioned policy without options.latents")
-            run = load_latent_run(cfg.options.latents, device=dev)
+            run = load_run(policy_latent_run(run_dir, cfg.options.latents), device=dev)
         return cls(model, cfg, run, sampler, steps, seed)
 
     @property
@@ -130,9 +128,12 @@ class Policy:
         self._calls = 0
 
     def encode_codes(self, obs: Mapping[str, Any], instruction: str) -> torch.Tensor:
-        """Motion-latent codes (1, n_s) of an observation with the pretraining run's frozen encoder."""
-        from geomola.eval.inspect_codes import current_frame_batch
+        """Motion-latent codes (1, n_s) of an observation with the pretraining run's frozen encoder.
 
+        Encoded with `instruction` as given; training encoded each dataset frame with its episode's
+        first paraphrase (`geomola.runs.codes.first_instruction`), so pass that sentence to get a
+        training frame's codes exactly.
+        """
         batch = latent_window_batch(obs, self.latent_run.cfg)
         return self.latent_run.model.encode_codes(current_frame_batch(batch, self.latent_run.window, [instruction]))
 

@@ -13,12 +13,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
 import numpy as np
 import torch
 
+from geomola.data.dataset import Dataset
+from geomola.data.windows import FrameWindowDataset, collate_windows, denormalize_points
 from geomola.errors import ConfigError
+from geomola.eval.code_motion import describe_arm
+from geomola.eval.plots import plot_transfer_grid
+from geomola.models.vae import input_to_pointmap
+from geomola.runs.codes import first_instruction
+from geomola.runs.latent_run import LoadedRun
 
 MOVE_THRESHOLD = 0.01  # m
 
@@ -88,15 +93,9 @@ def displacement(pred: np.ndarray, ref: np.ndarray, valid: np.ndarray, threshold
     return float(len(moving) / len(d)), mean, moving
 
 
-def transfer_tuple(run: Any, ds: Any, episodes: Sequence[int], codes: Sequence[int], scenes: int, png: str | Path,
+def transfer_tuple(run: LoadedRun, ds: Dataset, episodes: Sequence[int], codes: Sequence[int], scenes: int, png: str | Path,
                    steps: int | None = None, seed: int = 0, move_threshold: float = MOVE_THRESHOLD) -> TransferResult:
     """Predict the future of K scenes under one code tuple, draw the grid PNG, measure the displacement."""
-    from geomola.data.windows import FrameWindowDataset, collate_windows, denormalize_points
-    from geomola.eval.code_motion import describe_arm
-    from geomola.eval.inspect_codes import first_instruction
-    from geomola.eval.plots import plot_transfer_grid
-    from geomola.models.vae import input_to_pointmap
-
     model, cfg = run.model, run.cfg
     w, stride = run.window, run.stride
     lengths = [ds.episodes[e].length for e in episodes]

@@ -46,6 +46,7 @@ from geomola.geometry.rotations import (
     quat_wxyz_to_xyzw,
     quat_xyzw_to_6d,
     quat_xyzw_to_6d_np,
+    quat_xyzw_to_6d_torch,
     quat_xyzw_to_euler_xyz,
     quat_xyzw_to_matrix,
     quat_xyzw_to_matrix_np,
@@ -56,6 +57,7 @@ from geomola.geometry.rotations import (
     rotation_6d_to_matrix_torch,
     rotation_6d_to_quat_xyzw,
     rotation_6d_to_quat_xyzw_np,
+    rotation_6d_to_quat_xyzw_torch,
     rpy_matrix,
 )
 
@@ -77,7 +79,8 @@ __all__ = [
     "quat_xyzw_to_euler_xyz", "rpy_matrix",
     "matrix_to_6d", "matrix_to_6d_np", "matrix_to_6d_torch",
     "rotation_6d_to_matrix", "rotation_6d_to_matrix_np", "rotation_6d_to_matrix_torch",
-    "quat_xyzw_to_6d", "quat_xyzw_to_6d_np", "rotation_6d_to_quat_xyzw", "rotation_6d_to_quat_xyzw_np",
+    "quat_xyzw_to_6d", "quat_xyzw_to_6d_np", "quat_xyzw_to_6d_torch", "rotation_6d_to_quat_xyzw",
+    "rotation_6d_to_quat_xyzw_np", "rotation_6d_to_quat_xyzw_torch",
     # sampling and workspace bounds
     "farthest_point_sampling", "fps_ratio",
     "crop_points_to_bounds", "normalise_to_bounds", "denormalise_from_bounds",

@@ -373,3 +373,13 @@ def matrix_to_6d_torch(R: Any) -> torch.Tensor:
 def rotation_6d_to_matrix_torch(x: Any) -> torch.Tensor:
     """torch rotation_6d_to_matrix (differentiable Gram-Schmidt)."""
     return rotation_6d_to_matrix(as_tensor(x))
+
+
+def quat_xyzw_to_6d_torch(q: Any) -> torch.Tensor:
+    """torch quat_xyzw_to_6d (the policy's rotation representation)."""
+    return quat_xyzw_to_6d(as_tensor(q))
+
+
+def rotation_6d_to_quat_xyzw_torch(x: Any) -> torch.Tensor:
+    """torch rotation_6d_to_quat_xyzw: canonical xyzw quaternions of 6D rotations."""
+    return rotation_6d_to_quat_xyzw(as_tensor(x))

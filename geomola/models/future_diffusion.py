@@ -10,22 +10,12 @@ prediction, and clip_sample off (VAE latents are not confined to [-1, 1]).
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from geomola.models.diffusion_common import make_scheduler, timestep_embedding
 from geomola.models.pretrain_presets import DiffusionConfig
-
-
-def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
-    """Sinusoidal embedding (B, dim) of integer diffusion steps k (B,)."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=k.device, dtype=torch.float32) / half)
-    ang = k.float()[:, None] * freqs[None]
-    emb = torch.cat([ang.cos(), ang.sin()], dim=1)
-    return F.pad(emb, (0, dim % 2))
 
 
 class AdaLNBlock(nn.Module):
@@ -119,15 +109,12 @@ class LatentDenoiser(nn.Module):
 PREDICTIONS = ("epsilon", "sample")
 
 
-def make_scheduler(cfg: DiffusionConfig):
+def latent_scheduler(cfg: DiffusionConfig):
     """diffusers DDPMScheduler for VAE latents: the config's prediction type, no sample clipping."""
-    from diffusers import DDPMScheduler
-
     if cfg.prediction not in PREDICTIONS:
         raise ValueError(f"diffusion prediction must be one of {PREDICTIONS}, got {cfg.prediction!r}")
-    return DDPMScheduler(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
-                         beta_start=cfg.beta_start, beta_end=cfg.beta_end,
-                         prediction_type=cfg.prediction, clip_sample=False)
+    return make_scheduler("ddpm", cfg.train_timesteps, cfg.beta_schedule, cfg.beta_start, cfg.beta_end,
+                          prediction_type=cfg.prediction, clip_sample=False)
 
 
 def make_sampler(cfg: DiffusionConfig, train_scheduler):
@@ -158,7 +145,7 @@ class FutureBranch(nn.Module):
             raise ValueError(f"diffusion timestep_power must be > 0, got {cfg.timestep_power}")
         self.cfg = cfg
         self.denoiser = LatentDenoiser(cfg, latent_channels, latent_size, window, n_views, code_dim, n_codes)
-        self.scheduler = make_scheduler(cfg)
+        self.scheduler = latent_scheduler(cfg)
         self.register_buffer("target_scale", torch.tensor(0.0 if cfg.residual else 1.0))  # 0: not measured
 
     def to_target(self, past: torch.Tensor, future: torch.Tensor) -> torch.Tensor:

@@ -17,18 +17,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
 
+from geomola.data.dist_env import is_distributed, world_size
+
 
 def _dist_on() -> bool:
     """Whether a torch.distributed process group is running with more than one rank."""
-    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+    return is_distributed() and world_size() > 1
 
 
-def perplexity(counts: torch.Tensor) -> float:
-    """exp(entropy) of the code distribution given by counts (K,): 1 for one code, m for m uniform."""
+def perplexity(counts: torch.Tensor | np.ndarray) -> float:
+    """exp(entropy) of the code distribution given by counts (K,): 1 for one code, m for m uniform, 0 for none."""
+    counts = torch.as_tensor(np.asarray(counts) if not isinstance(counts, torch.Tensor) else counts)
     total = counts.sum()
     if float(total) <= 0:
         return 0.0

@@ -14,9 +14,6 @@ instruction-only baseline (3D Diffuser Actor) with no latent parameters.
 
 from __future__ import annotations
 
-import math
-import re
-import zlib
 from typing import Any
 
 import torch
@@ -25,48 +22,15 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from geomola.errors import ConfigError, InputError
-from geomola.geometry import (
-    farthest_point_sampling,
-    matrix_to_6d_torch,
-    matrix_to_quat_xyzw_torch,
-    quat_xyzw_to_matrix_torch,
-    rotation_6d_to_matrix_torch,
-)
+from geomola.geometry import farthest_point_sampling
+from geomola.geometry import quat_xyzw_to_6d_torch as quat_to_6d
+from geomola.geometry import rotation_6d_to_quat_xyzw_torch as sixd_to_quat
 from geomola.models.backbones import SceneBackbone
+from geomola.models.diffusion_common import make_scheduler, timestep_embedding
 from geomola.models.policy_presets import PolicyConfig
 from geomola.models.rotary3d import MultiHeadAttention, Rotary3D
-from geomola.models.trajectory import PositionNormalizer
-
-_WORD = re.compile(r"[a-z0-9]+")
-
-
-def hash_tokens(texts: list[str], max_len: int, buckets: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Word ids (B, max_len) by a stable hash into `buckets` (0 = padding) and their validity mask."""
-    ids = torch.zeros(len(texts), max_len, dtype=torch.long)
-    for i, text in enumerate(texts):
-        words = _WORD.findall(str(text).lower())[:max_len]
-        for j, word in enumerate(words):
-            ids[i, j] = 1 + zlib.crc32(word.encode()) % (buckets - 1)
-    return ids, ids > 0
-
-
-def quat_to_6d(q: torch.Tensor) -> torch.Tensor:
-    """6D rotation (..., 6) of xyzw quaternions (..., 4)."""
-    return matrix_to_6d_torch(quat_xyzw_to_matrix_torch(q))
-
-
-def sixd_to_quat(x: torch.Tensor) -> torch.Tensor:
-    """Canonical xyzw quaternions (..., 4) of 6D rotations (..., 6)."""
-    return matrix_to_quat_xyzw_torch(rotation_6d_to_matrix_torch(x))
-
-
-def timestep_features(t: torch.Tensor, dim: int) -> torch.Tensor:
-    """Sinusoidal features (B, dim) of diffusion steps t (B,)."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / half)
-    angles = t.float()[:, None] * freqs[None]
-    return torch.cat([angles.sin(), angles.cos()], dim=-1)
-
+from geomola.models.text import hash_tokens
+from geomola.geometry.trajectory import PositionNormalizer
 
 def mlp(d_in: int, d_out: int, hidden: int) -> nn.Sequential:
     """Two-layer perceptron with a GELU."""
@@ -101,17 +65,11 @@ class DenoisingBlock(nn.Module):
         return x + mods[8][:, None] * self.ffn(h)
 
 
-def make_scheduler(kind: str, config: PolicyConfig, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
+def policy_scheduler(kind: str, config: PolicyConfig, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
     """A diffusers DDPM or DDIM scheduler of the config: epsilon prediction, its betas and sample clipping."""
     beta_start, beta_end = config.betas()
-    common = dict(num_train_timesteps=config.diffusion_steps, beta_schedule=beta_schedule,
-                  beta_start=beta_start, beta_end=beta_end, prediction_type="epsilon",
-                  clip_sample=config.clip_sample)
-    if kind == "ddpm":
-        return DDPMScheduler(**common)
-    if kind == "ddim":
-        return DDIMScheduler(**common)
-    raise ConfigError(f"unknown sampler {kind!r}; use 'ddpm' or 'ddim'")
+    return make_scheduler(kind, config.diffusion_steps, beta_schedule, beta_start, beta_end,
+                          prediction_type="epsilon", clip_sample=config.clip_sample)
 
 
 class Policy3D(nn.Module):
@@ -153,8 +111,8 @@ class Policy3D(nn.Module):
         for module in self.modules():  # small embeddings: the noisy input must not drown in constants
             if isinstance(module, nn.Embedding):
                 nn.init.normal_(module.weight, std=0.02)
-        self.position_scheduler = make_scheduler("ddpm", cfg, cfg.position_scheduler)
-        self.rotation_scheduler = make_scheduler("ddpm", cfg, cfg.rotation_scheduler)
+        self.position_scheduler = policy_scheduler("ddpm", cfg, cfg.position_scheduler)
+        self.rotation_scheduler = policy_scheduler("ddpm", cfg, cfg.rotation_scheduler)
 
     # ------------------------------------------------------------------ conditioning
 
@@ -286,7 +244,7 @@ class Policy3D(nn.Module):
         pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
         valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
         rope = self.rotary(pos)
-        temb = self.time_mlp(timestep_features(t, self.config.embedding_dim)) + ctx["proprio"]
+        temb = self.time_mlp(timestep_embedding(t, self.config.embedding_dim, sin_first=True)) + ctx["proprio"]
         for block in self.blocks:
             x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
         shift, scale = self.out_ada(temb).chunk(2, dim=-1)
@@ -337,8 +295,8 @@ class Policy3D(nn.Module):
             raise ConfigError(f"sample steps must be in 1..{cfg.diffusion_steps}, got {steps}")
         ctx = self.encode_context(batch)
         b = ctx["cond"].shape[0]
-        sched_p = make_scheduler(sampler, cfg, cfg.position_scheduler)
-        sched_r = make_scheduler(sampler, cfg, cfg.rotation_scheduler)
+        sched_p = policy_scheduler(sampler, cfg, cfg.position_scheduler)
+        sched_r = policy_scheduler(sampler, cfg, cfg.rotation_scheduler)
         sched_p.set_timesteps(steps)
         sched_r.set_timesteps(steps)
         shape = (b, cfg.horizon, cfg.n_arms)

@@ -3,7 +3,7 @@
 Defaults follow the paper's hyper-parameter table and 3D Diffuser Actor's code: loss weights
 30 / 10 / 1, a `scaled_linear` position schedule and a `squaredcos_cap_v2` rotation schedule,
 both epsilon-predicting. Batch size, learning rate and weight decay per benchmark live in
-`geomola.train.presets.common_sections` (shared with pretraining), not here.
+`geomola.runs.presets.common_sections` (shared with pretraining), not here.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ class PolicyConfig:
 
     # inputs
     n_cameras: int = 1
+    cameras: list[str] = field(default_factory=list)  # camera names (empty: the dataset's first n_cameras)
     image_size: int = 256
     n_arms: int = 1
     mode: str = "keypose"  # "keypose" (next keypose) or "trajectory" (path to it, resampled)

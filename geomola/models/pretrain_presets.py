@@ -1,9 +1,9 @@
 """Model hyper-parameters of the pretraining stage (VAEs + motion-latent model), per preset.
 
 Defaults follow the paper's hyper-parameter table where it gives them (patch 16, hidden 768,
-codebook 64 x 32, n_s = 4, image 256 on RLBench / 200 on CALVIN); the rest (window w, depths,
+codebook 64 x 32, n_s = 4, image 256 on RLBench / 200 on CALVIN, here 192: see _calvin); the rest (window w, depths,
 DDPM steps) are choices documented beside each field. `tiny` is sized to train in minutes on a
-2-core CPU. Optimiser settings live with the run config (geomola.train.pretrain). Every config is a plain dataclass that round-trips
+2-core CPU. Optimiser settings live with the run presets (geomola.runs.presets). Every config is a plain dataclass that round-trips
 through `config_to_dict` / `config_from_dict`, so a run folder can rebuild the model from JSON.
 """
 
@@ -158,8 +158,13 @@ def _rlbench() -> LatentModelConfig:
 
 
 def _calvin() -> LatentModelConfig:
-    """Paper table, CALVIN column: the static camera at 200x200, CALVIN's stored sentence embeddings."""
-    return LatentModelConfig(image_size=(200, 200), window=4, cameras=("static",),
+    """Paper table, CALVIN column: the static camera, CALVIN's stored sentence embeddings.
+
+    The table's 200x200 is not a multiple of patch 16 and gives an odd 25x25 latent grid (the
+    denoisers cut it into 2x2 patches), so frames are resized to 192x192: the nearest size below
+    that keeps the paper's patch 16 and an even 24x24 latent grid.
+    """
+    return LatentModelConfig(image_size=(192, 192), window=4, cameras=("static",),
                              text=TextConfig(kind="auto", stored_dim=384))
 
 
@@ -184,6 +189,30 @@ def check_branches(branches: typing.Sequence[str]) -> tuple[str, ...]:
     if bad or not branches:
         raise ConfigError(f"branches must be a non-empty subset of {BRANCHES}, got {tuple(branches)}")
     return tuple(b for b in BRANCHES if b in branches)
+
+
+def check_latent_config(cfg: LatentModelConfig) -> None:
+    """ConfigError for shapes the model cannot be built with, before anything trains.
+
+    The encoder cuts frames into patch_size patches; each VAE halves them len(blocks) - 1 times and
+    the denoisers cut the latent grid into latent_patch patches; attention widths split into heads.
+    """
+    check_branches(cfg.branches)
+    h, w = (int(v) for v in cfg.image_size)
+    p, f, lp = cfg.encoder.patch_size, cfg.vae.downsample, cfg.diffusion.latent_patch
+    if h % p or w % p:
+        raise ConfigError(f"model.image_size {h}x{w} is not a multiple of model.encoder.patch_size {p}")
+    if h % f or w % f:
+        raise ConfigError(f"model.image_size {h}x{w} is not a multiple of the VAE's downsampling {f}")
+    if (h // f) % lp or (w // f) % lp:
+        raise ConfigError(f"the {h // f}x{w // f} latent grid of model.image_size {h}x{w} is not a multiple of "
+                          f"model.diffusion.latent_patch {lp}")
+    if cfg.encoder.hidden % cfg.encoder.heads:
+        raise ConfigError(f"model.encoder.hidden {cfg.encoder.hidden} is not divisible by heads {cfg.encoder.heads}")
+    if cfg.diffusion.hidden % cfg.diffusion.heads:
+        raise ConfigError(f"model.diffusion.hidden {cfg.diffusion.hidden} is not divisible by heads {cfg.diffusion.heads}")
+    if cfg.window < 1:
+        raise ConfigError(f"model.window must be >= 1, got {cfg.window}")
 
 
 def config_to_dict(cfg: Any) -> dict:

@@ -9,6 +9,7 @@ the dataset's own instructions and saved in the run config.
 from __future__ import annotations
 
 import re
+import zlib
 from pathlib import Path
 from typing import Sequence
 
@@ -20,11 +21,23 @@ from geomola.models.pretrain_presets import TextConfig
 
 PAD, UNK = "<pad>", "<unk>"
 _WORD = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
+_WORD_ONLY = re.compile(r"[a-z0-9]+")
 
 
-def split_words(text: str) -> list[str]:
-    """Lower-cased word and punctuation tokens of a sentence."""
-    return _WORD.findall(text.lower())
+def split_words(text: str, punctuation: bool = True) -> list[str]:
+    """Lower-cased word (and, unless `punctuation=False`, punctuation) tokens of a sentence."""
+    return (_WORD if punctuation else _WORD_ONLY).findall(str(text).lower())
+
+
+def hash_tokens(texts: list[str], max_len: int, buckets: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Word ids (B, max_len) by a stable hash into `buckets` (0 = padding) and their validity mask:
+    the vocabulary-free ids of the policy's instruction tokens (words only, as its checkpoints were
+    trained); the motion encoder's `WordTokenizer` maps the same words through a stored vocabulary."""
+    ids = torch.zeros(len(texts), max_len, dtype=torch.long)
+    for i, text in enumerate(texts):
+        for j, word in enumerate(split_words(text, punctuation=False)[:max_len]):
+            ids[i, j] = 1 + zlib.crc32(word.encode()) % (buckets - 1)
+    return ids, ids > 0
 
 
 class WordTokenizer:

@@ -52,7 +52,7 @@ Run folder: `config.yaml`, `metrics.jsonl`, `checkpoints/step-000123/{model.safe
 the sampler's mid-epoch position: on CPU the resumed losses equal an uninterrupted run's.
 """
 
-from geomola.train.checkpoint import (
+from geomola.runs.checkpoint import (
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
@@ -63,7 +63,7 @@ from geomola.train.checkpoint import (
     save_weights,
     seed_everything,
 )
-from geomola.train.config import (
+from geomola.runs.config import (
     DataConfig,
     OptimConfig,
     RunConfig,
@@ -87,8 +87,8 @@ from geomola.train.distributed import (
 )
 from geomola.train.loop import Trainer, TrainResult, TrainingDiverged
 from geomola.train.metrics import MetricsWriter, read_metrics
-from geomola.train.presets import common_sections
-from geomola.train.progress import Progress, track
+from geomola.runs.presets import common_sections
+from geomola.runs.progress import Progress, track
 
 __all__ = [
     "DataConfig", "MetricsWriter", "OptimConfig", "Progress", "RunConfig", "Section", "TrainConfig", "TrainResult",

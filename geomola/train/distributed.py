@@ -14,30 +14,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from geomola.data.dist_env import is_distributed, is_main, local_rank, rank, world_size
 
-def is_distributed() -> bool:
-    """True inside an initialised process group."""
-    return dist.is_available() and dist.is_initialized()
-
-
-def rank() -> int:
-    """Global rank (0 without a process group)."""
-    return dist.get_rank() if is_distributed() else int(os.environ.get("RANK", 0))
-
-
-def world_size() -> int:
-    """Number of processes (1 without a process group)."""
-    return dist.get_world_size() if is_distributed() else int(os.environ.get("WORLD_SIZE", 1))
-
-
-def local_rank() -> int:
-    """Rank on this node, which picks the GPU."""
-    return int(os.environ.get("LOCAL_RANK", 0))
-
-
-def is_main() -> bool:
-    """True on the process that writes files and prints (rank 0)."""
-    return rank() == 0
+__all__ = ["is_distributed", "is_main", "local_rank", "rank", "world_size"]  # re-exported beside the collectives
 
 
 def resolve_device(name: str = "auto") -> torch.device:

@@ -23,10 +23,10 @@ from torch.utils.data import DataLoader, Dataset
 from geomola.data.sampling import ResumableSampler
 from geomola.errors import ConfigError, GeomolaError
 from geomola.train import distributed as dist
-from geomola.train.checkpoint import capture_rng, latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint, seed_everything
-from geomola.train.config import CONFIG_NAME, OptimConfig, RunConfig
+from geomola.runs.checkpoint import capture_rng, latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint, seed_everything
+from geomola.runs.config import CONFIG_NAME, OptimConfig, RunConfig
 from geomola.train.metrics import MetricsWriter, truncate_metrics
-from geomola.train.progress import Progress
+from geomola.runs.progress import Progress
 
 LossFn = Callable[[Any, int], tuple[torch.Tensor, Mapping[str, Any]]]
 """loss_fn(batch, step) -> (scalar loss, {name: float or 0-d tensor}); step is 1-based."""

@@ -1,140 +1,43 @@
 """`geomola train-policy`: the latent-conditioned 3D diffusion policy on the shared Trainer.
 
-The run config (kind "policy") holds the model section (`PolicyConfig`, filled from the dataset:
-cameras, arms, workspace bounds; and from the pretraining run: code positions, code size,
-codebook size) and the options (which pretraining run, cameras, augmentation), so evaluation
+The run config (`geomola.runs.PolicyRunConfig`, kind "policy") holds the model section (filled
+from the dataset: cameras, arms, workspace bounds; and from the pretraining run: code positions,
+code size, codebook size) and the options (which pretraining run, augmentation), so evaluation
 and `geomola.Policy.load` need no flag repeated. Motion-latent codes of every observed frame are
-computed once with the pretraining run's frozen encoder and codebook (cached in that run folder
-by `geomola.eval.inspect_codes.assignments`), and the codebook itself is copied into the policy.
+computed once with the pretraining run's frozen encoder and codebook (`geomola.runs.codes`), the
+codebook is copied into the policy, and what rebuilds that frozen model is copied into
+POLICY/latent_run/, so the policy folder works alone (after a move, without the pretraining run).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
-from pydantic import Field
-from torch.utils.data import Dataset as TorchDataset
-
-from geomola.data.keypose_samples import KeyposeSampleDataset
+from geomola.data.dataset import open_dataset
+from geomola.data.wds_meta import open_export
+from geomola.data.wds_shards import is_webdataset_path
 from geomola.errors import ConfigError
 from geomola.models.policy import Policy3D
-from geomola.models.policy_presets import PRESETS, PolicyConfig, preset
-from geomola.train.config import RunConfig, Section, register_preset
-from geomola.train.presets import common_sections
+from geomola.runs.latent_run import LoadedRun, copy_latent_run, load_run, policy_latent_run
+from geomola.runs.layout import POLICY_LATENT_DIR, stored_path
+from geomola.runs.policy_config import POLICY_KIND, PolicyOptions, PolicyRunConfig
+from geomola.runs.sample_spec import check_spec, policy_spec
+from geomola.runs.samples import (WithLatentCodes, fill_policy_from_dataset, latent_codes, policy_cameras,
+                                  policy_sets, run_split, sample_dataset)
+from geomola.train import distributed as dist
+from geomola.train.loop import Trainer
+from geomola.train.wds_sets import policy_streams
 
-POLICY_KIND = "policy"
-
-
-class PolicyOptions(Section):
-    """What the policy trains on: the pretraining run of the latents, cameras, augmentation."""
-
-    latents: str | None = Field(None, description="pretraining run folder (motion latents); None with model.no_latents")
-    cameras: list[str] | None = Field(None, description="camera names (default: the dataset's first n_cameras)")
-    augment: bool = Field(True, description="random rescale-and-crop of RGB and pointmap together")
-    scale_range: tuple[float, float] = (0.75, 1.25)
-    dense_stride: int = Field(0, ge=0, description="also observe every N-th frame between keyposes (0: keyframes only, as 3D Diffuser Actor)")
-    eval_sampler: str = Field("ddim", description="default sampler of `geomola evaluate`: ddpm or ddim")
-    eval_steps: int | None = Field(10, description="default sampling steps of `geomola evaluate` (None: all)")
+fill_from_dataset = fill_policy_from_dataset  # the name the trainer's callers know
+__all__ = ["POLICY_KIND", "PolicyOptions", "PolicyRunConfig", "WithLatentCodes", "build_policy", "fill_from_dataset",
+           "latent_codes", "load_latent_run", "policy_cameras", "run_train_policy", "sample_dataset"]
 
 
-class PolicyRunConfig(RunConfig):
-    """Root config of a policy run."""
-
-    kind: str = POLICY_KIND
-    model: PolicyConfig = Field(default_factory=lambda: preset("tiny"))
-    options: PolicyOptions = Field(default_factory=PolicyOptions)
-
-
-def _factory(name: str) -> Callable[[], PolicyRunConfig]:
-    def make() -> PolicyRunConfig:
-        return PolicyRunConfig(kind=POLICY_KIND, preset=name, **common_sections(name), model=preset(name))
-
-    return make
-
-
-for _name in PRESETS:
-    register_preset(POLICY_KIND, _name, _factory(_name))
-
-
-# ----------------------------------------------------------------------------- data
-
-
-class WithLatentCodes(TorchDataset):
-    """Adds `latent_codes` (n_s,) int64 of each sample's observed frame to a KeyposeSampleDataset."""
-
-    def __init__(self, samples: KeyposeSampleDataset, codes: dict[int, np.ndarray]):
-        self.samples, self.codes = samples, codes
-        missing = sorted({r.episode for r in samples.samples} - set(codes))
-        if missing:
-            raise ConfigError(f"no motion-latent codes for episodes {missing}")
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        item = self.samples[index]
-        item["latent_codes"] = torch.as_tensor(self.codes[item["episode"]][item["frame"]], dtype=torch.long)
-        return item
-
-
-def policy_cameras(cfg: PolicyRunConfig, ds: Any) -> list[str]:
-    """The cameras the policy reads: options.cameras, or the dataset's first model.n_cameras."""
-    cams = list(cfg.options.cameras or ds.camera_names[: cfg.model.n_cameras])
-    missing = [c for c in cams if c not in ds.camera_names]
-    if missing:
-        raise ConfigError(f"{ds.path}: no camera {missing}; the dataset has {ds.camera_names}")
-    return cams
-
-
-def sample_dataset(cfg: PolicyRunConfig, ds: Any, episodes: Sequence[int], augment: bool,
-                   keyframes_only: bool = False) -> KeyposeSampleDataset:
-    """Keypose samples of `episodes` as the run's model and options describe them (keyframes_only:
-    without the dense in-between observations, so that held-out figures compare across runs)."""
-    m = cfg.model
-    dense = 0 if keyframes_only else cfg.options.dense_stride
-    return KeyposeSampleDataset(
-        ds, episodes, mode=m.mode, horizon=m.horizon, history=m.history, dense_stride=dense,
-        cameras=policy_cameras(cfg, ds),
-        image_size=m.image_size, augment=augment, scale_range=tuple(cfg.options.scale_range),
-    )
-
-
-def load_latent_run(path: str | Path, device: str | torch.device | None = None) -> Any:
+def load_latent_run(path: str | Path, device: str | None = None) -> LoadedRun:
     """The frozen pretraining run (encoder + codebook) at its latest checkpoint."""
-    from geomola.eval.inspect_codes import load_run
-
     return load_run(path, device=device)
-
-
-def latent_codes(run: Any, ds: Any, episodes: Sequence[int], show_progress: bool = True) -> dict[int, np.ndarray]:
-    """Hard codes (length, n_s) of every frame of `episodes`, cached in the pretraining run folder."""
-    from geomola.eval.inspect_codes import assignments
-
-    codes, _, _ = assignments(run, ds, list(episodes), show_progress=show_progress)
-    return codes
-
-
-def fill_from_dataset(cfg: PolicyRunConfig, ds: Any, run: Any | None) -> PolicyRunConfig:
-    """Model fields that come from the data (cameras, arms, bounds, sentence embeddings) and the latent run."""
-    cams = policy_cameras(cfg, ds)
-    b = ds.statistics.workspace_bounds
-    lang = ds.episode(0).lang_embedding
-    changes: dict[str, Any] = dict(
-        n_cameras=len(cams), n_arms=int(ds.manifest.n_arms),
-        workspace_lo=[float(v) for v in b.lo], workspace_hi=[float(v) for v in b.hi],
-        lang_dim=int(np.asarray(lang).shape[-1]) if (lang is not None and cfg.model.lang_dim) else 0,
-    )
-    if run is not None:
-        codebook = run.model.nsvq.codebook
-        changes.update(n_latents=int(run.positions), latent_dim=int(codebook.shape[1]),
-                       codebook_size=int(codebook.shape[0]))
-    model = cfg.model.replace(**changes)
-    options = cfg.options.model_copy(update={"cameras": cams})
-    return cfg.model_copy(update={"model": model, "options": options})
 
 
 def build_policy(cfg: PolicyRunConfig) -> Policy3D:
@@ -148,43 +51,41 @@ def build_policy(cfg: PolicyRunConfig) -> Policy3D:
 def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Path,
                      latents: str | Path | None = None, resume: bool = False,
                      log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Train the policy on the dataset at data_path into the run folder out; returns the last metrics."""
-    import geomola
-    from geomola.data.sampling import split_episodes
-    from geomola.data.wds_input import is_webdataset_path, open_export
-    from geomola.train import Trainer, init_distributed
+    """Train the policy on the dataset at data_path into the run folder out; returns the last metrics.
 
+    The pretraining run is `latents`, else the run folder's own copy (out/latent_run/, on resume),
+    else `options.latents`; what rebuilds it is copied into out/latent_run/.
+    """
     out = Path(out)
-    init_distributed(cfg.train.device)
+    dist.init_distributed(cfg.train.device)
     wds = is_webdataset_path(str(data_path))  # webdataset shards of `geomola export webdataset --for policy`
-    ds = open_export(str(data_path)) if wds else geomola.open_dataset(data_path)
-    latents = latents if latents is not None else cfg.options.latents
+    ds = open_export(str(data_path)) if wds else open_dataset(data_path)
+    source = None
     if cfg.model.no_latents:
         latents = None
     elif latents is None:
-        raise ConfigError("the latent-conditioned policy needs --latents RUN (or pass --no-latents)")
-    run = load_latent_run(latents) if latents is not None else None
-    cfg = cfg.model_copy(update={
-        "data": cfg.data.model_copy(update={"path": str(data_path)}),
-        "options": cfg.options.model_copy(update={"latents": None if latents is None else str(Path(latents).resolve())}),
-    })
+        if cfg.options.latents is None and not (out / POLICY_LATENT_DIR).is_dir():
+            raise ConfigError("the latent-conditioned policy needs --latents RUN (or pass --no-latents)")
+        source = policy_latent_run(out, cfg.options.latents)
+    else:
+        source = Path(latents)
+    run = load_latent_run(source) if source is not None else None
+    if latents is not None:  # a copy inside out/ keeps the path it was copied from
+        cfg = cfg.model_copy(update={"options": cfg.options.model_copy(update={"latents": stored_path(latents)})})
+    cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": stored_path(data_path)})})
     cfg = fill_from_dataset(cfg, ds, run)
-    train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
+    train_eps, val_eps = run_split(cfg, len(ds))
+    policy = build_policy(cfg)  # before the sets: encoding codes draws from the global RNG
     if wds:  # the samples (and their latent codes) were fixed at export: check they are this run's
-        from geomola.train.wds_sets import check_spec, policy_spec, policy_streams
-
         check_spec(ds.index, policy_spec(cfg, run), str(data_path))
         train_set, val_set = policy_streams(cfg, ds)
     else:
-        train_set = sample_dataset(cfg, ds, train_eps, augment=cfg.options.augment)
-        val_set = sample_dataset(cfg, ds, val_eps, augment=False, keyframes_only=True) if val_eps else None
-    policy = build_policy(cfg)
+        train_set, val_set = policy_sets(cfg, ds, run, cfg.options.augment, (train_eps, val_eps))
     if run is not None:
         policy.set_codebook(run.model.nsvq.codebook)
-        if not wds:
-            codes = latent_codes(run, ds, sorted(set(train_eps) | set(val_eps)))
-            train_set = WithLatentCodes(train_set, codes)
-            val_set = WithLatentCodes(val_set, codes) if val_set is not None else None
+        if dist.is_main():
+            copy_latent_run(run, out / POLICY_LATENT_DIR)
+        dist.barrier()
         del run
     log(f"policy: {len(train_set)} training samples from {len(train_eps)} episodes, "
         f"{0 if val_set is None else len(val_set)} validation samples; "

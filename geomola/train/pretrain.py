@@ -1,15 +1,7 @@
 """`geomola pretrain`: stage `vae` (RGB VAE, then the pointmap VAE initialised from it) and stage
 `latents` (the motion-latent model over the frozen VAEs), on the shared Trainer.
 
-Run folder layout::
-
-    RUN/config.yaml                  effective pretrain config (model fields filled from the dataset)
-    RUN/vae_rgb/, RUN/vae_pointmap/  Trainer runs of the two VAEs (checkpoints, metrics.jsonl)
-    RUN/vae/{rgb,pointmap}/          the frozen VAEs in diffusers format + latent shift/scale
-    RUN/vae/metrics.json             pointmap error in mm (median, p90) and RGB PSNR, train / held out
-    RUN/latent_cache/                cached VAE latents (--cache-latents)
-    RUN/latents/                     Trainer run of the motion-latent model
-    RUN/latents/eval.json            future prediction vs copy-last-frame, train / held-out windows
+The run folder's layout is `geomola.runs.layout`'s; its config is `geomola.runs.PretrainConfig`.
 """
 
 from __future__ import annotations
@@ -21,135 +13,35 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field, field_validator
 from torch.utils.data import Dataset
 
-from geomola.data.wds_input import ExportedDataset, is_webdataset_path, open_export
+from geomola.data.dataset import Dataset as ConvertedDataset
+from geomola.data.dataset import open_dataset
+from geomola.data.wds_meta import ExportedDataset, open_export
+from geomola.data.wds_shards import is_webdataset_path
 from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
-from geomola.models.pretrain_presets import (PRESETS, LatentModelConfig, check_branches, config_from_dict,
-                                             config_to_dict, get_preset)
-from geomola.models.text import WordTokenizer, resolve_text_kind
 from geomola.models.vae import (KLAutoencoder, PointmapNormalizer, build_vae, calibrate_latent_stats,
                                 init_pointmap_vae_from_rgb, input_to_pointmap, input_to_rgb,
                                 load_diffusers_vae, psnr, save_vae)
+from geomola.runs.config import CONFIG_NAME, OptimConfig, TrainConfig, load_run_config
+from geomola.runs.latent_run import load_latent_model, load_vaes, vae_folder
+from geomola.runs.layout import CACHE_DIR, LATENT_DIR, VAE_DIR, resolve_saved_path, stored_path
+from geomola.runs.pretrain_config import PretrainConfig, PretrainOptions
+from geomola.runs.sample_spec import check_spec, pretrain_spec
+from geomola.runs.samples import fill_pretrain_from_dataset, frame_windows, pretrain_sets, run_split
 from geomola.train import distributed as dist
-from geomola.train.config import CONFIG_NAME, OptimConfig, RunConfig, Section, TrainConfig, register_preset
 from geomola.train.loop import Trainer
-from geomola.train.presets import common_sections
-from geomola.train.wds_sets import check_spec, pretrain_spec, pretrain_streams
+from geomola.train.wds_sets import pretrain_streams
 
 STAGES = ("all", "vae", "latents")
-VAE_DIR, CACHE_DIR, LATENT_DIR = "vae", "latent_cache", "latents"
-
-
-class PretrainOptions(Section):
-    """Pretraining choices outside the model shapes."""
-
-    init_vae: str | None = Field(None, description="diffusers VAE folder (e.g. Stable Video Diffusion's) to start the RGB VAE from")
-    rgb_vae_steps: int | None = Field(None, ge=0, description="RGB VAE steps (default: vae_train.steps, or 0 = as loaded with init_vae)")
-    cache_latents: bool = Field(False, description="encode every frame once with the frozen VAEs for stage latents")
-    vae_run: str | None = Field(None, description="run folder whose vae/ to use in stage latents (default: this run's)")
-    stride: int = Field(1, ge=1, description="frames between consecutive window frames")
-    calib_frames: int = Field(512, gt=0, description="frames used to measure the latent shift/scale")
-    eval_windows: int = Field(32, gt=0, description="windows per split in the future-prediction evaluation")
-    eval_batch: int = Field(8, gt=0)
-    eval_steps: int | None = Field(None, gt=0, description="DDPM steps when sampling for evaluation (default: model's)")
-
-
-class PretrainConfig(RunConfig):
-    """Root config of `geomola pretrain`: `optim`/`train` drive stage latents, `vae_*` the VAEs."""
-
-    kind: str = "pretrain"
-    model: dict[str, Any] = Field(default_factory=lambda: config_to_dict(LatentModelConfig()))
-    vae_optim: OptimConfig = Field(default_factory=lambda: OptimConfig(lr=1e-4))
-    vae_train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=20000))
-    options: PretrainOptions = Field(default_factory=PretrainOptions)
-
-    @field_validator("model")
-    @classmethod
-    def _check_model(cls, value: dict[str, Any]) -> dict[str, Any]:
-        """Validate the model section as a LatentModelConfig (unknown keys are errors)."""
-        try:
-            cfg = config_from_dict(LatentModelConfig, value, "model")
-            check_branches(cfg.branches)
-        except ConfigError as exc:
-            raise ValueError(str(exc)) from None
-        return config_to_dict(cfg)
-
-    def latent_config(self) -> LatentModelConfig:
-        """The model section as a LatentModelConfig."""
-        return config_from_dict(LatentModelConfig, self.model, "model")
-
-
-_VAE_TRAIN = {  # VAE stage loop settings per preset (the paper fine-tunes "for a few epochs")
-    "tiny": dict(optim=dict(lr=2e-3, schedule="cosine", warmup_steps=50),
-                 train=dict(batch_size=8, steps=1500, log_every=50, ckpt_every=1500, keep_last=1)),
-    "rlbench": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
-    "calvin": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
-    "aloha": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
-}
-_LATENT_TRAIN = {  # stage latents loop overrides of the shared per-benchmark settings
-    "tiny": dict(optim=dict(lr=1e-3, schedule="cosine", warmup_steps=20),
-                 train=dict(batch_size=8, steps=2000, epochs=None, log_every=100, ckpt_every=2000, val_every=0,
-                            keep_last=1)),
-}
-_OPTIONS = {  # tiny: a short RGB VAE (it only seeds the pointmap VAE), 4-frame stride, cached latents
-    "tiny": dict(rgb_vae_steps=200, stride=4, cache_latents=True),
-}
-
-
-def _preset_factory(name: str) -> Callable[[], PretrainConfig]:
-    """A factory of preset `name`: model shapes from pretrain_presets, loops from the tables above."""
-
-    def make() -> PretrainConfig:
-        common = common_sections(name)
-        over = _LATENT_TRAIN.get(name, {})
-        optim = OptimConfig(**{**common["optim"].model_dump(), **over.get("optim", {})})
-        train = TrainConfig(**{**common["train"].model_dump(), **over.get("train", {})})
-        vt = _VAE_TRAIN[name]
-        return PretrainConfig(kind="pretrain", optim=optim, train=train, data=common["data"],
-                              model=config_to_dict(get_preset(name)),
-                              vae_optim=OptimConfig(**vt["optim"]), vae_train=TrainConfig(**vt["train"]),
-                              options=PretrainOptions(**_OPTIONS.get(name, {})))
-
-    return make
-
-
-for _name in PRESETS:
-    register_preset("pretrain", _name, _preset_factory(_name))
+fill_from_dataset = fill_pretrain_from_dataset  # the name the trainer's callers know
+__all__ = ["PretrainConfig", "PretrainOptions", "STAGES", "evaluate_pretrain", "fill_from_dataset",
+           "load_latent_model", "run_latent_stage", "run_pretrain", "run_vae_stage"]
 
 
 # ----------------------------------------------------------------------------- dataset plumbing
-def fill_from_dataset(cfg: PretrainConfig, ds: Any) -> PretrainConfig:
-    """Model fields that come from the data: cameras, scene bounds, the text encoder's inputs."""
-    m = cfg.latent_config()
-    cams = tuple(m.cameras) or (ds.camera_names[0],)
-    missing = [c for c in cams if c not in ds.camera_names]
-    if missing:
-        raise ConfigError(f"{ds.path}: no camera {missing}; the dataset has {ds.camera_names} (set model.cameras)")
-    b = ds.statistics.scene_bounds
-    lang = ds.episode(0).lang_embedding
-    text = m.text
-    text.kind = resolve_text_kind(text, lang is not None)
-    if text.kind == "stored":
-        if lang is None:
-            raise ConfigError(f"{ds.path}: text encoder 'stored' but the dataset stores no sentence embeddings")
-        text.stored_dim = int(np.asarray(lang).shape[-1])
-    if text.kind == "builtin" and not text.vocab:
-        text.vocab = WordTokenizer.from_texts([s for e in ds.episodes for s in (list(e.instructions) or [e.task])]).vocab()
-    m.cameras = cams
-    m.bounds_lo, m.bounds_hi = tuple(float(v) for v in b.lo), tuple(float(v) for v in b.hi)
-    return cfg.model_copy(update={"model": config_to_dict(m)})
-
-
-def _windows(ds: Any, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int) -> FrameWindowDataset:
-    """Frame windows of `episodes` at the model's image size, with a camera axis."""
-    return FrameWindowDataset(ds, episodes, window=window, cameras=list(m.cameras), image_size=tuple(m.image_size),
-                              stride=stride)
-
-
 def _frames(batch: dict, kind: str) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(N, 3, H, W) images (and valid masks for pointmaps) of the current frames of a window batch."""
     x = batch[f"{kind}_past"][:, -1]  # (B, V, 3, H, W)
@@ -219,15 +111,15 @@ def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, n: int, dev: torc
     calibrate_latent_stats(vae, data)
 
 
-def run_vae_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int], val_eps: list[int],
+def run_vae_stage(cfg: PretrainConfig, ds: ConvertedDataset | ExportedDataset, out: Path, train_eps: list[int], val_eps: list[int],
                   resume: bool = False, log: Callable[[str], None] = print) -> dict:
     """Train (or load) the RGB VAE, initialise the pointmap VAE from it and fine-tune it; report errors."""
     m = cfg.latent_config()
     if isinstance(ds, ExportedDataset):  # webdataset export: stream its windows, evaluate on a few in memory
         frames_train, frames, val = pretrain_streams(ds, cfg.vae_train, cfg.options.calib_frames)
     else:
-        frames_train = frames = _windows(ds, train_eps, m, 1, 1)
-        val = _windows(ds, val_eps, m, 1, 1) if val_eps else None
+        frames_train = frames = frame_windows(ds, train_eps, m, 1, 1)
+        val = frame_windows(ds, val_eps, m, 1, 1) if val_eps else None
     norm = PointmapNormalizer(m.bounds_lo, m.bounds_hi)
     dev = dist.resolve_device(cfg.vae_train.device)
     final = {k: out / VAE_DIR / k for k in ("rgb", "pointmap")}
@@ -302,7 +194,7 @@ class CachedLatentWindows(Dataset):
 
 
 @torch.no_grad()
-def build_latent_cache(model: LatentModel, ds: Any, out: Path, log: Callable[[str], None] = print) -> tuple[dict, dict]:
+def build_latent_cache(model: LatentModel, ds: ConvertedDataset, out: Path, log: Callable[[str], None] = print) -> tuple[dict, dict]:
     """Encode every frame of every episode once per branch into RUN/latent_cache/<branch>.npy (float16)."""
     folder = out / CACHE_DIR
     m = model.cfg
@@ -313,7 +205,7 @@ def build_latent_cache(model: LatentModel, ds: Any, out: Path, log: Callable[[st
     meta_path = folder / "index.json"
     if dist.is_main() and not meta_path.is_file():
         folder.mkdir(parents=True, exist_ok=True)
-        frames = _windows(ds, list(range(len(ds))), m, 1, 1)
+        frames = frame_windows(ds, list(range(len(ds))), m, 1, 1)
         arrays = {}
         for branch in model.branches:
             vae = model.vaes[branch]
@@ -340,17 +232,6 @@ def build_latent_cache(model: LatentModel, ds: Any, out: Path, log: Callable[[st
 
 
 # ----------------------------------------------------------------------------- stage latents
-def _load_vaes(run: Path, m: LatentModelConfig) -> dict[str, KLAutoencoder]:
-    """The frozen VAEs stage vae wrote into run/vae/, one per enabled branch."""
-    vaes = {}
-    for branch in check_branches(m.branches):
-        folder = run / VAE_DIR / branch
-        if not (folder / "config.json").is_file():
-            raise InputError(folder, "no trained VAE here: run `geomola pretrain --stage vae` first")
-        vaes[branch] = load_diffusers_vae(folder, m.vae)
-    return vaes
-
-
 @torch.no_grad()
 def future_metrics(model: LatentModel, windows: Dataset, n: int, batch: int, steps: int | None,
                    seed: int = 0) -> dict[str, float]:
@@ -369,20 +250,20 @@ def future_metrics(model: LatentModel, windows: Dataset, n: int, batch: int, ste
     return {key: v / count for key, v in sums.items()}
 
 
-def run_latent_stage(cfg: PretrainConfig, ds: Any, out: Path, train_eps: list[int], val_eps: list[int],
+def run_latent_stage(cfg: PretrainConfig, ds: ConvertedDataset | ExportedDataset, out: Path, train_eps: list[int], val_eps: list[int],
                      resume: bool = False, log: Callable[[str], None] = print) -> dict:
     """Train the motion-latent model over the frozen VAEs; evaluate future prediction afterwards."""
     m = cfg.latent_config()
     torch.manual_seed(cfg.train.seed)
     opts = cfg.options
-    model = LatentModel.from_config(m, _load_vaes(Path(opts.vae_run) if opts.vae_run else out, m))
+    model = LatentModel.from_config(m, load_vaes(vae_folder(out, cfg), m))
     if isinstance(ds, ExportedDataset):  # webdataset export: stream its windows, evaluate on a few in memory
         if opts.cache_latents:
             log("latent cache: needs the converted dataset; streaming the export's windows without it")
         train_set, train_eval, val_set = pretrain_streams(ds, cfg.train, opts.eval_windows)
     else:
-        train_set = train_eval = _windows(ds, train_eps, m, m.window, opts.stride)
-        val_set = _windows(ds, val_eps, m, m.window, opts.stride) if val_eps else None
+        train_set, val_set = pretrain_sets(cfg, ds, (train_eps, val_eps))
+        train_eval = train_set
     if opts.cache_latents and not isinstance(ds, ExportedDataset):
         model.to(dist.resolve_device(cfg.train.device))
         cache, starts = build_latent_cache(model, ds, out, log)
@@ -429,64 +310,47 @@ def _log_future(report: dict, model: LatentModel, log: Callable[[str], None]) ->
 
 def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> dict:
     """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again."""
-    import geomola
-    from geomola.data.sampling import split_episodes
-    from geomola.train.config import load_run_config
-
     run = Path(run)
     cfg = load_run_config(run / LATENT_DIR)
     if not isinstance(cfg, PretrainConfig):
         raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
     model = load_latent_model(run)
-    ds = geomola.open_dataset(cfg.data.path)
-    train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
+    ds = open_dataset(resolve_saved_path(cfg.data.path, run))
+    train_eps, val_eps = run_split(cfg, len(ds))
     m, opts = cfg.latent_config(), cfg.options
-    report = {"train": future_metrics(model, _windows(ds, train_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)}
+    report = {"train": future_metrics(model, frame_windows(ds, train_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)}
     if val_eps:
-        report["val"] = future_metrics(model, _windows(ds, val_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)
+        report["val"] = future_metrics(model, frame_windows(ds, val_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)
     report["codebook"] = model.nsvq.metrics()
     (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
     _log_future(report, model, log)
     return report
 
 
-def load_latent_model(run: str | Path, device: str = "cpu") -> LatentModel:
-    """The trained motion-latent model of a pretrain run folder (latest checkpoint), in eval mode."""
-    from geomola.train.checkpoint import load_checkpoint
-    from geomola.train.config import load_run_config
-
-    run = Path(run)
-    cfg = load_run_config(run / LATENT_DIR)
-    if not isinstance(cfg, PretrainConfig):
-        raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
-    m = cfg.latent_config()
-    model = LatentModel.from_config(m, _load_vaes(Path(cfg.options.vae_run) if cfg.options.vae_run else run, m))
-    load_checkpoint(run / LATENT_DIR, {"latent_model": model})
-    return model.to(device).eval()
-
-
 # ----------------------------------------------------------------------------- entry point
+def _stored_options(opts: PretrainOptions) -> PretrainOptions:
+    """The options with their folder paths resolved, as the run's config stores them."""
+    return opts.model_copy(update={"init_vae": stored_path(opts.init_vae), "vae_run": stored_path(opts.vae_run)})
+
+
 def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
                  stage: Literal["all", "vae", "latents"] = "all", resume: bool = False,
                  log: Callable[[str], None] = print) -> dict:
     """Run the pretraining stage(s) on the dataset at data_path into the run folder out."""
-    import geomola
-
     if stage not in STAGES:
         raise ConfigError(f"stage must be one of {STAGES}, got {stage!r}")
     out = Path(out)
     dist.init_distributed(cfg.train.device)
-    ds = open_export(str(data_path)) if is_webdataset_path(str(data_path)) else geomola.open_dataset(data_path)
+    ds = open_export(str(data_path)) if is_webdataset_path(str(data_path)) else open_dataset(data_path)
     saved = out / CONFIG_NAME
     if saved.is_file() and stage != "latents" and not resume and (out / VAE_DIR).exists():
         raise ConfigError(f"{out}: already holds a pretraining run; pass --resume or choose a new folder")
-    cfg = fill_from_dataset(cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": str(data_path)})}), ds)
+    cfg = fill_from_dataset(cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": stored_path(data_path)}),
+                                                   "options": _stored_options(cfg.options)}), ds)
     if dist.is_main():
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(saved)
-    from geomola.data.sampling import split_episodes
-
-    train_eps, val_eps = split_episodes(len(ds), cfg.data.val_episodes, cfg.data.val_seed)
+    train_eps, val_eps = run_split(cfg, len(ds))
     if isinstance(ds, ExportedDataset):  # the export fixed windows and split: check they are this run's
         check_spec(ds.index, pretrain_spec(cfg), str(data_path))
     report: dict[str, Any] = {}

@@ -57,7 +57,7 @@ TRAINER_JOB = textwrap.dedent(
     import torch
     from geomola.data.wds_input import ShardSamples
     from geomola.train import Trainer, cleanup, rank, world_size
-    from geomola.train.config import RunConfig, TrainConfig
+    from geomola.runs.config import RunConfig, TrainConfig
 
     torch.set_num_threads(1)
     wds, out, steps = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
@@ -147,11 +147,11 @@ def test_torchrun_train_policy_from_an_export(tmp_path):
         pytest.skip("geomola.train.policy does not read webdataset exports yet (see issue 8's report for the change)")
     ds = write_synthetic_dataset(tmp_path / "ds", n_episodes=7, length=12)  # 3 keypose samples an episode
     wds = tmp_path / "wds"
-    from geomola.train.config import load_config
-    from geomola.train.wds_sets import policy_sets
+    from geomola.runs.config import load_config
+    from geomola.runs.sample_spec import export_policy_sets
 
     cfg = load_config("policy/tiny", None, {"model.no_latents": True})
-    train, _, _ = policy_sets(cfg, geomola.open_dataset(ds))
+    train, _, _ = export_policy_sets(cfg, geomola.open_dataset(ds))
     per_shard = 4 * entry_bytes(encode_sample(train[0])) + 2 * 10240
     r = runner.invoke(app, ["export", "webdataset", str(ds), str(wds), "--for", "policy", "--preset", "tiny",
                             "--no-latents", "--shard-size", str(per_shard)])

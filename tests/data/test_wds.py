@@ -16,7 +16,9 @@ from geomola.data.keypose_samples import KeyposeSampleDataset
 from geomola.data.windows import FrameWindowDataset
 from geomola.data.wds_codec import compact, decode_sample, encode_sample
 from geomola.data.wds_export import entry_bytes, export_split, export_training_samples, parse_bytes, read_index
-from geomola.data.wds_input import ExportedDataset, ShardSamples, Unit, deal, is_webdataset_path, open_training_data
+from geomola.data.wds_input import ShardSamples, Unit, deal
+from geomola.data.wds_meta import ExportedDataset, open_training_data
+from geomola.data.wds_shards import is_webdataset_path
 from geomola.errors import ConfigError, InputError
 
 pytest.importorskip("webdataset")  # the optional `wds` extra
@@ -283,7 +285,7 @@ def test_is_webdataset_path_and_open_training_data(exported, ds):
 
 def test_trainer_over_shards_resumes_mid_epoch_like_an_uninterrupted_run(exported, tmp_path):
     from geomola.train import Trainer, read_metrics
-    from geomola.train.config import RunConfig, TrainConfig
+    from geomola.runs.config import RunConfig, TrainConfig
 
     out, _, _, _ = exported
 
@@ -344,7 +346,7 @@ def test_augmented_policy_samples_from_shards_equal_the_samplers(ds, tmp_path):
 
 
 def test_check_spec_names_each_difference():
-    from geomola.train.wds_sets import check_spec
+    from geomola.runs.sample_spec import check_spec
 
     index = {"options": {"sampler": {"window": 2, "image_size": [64, 64], "latents": "ab12"}}}
     check_spec(index, {"window": 2, "image_size": [64, 64], "latents": "ab12", "new_key": 1}, "wds")

@@ -126,7 +126,7 @@ def test_invalid_points_are_zero_and_masked(ds, monkeypatch):
 
 def test_trains_through_the_trainer_with_workers(ds, tmp_path):
     from geomola.train import Trainer, read_metrics
-    from geomola.train.config import RunConfig, TrainConfig
+    from geomola.runs.config import RunConfig, TrainConfig
 
     torch.manual_seed(0)
     head = torch.nn.Conv2d(3, 3, 1)

@@ -13,6 +13,8 @@ import torch
 from geomola.data.dataset import open_dataset
 from geomola.data.sampling import split_episodes
 from geomola.eval import inspect_codes as ic
+from geomola.runs import codes as rc
+from geomola.runs import latent_run as rl
 from geomola.schemas.generate import load_schema
 
 from tests.fixtures.tiny_models import tiny_latent_model as tiny_model
@@ -29,10 +31,10 @@ def dataset(tmp_path_factory) -> Path:
 
 
 @pytest.fixture()
-def run(dataset, tmp_path) -> ic.LoadedRun:
+def run(dataset, tmp_path) -> rl.LoadedRun:
     ds = open_dataset(dataset)
     (tmp_path / "run").mkdir()
-    return ic.LoadedRun(tmp_path / "run", step=7, model=tiny_model(ds), val_episodes=0.25, val_seed=3)
+    return rl.LoadedRun(tmp_path / "run", step=7, model=tiny_model(ds), val_episodes=0.25, val_seed=3)
 
 
 def test_window1_encoding_equals_the_models_own_window_batch(dataset, run):
@@ -40,7 +42,7 @@ def test_window1_encoding_equals_the_models_own_window_batch(dataset, run):
     from geomola.data.windows import FrameWindowDataset, collate_windows
 
     ds = open_dataset(dataset)
-    codes = ic.encode_frames(run, ds, [1], show_progress=False)[1]
+    codes = rc.encode_frames(run, ds, [1], show_progress=False)[1]
     windows = FrameWindowDataset(ds, episodes=[1], window=run.window, cameras=["front"], image_size=(16, 16))
     batch = collate_windows([windows[i] for i in range(len(windows))])
     batch["instruction"] = [ds.episodes[1].instructions[0]] * len(windows)
@@ -50,16 +52,16 @@ def test_window1_encoding_equals_the_models_own_window_batch(dataset, run):
 
 def test_assignments_are_cached_and_read_back(dataset, run):
     ds = open_dataset(dataset)
-    first, path, encoded = ic.assignments(run, ds, [0, 2], show_progress=False)
+    first, path, encoded = rc.assignments(run, ds, [0, 2], show_progress=False)
     assert encoded == 20 and path.parent == run.path / "inspect" and path.exists()
-    again, path2, encoded2 = ic.assignments(run, ds, [0, 2], show_progress=False)
+    again, path2, encoded2 = rc.assignments(run, ds, [0, 2], show_progress=False)
     assert path2 == path and encoded2 == 0
     for e in (0, 2):
         np.testing.assert_array_equal(first[e], again[e])
-    _, _, encoded3 = ic.assignments(run, ds, [0, 1, 2], show_progress=False)  # only episode 1 is new
+    _, _, encoded3 = rc.assignments(run, ds, [0, 1, 2], show_progress=False)  # only episode 1 is new
     assert encoded3 == 10
-    other = ic.LoadedRun(run.path, step=8, model=run.model)
-    assert ic.cache_path(other, ds) != path  # another checkpoint step, another file
+    other = rl.LoadedRun(run.path, step=8, model=run.model)
+    assert rc.cache_path(other, ds) != path  # another checkpoint step, another file
 
 
 def test_val_split_is_the_pretraining_split():
@@ -129,7 +131,7 @@ def test_inspect_report_validates_and_plots_are_pngs(dataset, run, tmp_path):
     assert doc["motion"]["frames"] == 4 * (10 - run.window) and row.count == mask.sum()
     np.testing.assert_allclose(row.translation_mean[0], motion.translation[mask, 0].mean(0), atol=1e-9)
     assert res.encoded_now == 40
-    per_ep, _, _ = ic.assignments(run, ds, range(4), show_progress=False)
+    per_ep, _, _ = rc.assignments(run, ds, range(4), show_progress=False)
     for scene in doc["transfer"]["scenes"]:  # the scenes' own codes are the cached ones
         assert scene["encoded_codes"] == per_ep[scene["episode"]][scene["frame"]].tolist()
     again = ic.inspect_codes(dataset, run, "val", show_progress=False)
@@ -138,7 +140,7 @@ def test_inspect_report_validates_and_plots_are_pngs(dataset, run, tmp_path):
 
 def tiny_pretrain_run(data: Path, out: Path, image: int = 32, steps: int = 4) -> Path:
     """A `tiny`-preset pretraining run cut to a few steps per stage (the pretraining module's own API)."""
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.pretrain import run_pretrain
 
     cfg = load_config("pretrain/tiny", None, {
@@ -181,7 +183,7 @@ def test_cli_on_a_tiny_pretrain_run(dataset, tmp_path):
     doc = _cli_end_to_end(dataset, run_dir, tmp_path, scenes=3)
     assert doc["run"]["checkpoint_step"] == 4 and doc["run"]["num_codes"] == 64
     # the pretraining config's split (val 0.25, seed 5) is the one --episodes val uses
-    loaded = ic.load_run(run_dir)
+    loaded = rl.load_run(run_dir)
     assert (loaded.val_episodes, loaded.val_seed) == (0.25, 5)
 
 

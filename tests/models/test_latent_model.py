@@ -240,10 +240,10 @@ def test_config_round_trip_and_presets():
 
 @pytest.mark.parametrize("name", ["tiny", "rlbench", "calvin", "aloha"])
 def test_preset_noise_schedules_reach_pure_noise(name):
-    from geomola.models.future_diffusion import make_scheduler
+    from geomola.models.future_diffusion import latent_scheduler
 
     cfg = get_preset(name).diffusion
-    sched = make_scheduler(cfg)
+    sched = latent_scheduler(cfg)
     assert sched.config.clip_sample is False and sched.config.prediction_type == cfg.prediction
     assert cfg.prediction == ("sample" if name == "tiny" else "epsilon")  # the paper's, beyond tiny
     assert sched.alphas_cumprod[-1].item() < 0.01  # sampling starts from N(0, I): x_T must be noise

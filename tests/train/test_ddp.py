@@ -23,7 +23,7 @@ SCRIPT = textwrap.dedent(
     from torch import nn
     from torch.utils.data import TensorDataset
     from geomola.train import Trainer, cleanup, rank, all_reduce_sum
-    from geomola.train.config import RunConfig, TrainConfig
+    from geomola.runs.config import RunConfig, TrainConfig
 
     torch.set_num_threads(1)
     out, steps, resume, noise = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "resume", float(sys.argv[4])

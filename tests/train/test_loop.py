@@ -12,8 +12,8 @@ from torch.utils.data import Dataset
 
 from geomola.errors import ConfigError
 from geomola.train import Trainer, read_metrics
-from geomola.train.config import RunConfig, Section, TrainConfig
-from geomola.train.checkpoint import list_checkpoints
+from geomola.runs.config import RunConfig, Section, TrainConfig
+from geomola.runs.checkpoint import list_checkpoints
 
 torch.set_num_threads(1)
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from geomola.train.metrics import MetricsWriter, read_metrics, truncate_metrics
-from geomola.train.progress import Progress, format_fields, track
+from geomola.runs.progress import Progress, format_fields, track
 
 
 def test_metrics_round_trip_torn_line_and_truncate(tmp_path):

@@ -12,9 +12,11 @@ import torch
 
 import geomola
 from geomola.errors import ConfigError
-from geomola.train.config import load_config
-from geomola.train.pretrain import (CachedLatentWindows, PretrainConfig, _load_vaes, _windows, build_latent_cache,
-                                    fill_from_dataset, load_latent_model)
+from geomola.runs.config import load_config
+from geomola.runs.latent_run import load_vaes
+from geomola.runs.samples import frame_windows
+from geomola.train.pretrain import (CachedLatentWindows, PretrainConfig, build_latent_cache, fill_from_dataset,
+                                    load_latent_model)
 
 if str(Path(__file__).resolve().parents[2]) not in sys.path:
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -92,9 +94,9 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
     m = cfg.latent_config()
     from geomola.models.latent_model import LatentModel
 
-    model = LatentModel.from_config(m, _load_vaes(out, m)).eval()
+    model = LatentModel.from_config(m, load_vaes(out, m)).eval()
     cache, starts = build_latent_cache(model, ds, out)
-    cached = CachedLatentWindows(_windows(ds, [1], m, m.window, 1), cache, starts)
+    cached = CachedLatentWindows(frame_windows(ds, [1], m, m.window, 1), cache, starts)
     item = cached[3]
     wb = model.window_batch({k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in item.items()})
     fresh = model.latents(wb, "pointmap")[0, 0]  # (2w, C, h, w)
@@ -114,7 +116,7 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
     assert set(again_ev["train"]) == set(ev["train"])
 
     # the trained model comes back from the run folder alone
-    from geomola.train.checkpoint import read_weights
+    from geomola.runs.checkpoint import read_weights
 
     loaded = load_latent_model(out)
     saved = read_weights(out / "latents" / "checkpoints" / "step-000002" / "model.safetensors")["latent_model"]

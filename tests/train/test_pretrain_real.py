@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from geomola.train.config import load_config
+from geomola.runs.config import load_config
 from geomola.train.pretrain import run_pretrain
 
 

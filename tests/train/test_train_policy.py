@@ -10,28 +10,22 @@ import torch
 from typer.testing import CliRunner
 
 import geomola
-from geomola.eval import inspect_codes as ic
+from geomola.runs import codes as rc
+from geomola.runs.latent_run import load_run
 from geomola.eval.offline import evaluate_offline, evaluation_samples, plot_trajectories
 from geomola.eval.policy_api import Policy
 from geomola.train import policy as tp
-from geomola.train.config import load_config
+from geomola.runs.config import load_config
 
-from tests.fixtures.tiny_models import tiny_latent_model
+from tests.fixtures.tiny_models import tiny_pretrain_folder
 
 torch.set_num_threads(2)
 
 
-@pytest.fixture(scope="module")
-def latent_run(synthetic_dataset, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("latents")
-    return ic.LoadedRun(folder, step=1, model=tiny_latent_model(geomola.open_dataset(synthetic_dataset)))
-
-
 @pytest.fixture()
-def patched_latents(monkeypatch, latent_run):
-    """Any latents path loads the tiny random model (a real pretraining run takes minutes)."""
-    monkeypatch.setattr(tp, "load_latent_run", lambda path, device=None: latent_run)
-    return latent_run
+def latent_folder(synthetic_dataset, tmp_path):
+    """A pretraining run folder of a tiny random model (a trained one takes minutes)."""
+    return tiny_pretrain_folder(geomola.open_dataset(synthetic_dataset), tmp_path / "pretrain")
 
 
 def _cfg(steps: int, **model):
@@ -73,15 +67,16 @@ def test_no_latents_train_load_act_evaluate(synthetic_dataset, tmp_path):
     assert plot_trajectories(report, tmp_path / "traj.png").stat().st_size > 1000
 
 
-def test_latent_policy_uses_the_frozen_codebook_and_the_same_codes(synthetic_dataset, tmp_path, patched_latents):
+def test_latent_policy_uses_the_frozen_codebook_and_the_same_codes(synthetic_dataset, tmp_path, latent_folder):
     out = tmp_path / "policy"
-    tp.run_train_policy(_cfg(2), synthetic_dataset, out, latents=tmp_path / "any", log=lambda s: None)
+    tp.run_train_policy(_cfg(2), synthetic_dataset, out, latents=latent_folder, log=lambda s: None)
     ds = geomola.open_dataset(synthetic_dataset)
     policy = Policy.load(out, device="cpu")
-    torch.testing.assert_close(policy.model.latent_codebook, patched_latents.model.nsvq.codebook)
+    latent_run = load_run(latent_folder, device="cpu")
+    torch.testing.assert_close(policy.model.latent_codebook, latent_run.model.nsvq.codebook)
     assert policy.model.config.n_latents == 4 and policy.model.config.latent_dim == 8
     # act() encodes an observation exactly as training encoded the dataset frame
-    codes, _, _ = ic.assignments(patched_latents, ds, [1], show_progress=False)
+    codes, _, _ = rc.assignments(latent_run, ds, [1], show_progress=False)
     for frame in (0, 5):
         got = policy.encode_codes(_frame_obs(ds, 1, frame), ds.episodes[1].instructions[0])
         np.testing.assert_array_equal(got.numpy()[0], codes[1][frame])
@@ -89,6 +84,37 @@ def test_latent_policy_uses_the_frozen_codebook_and_the_same_codes(synthetic_dat
     report = evaluate_offline(policy, evaluation_samples(policy, ds, "val", show_progress=False),
                               show_progress=False)
     assert report.overall.n > 0
+
+
+def test_policy_folder_loads_alone_after_a_move(synthetic_dataset, tmp_path, latent_folder):
+    """The policy folder carries the frozen encoder + codebook: copied elsewhere, with the pretraining
+    run deleted, it loads and acts exactly as before."""
+    import shutil
+
+    out = tmp_path / "policy"
+    tp.run_train_policy(_cfg(2), synthetic_dataset, out, latents=latent_folder, log=lambda s: None)
+    saved = load_config(None, out / "config.yaml")
+    assert saved.options.latents == str(latent_folder.resolve())  # paths stored resolved
+    assert saved.data.path == str(synthetic_dataset.resolve())
+    ds = geomola.open_dataset(synthetic_dataset)
+    obs = _frame_obs(ds, 1, 3)
+    before = Policy.load(out, device="cpu", seed=3)
+    want_codes = before.encode_codes(obs, obs["instruction"])
+    want = before.act(obs)
+    moved = tmp_path / "elsewhere" / "policy-copy"
+    shutil.copytree(out, moved)
+    shutil.rmtree(latent_folder)
+    shutil.rmtree(out)
+    after = Policy.load(moved, device="cpu", seed=3)
+    assert after.latent_run.path == moved / "latent_run"
+    np.testing.assert_array_equal(after.encode_codes(obs, obs["instruction"]).numpy(), want_codes.numpy())
+    got = after.act(obs)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key])
+    # resuming the moved folder needs no --latents either: it trains on with its own copy
+    result = tp.run_train_policy(load_config(None, moved / "config.yaml").with_overrides({"train.steps": 4}),
+                                 synthetic_dataset, moved, resume=True, log=lambda s: None)
+    assert result["step"] == 4
 
 
 def test_resume_continues_the_run(synthetic_dataset, tmp_path):

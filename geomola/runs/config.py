@@ -289,3 +289,16 @@ def load_run_config(run_dir: str | Path) -> RunConfig:
     if not path.is_file():
         raise ConfigError(f"{run_dir}: not a run folder ({CONFIG_NAME} is missing)")
     return load_config(None, path)
+
+
+def command_config(kind: str, preset: str, config_file: str | Path | None, overrides: Mapping[str, Any],
+                   run_dir: str | Path, resume: bool) -> RunConfig:
+    """The config a training command starts from: with `resume` and a saved `RUN/config.yaml`, that
+    config (plus `overrides`); else preset `kind/preset`, then `config_file`, then `overrides`."""
+    saved = Path(run_dir) / CONFIG_NAME
+    if resume and saved.is_file():
+        cfg = load_run_config(run_dir)
+        if cfg.kind != kind:
+            raise ConfigError(f"{saved}: is a {cfg.kind!r} run, not a {kind!r} run")
+        return cfg.with_overrides(overrides) if overrides else cfg
+    return load_config(f"{kind}/{preset}", config_file, overrides)

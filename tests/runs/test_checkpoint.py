@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from geomola.errors import InputError
-from geomola.train import checkpoint as ck
+from geomola.runs import checkpoint as ck
 
 
 def _modules(seed: int) -> dict[str, nn.Module]:

@@ -2,7 +2,7 @@
 
 Layout::
 
-    RUN/config.yaml                        effective config (see geomola.train.config)
+    RUN/config.yaml                        effective config (see geomola.runs.config)
     RUN/metrics.jsonl                      one JSON record per logged step
     RUN/checkpoints/step-000123/model.safetensors   weights of every named module ("name.param")
     RUN/checkpoints/step-000123/state.pt   step, optimizer, scheduler, scaler, RNG, sampler, extra

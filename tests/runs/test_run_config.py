@@ -8,7 +8,7 @@ import pytest
 from pydantic import Field
 
 from geomola.errors import ConfigError
-from geomola.train.config import (
+from geomola.runs.config import (
     RunConfig,
     Section,
     get_preset,
@@ -18,7 +18,7 @@ from geomola.train.config import (
     presets,
     register_preset,
 )
-from geomola.train.presets import common_sections
+from geomola.runs.presets import common_sections
 
 
 class _Model(Section):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from geomola.models.trajectory import PositionNormalizer, cubic_resample, resample_path
+from geomola.geometry.trajectory import PositionNormalizer, cubic_resample, resample_path
 
 
 def _zrot(angle: float) -> np.ndarray:

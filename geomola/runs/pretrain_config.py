@@ -1,0 +1,51 @@
+"""The config of a `geomola pretrain` run (kind "pretrain"): the typed model section and the stage options."""
+
+from __future__ import annotations
+
+import copy
+
+from pydantic import Field, field_validator
+
+from geomola.errors import ConfigError
+from geomola.models.pretrain_presets import LatentModelConfig, check_latent_config
+from geomola.runs.config import OptimConfig, RunConfig, Section, TrainConfig
+
+PRETRAIN_KIND = "pretrain"
+
+
+class PretrainOptions(Section):
+    """Pretraining choices outside the model shapes."""
+
+    init_vae: str | None = Field(None, description="diffusers VAE folder (e.g. Stable Video Diffusion's) to start the RGB VAE from")
+    rgb_vae_steps: int | None = Field(None, ge=0, description="RGB VAE steps (default: vae_train.steps, or 0 = as loaded with init_vae)")
+    cache_latents: bool = Field(False, description="encode every frame once with the frozen VAEs for stage latents")
+    vae_run: str | None = Field(None, description="run folder whose vae/ to use in stage latents (default: this run's)")
+    stride: int = Field(1, ge=1, description="frames between consecutive window frames")
+    calib_frames: int = Field(512, gt=0, description="frames used to measure the latent shift/scale")
+    eval_windows: int = Field(32, gt=0, description="windows per split in the future-prediction evaluation")
+    eval_batch: int = Field(8, gt=0)
+    eval_steps: int | None = Field(None, gt=0, description="DDPM steps when sampling for evaluation (default: model's)")
+
+
+class PretrainConfig(RunConfig):
+    """Root config of `geomola pretrain`: `optim`/`train` drive stage latents, `vae_*` the VAEs."""
+
+    kind: str = PRETRAIN_KIND
+    model: LatentModelConfig = Field(default_factory=LatentModelConfig)
+    vae_optim: OptimConfig = Field(default_factory=lambda: OptimConfig(lr=1e-4))
+    vae_train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=20000))
+    options: PretrainOptions = Field(default_factory=PretrainOptions)
+
+    @field_validator("model")
+    @classmethod
+    def _check_model(cls, value: LatentModelConfig) -> LatentModelConfig:
+        """Refuse model shapes that cannot be built (branches, patch and latent-grid sizes)."""
+        try:
+            check_latent_config(value)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return value
+
+    def latent_config(self) -> LatentModelConfig:
+        """A copy of the model section (callers may change it without touching the config)."""
+        return copy.deepcopy(self.model)

@@ -229,7 +229,7 @@ def test_config_round_trip_and_presets():
         assert p.codebook.num_codes == 64 and p.codebook.code_dim == 32
         assert p.encoder.n_queries == 4
     assert get_preset("rlbench").image_size == (256, 256)
-    assert get_preset("calvin").image_size == (200, 200)
+    assert get_preset("calvin").image_size == (192, 192)  # 200 is no multiple of patch 16 (issue 12)
     assert get_preset("rlbench").encoder.patch_size == 16
     assert get_preset("rlbench").encoder.hidden == 768
     tiny = get_preset("tiny")

@@ -19,6 +19,9 @@ from tests.fixtures.synthetic import write_synthetic_dataset
 torch.set_num_threads(2)
 PRETRAIN = presets("pretrain")["pretrain"]
 POLICY = presets("policy")["policy"]
+# a paper-scale latent model (86M encoder, 2 x 39M denoisers) takes ~25 s of CPU per step: those
+# steps run with the slow tests; building every preset (which checks every shape) runs always
+PRETRAIN_STEPS = [name if name == "tiny" else pytest.param(name, marks=pytest.mark.slow) for name in PRETRAIN]
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +46,14 @@ def test_both_kinds_have_the_same_presets():
 
 
 @pytest.mark.parametrize("name", PRETRAIN)
+def test_pretrain_preset_builds(name, datasets):
+    ds = datasets["two" if name == "aloha" else "one"]
+    cfg = fill_pretrain_from_dataset(get_preset(f"pretrain/{name}"), ds)
+    model = LatentModel.from_config(cfg.latent_config())
+    assert model.encoder is not None and set(model.branches) == set(cfg.model.branches)
+
+
+@pytest.mark.parametrize("name", PRETRAIN_STEPS)
 def test_pretrain_preset_builds_and_trains_one_step(name, datasets):
     ds = datasets["two" if name == "aloha" else "one"]
     cfg = fill_pretrain_from_dataset(get_preset(f"pretrain/{name}"), ds)
@@ -52,6 +63,10 @@ def test_pretrain_preset_builds_and_trains_one_step(name, datasets):
     train, _ = pretrain_sets(cfg, ds)
     batch = collate_windows([train[0]])
     assert batch["rgb_past"].shape[-2:] == tuple(cfg.model.image_size)
+    for branch, vae in model.vaes.items():  # cached VAE latents (as --cache-latents feeds them): no VAE pass
+        h, w = (s // vae.downsample for s in cfg.model.image_size)
+        for part in ("past", "future"):
+            batch[f"latent_{branch}_{part}"] = torch.randn(1, cfg.model.window, model.n_views, vae.latent_channels, h, w)
     loss, metrics = model.loss(batch)
     _step(loss, model)
 

@@ -14,8 +14,8 @@ from geomola.errors import InputError
 from geomola.models.latent_model import LatentModel
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.vae import KLAutoencoder, load_diffusers_vae
-from geomola.runs.checkpoint import FORMAT_VERSION, STATE_NAME, WEIGHTS_NAME, load_checkpoint, resolve_checkpoint
-from geomola.runs.checkpoint import CKPT_DIR, LATEST_NAME
+from geomola.runs.checkpoint import (CKPT_DIR, FORMAT_VERSION, LATEST_NAME, STATE_NAME, WEIGHTS_NAME, load_checkpoint,
+                                     resolve_checkpoint)
 from geomola.runs.config import load_run_config
 from geomola.runs.layout import CONFIG_NAME, LATENT_DIR, POLICY_LATENT_DIR, VAE_DIR, resolve_saved_path
 from geomola.runs.pretrain_config import PretrainConfig

@@ -42,7 +42,9 @@ DEFAULT_RLBENCH = REPO.parent / "shared" / "data" / "rlbench" / "open_drawer"
 def preset_batch(name: str, ds: Any, batch: int) -> tuple[Any, dict[str, Any]]:
     """A fresh policy of preset `name` (bounds from `ds`) and a batch of its keypose samples with latent codes."""
     from geomola.runs.config import load_config
-    from geomola.train.policy import build_policy, fill_from_dataset, sample_dataset
+    from geomola.runs.samples import fill_policy_from_dataset as fill_from_dataset
+    from geomola.runs.samples import sample_dataset
+    from geomola.train.policy import build_policy
 
     cfg = fill_from_dataset(load_config(f"policy/{name}"), ds, None)
     samples = sample_dataset(cfg, ds, list(range(len(ds))), augment=False)

@@ -41,7 +41,7 @@ def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
     """The preset's latent-model config (filled from `ds`) and its frame windows over every episode."""
     from geomola.data.windows import FrameWindowDataset
     from geomola.runs.config import load_config
-    from geomola.train.pretrain import fill_from_dataset
+    from geomola.runs.samples import fill_pretrain_from_dataset as fill_from_dataset
 
     cfg = fill_from_dataset(load_config(f"pretrain/{name}"), ds)
     m = cfg.latent_config()

@@ -20,25 +20,14 @@ from geomola.data.wds_meta import open_export
 from geomola.data.wds_shards import is_webdataset_path
 from geomola.errors import ConfigError
 from geomola.models.policy import Policy3D
-from geomola.runs.latent_run import LoadedRun, copy_latent_run, load_run, policy_latent_run
+from geomola.runs.latent_run import copy_latent_run, load_run, policy_latent_run
 from geomola.runs.layout import POLICY_LATENT_DIR, stored_path
-from geomola.runs.policy_config import POLICY_KIND, PolicyOptions, PolicyRunConfig
+from geomola.runs.policy_config import PolicyRunConfig
 from geomola.runs.sample_spec import check_spec, policy_spec
-from geomola.runs.samples import (WithLatentCodes, fill_policy_from_dataset, latent_codes, policy_cameras,
-                                  policy_sets, run_split, sample_dataset)
+from geomola.runs.samples import fill_policy_from_dataset, policy_sets, run_split
 from geomola.train import distributed as dist
 from geomola.train.loop import Trainer
 from geomola.train.wds_sets import policy_streams
-
-fill_from_dataset = fill_policy_from_dataset  # the name the trainer's callers know
-__all__ = ["POLICY_KIND", "PolicyOptions", "PolicyRunConfig", "WithLatentCodes", "build_policy", "fill_from_dataset",
-           "latent_codes", "load_latent_run", "policy_cameras", "run_train_policy", "sample_dataset"]
-
-
-def load_latent_run(path: str | Path, device: str | None = None) -> LoadedRun:
-    """The frozen pretraining run (encoder + codebook) at its latest checkpoint."""
-    return load_run(path, device=device)
-
 
 def build_policy(cfg: PolicyRunConfig) -> Policy3D:
     """A fresh policy of the run's model section."""
@@ -69,11 +58,11 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
         source = policy_latent_run(out, cfg.options.latents)
     else:
         source = Path(latents)
-    run = load_latent_run(source) if source is not None else None
+    run = load_run(source) if source is not None else None
     if latents is not None:  # a copy inside out/ keeps the path it was copied from
         cfg = cfg.model_copy(update={"options": cfg.options.model_copy(update={"latents": stored_path(latents)})})
     cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": stored_path(data_path)})})
-    cfg = fill_from_dataset(cfg, ds, run)
+    cfg = fill_policy_from_dataset(cfg, ds, run)
     train_eps, val_eps = run_split(cfg, len(ds))
     policy = build_policy(cfg)  # before the sets: encoding codes draws from the global RNG
     if wds:  # the samples (and their latent codes) were fixed at export: check they are this run's

@@ -36,9 +36,6 @@ from geomola.train.loop import Trainer
 from geomola.train.wds_sets import pretrain_streams
 
 STAGES = ("all", "vae", "latents")
-fill_from_dataset = fill_pretrain_from_dataset  # the name the trainer's callers know
-__all__ = ["PretrainConfig", "PretrainOptions", "STAGES", "evaluate_pretrain", "fill_from_dataset",
-           "load_latent_model", "run_latent_stage", "run_pretrain", "run_vae_stage"]
 
 
 # ----------------------------------------------------------------------------- dataset plumbing
@@ -345,7 +342,7 @@ def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
     saved = out / CONFIG_NAME
     if saved.is_file() and stage != "latents" and not resume and (out / VAE_DIR).exists():
         raise ConfigError(f"{out}: already holds a pretraining run; pass --resume or choose a new folder")
-    cfg = fill_from_dataset(cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": stored_path(data_path)}),
+    cfg = fill_pretrain_from_dataset(cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": stored_path(data_path)}),
                                                    "options": _stored_options(cfg.options)}), ds)
     if dist.is_main():
         out.mkdir(parents=True, exist_ok=True)

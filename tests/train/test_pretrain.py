@@ -15,8 +15,10 @@ from geomola.errors import ConfigError
 from geomola.runs.config import load_config
 from geomola.runs.latent_run import load_vaes
 from geomola.runs.samples import frame_windows
-from geomola.train.pretrain import (CachedLatentWindows, PretrainConfig, build_latent_cache, fill_from_dataset,
-                                    load_latent_model)
+from geomola.runs.latent_run import load_latent_model
+from geomola.runs.pretrain_config import PretrainConfig
+from geomola.runs.samples import fill_pretrain_from_dataset as fill_from_dataset
+from geomola.train.pretrain import CachedLatentWindows, build_latent_cache
 
 if str(Path(__file__).resolve().parents[2]) not in sys.path:
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))

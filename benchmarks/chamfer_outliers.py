@@ -46,7 +46,7 @@ def main() -> None:
     from geomola.data.sampling import split_episodes
     from geomola.data.windows import FrameWindowDataset
     from geomola.eval.future_chamfer import frame_pair_chamfer, future_chamfer
-    from geomola.eval.inspect_codes import load_run
+    from geomola.runs.latent_run import load_run
 
     clean = {"neighbours": args.neighbours, "std_ratio": args.std_ratio}
     ds = geomola.open_dataset(args.data)

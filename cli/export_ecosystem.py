@@ -20,7 +20,7 @@ def export_lerobot_cmd(
     with pointmaps and per-frame cameras as extra features. Example: geomola export lerobot out/transfer lerobot/transfer"""
     import geomola
     from geomola.data.lerobot_export import export_lerobot
-    from geomola.train.progress import Progress
+    from geomola.runs.progress import Progress
 
     total = len(geomola.open_dataset(out))
     with Progress(total, "export lerobot") as bar:
@@ -38,7 +38,7 @@ def export_3dda_cmd(
     geomola export 3dda out/open_drawer 3dda/train  (then train 3D Diffuser Actor with --dataset 3dda/train)"""
     import geomola
     from geomola.data.dda_export import export_3dda
-    from geomola.train.progress import Progress
+    from geomola.runs.progress import Progress
 
     total = len(geomola.open_dataset(out))
     with Progress(total, "export 3dda") as bar:

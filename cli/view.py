@@ -36,7 +36,7 @@ def view(
     import geomola
     from geomola.eval.outliers import make_point_filter
     from geomola.eval.rerun_view import predict_keyposes, recorded_frames, spawn_viewer, write_recording
-    from geomola.train.progress import Progress
+    from geomola.runs.progress import Progress
 
     ds = geomola.open_dataset(out)
     check_episode(ds, episode)
@@ -46,7 +46,8 @@ def view(
         predictions = predict_keyposes(geomola.Policy.load(policy, device=device), ds.episode(episode))
     codes = None
     if latents is not None:
-        from geomola.eval.inspect_codes import assignments, load_run
+        from geomola.runs.codes import assignments
+        from geomola.runs.latent_run import load_run
 
         codes = assignments(load_run(latents, device=device), ds, [episode], show_progress=False)[0][episode]
     path = rrd or Path(out) / "views" / f"episode_{episode}.rrd"

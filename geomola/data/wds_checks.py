@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from geomola.data.wds_codec import decode_sample
+from geomola.data.wds_codec import decode_sample, webdataset
 from geomola.errors import InputError
 
 SPLIT_RE = re.compile(r"[a-z0-9_]+")  # split names the export writes: train, val
@@ -129,8 +129,6 @@ def decode_checked(raw: Mapping[str, Any], spec: Mapping[str, Mapping[str, Any]]
 def tar_samples(url: str, expected: int | None = None) -> Iterator[dict[str, Any]]:
     """The raw samples of one tar shard; a truncated or unreadable tar, or one holding other than the `expected`
     number of samples the index gives, is an InputError naming the tar and the last good sample."""
-    from geomola.data.wds_export import webdataset
-
     samples = iter(webdataset().tariterators.tarfile_samples([{"url": url}]))
     count, last = 0, None
     while True:

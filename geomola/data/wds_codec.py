@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from geomola.errors import InputError
+from geomola.errors import ConfigError, InputError
 
 META = "meta.json"
 NAME_RE = re.compile(r"^[a-z0-9_]+$")  # webdataset lower-cases suffixes and splits keys at dots
@@ -34,6 +34,15 @@ _ENCODERS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "u8_sym": lambda x: np.clip(np.rint((x + 1.0) * 127.5), 0, 255).astype(np.uint8),
     "f16": lambda x: x.astype(np.float16),
 }
+
+
+def webdataset() -> Any:
+    """The webdataset module, or a ConfigError saying how to install it (it is the optional `wds` extra)."""
+    try:
+        import webdataset as wds
+    except ModuleNotFoundError:
+        raise ConfigError("webdataset shards need the webdataset package: pip install 'geomola[wds]'") from None
+    return wds
 
 
 def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:

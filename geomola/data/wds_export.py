@@ -33,7 +33,7 @@ import numpy as np
 from torch.utils.data import Dataset as TorchDataset
 
 from geomola.data.wds_checks import written_fields
-from geomola.data.wds_codec import encode_sample
+from geomola.data.wds_codec import encode_sample, webdataset
 from geomola.errors import ConfigError, InputError
 
 INDEX_NAME = "index.json"
@@ -43,15 +43,6 @@ TAR_BLOCK = 512
 
 _UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9,
           "t": 10**12, "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
-
-
-def webdataset() -> Any:
-    """The webdataset module, or a ConfigError saying how to install it (it is the optional `wds` extra)."""
-    try:
-        import webdataset as wds
-    except ModuleNotFoundError:
-        raise ConfigError("webdataset shards need the webdataset package: pip install 'geomola[wds]'") from None
-    return wds
 
 
 def parse_bytes(text: str | int) -> int:

@@ -68,7 +68,8 @@ def test_pretrain_run_futures_curves_and_codes(synthetic_dataset, tmp_path):
     assert {"losses", "codebook perplexity", "codebook utilisation", "dead codes"} <= titles
 
     pytest.importorskip("rerun", reason="rerun-sdk (the viz extra) is not installed")
-    from geomola.eval.inspect_codes import assignments, load_run
+    from geomola.runs.codes import assignments
+    from geomola.runs.latent_run import load_run
     from geomola.eval.rerun_view import recording_contents
 
     rrd = tmp_path / "codes.rrd"

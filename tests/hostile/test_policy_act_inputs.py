@@ -27,7 +27,7 @@ def make_policy(n_arms: int = 1) -> Policy:
     torch.manual_seed(0)
     model = Policy3D(preset("tiny", workspace_lo=[-0.5, -0.5, 0.0], workspace_hi=[0.5, 0.5, 1.0], no_latents=True,
                             image_size=SIZE, n_arms=n_arms))
-    cfg = SimpleNamespace(options=SimpleNamespace(eval_sampler="ddim", eval_steps=2, cameras=["front"]))
+    cfg = SimpleNamespace(options=SimpleNamespace(eval_sampler="ddim", eval_steps=2), model=SimpleNamespace(cameras=["front"]))
     return Policy(model, cfg)
 
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 
 from geomola.train import policy as tp
-from geomola.train.checkpoint import seed_everything
-from geomola.train.config import load_config
+from geomola.runs.checkpoint import seed_everything
+from geomola.runs.config import load_config
 
 
 def _weights(dataset, out, seed: int) -> dict[str, torch.Tensor]:

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from geomola.data.wds_input import ShardSamples, open_training_data
+from geomola.data.wds_input import ShardSamples
+from geomola.data.wds_meta import open_training_data
 from geomola.errors import InputError
 
 pytest.importorskip("webdataset")

@@ -229,7 +229,7 @@ def test_config_round_trip_and_presets():
         assert p.codebook.num_codes == 64 and p.codebook.code_dim == 32
         assert p.encoder.n_queries == 4
     assert get_preset("rlbench").image_size == (256, 256)
-    assert get_preset("calvin").image_size == (200, 200)
+    assert get_preset("calvin").image_size == (192, 192)  # 200 is no multiple of patch 16 (issue 12)
     assert get_preset("rlbench").encoder.patch_size == 16
     assert get_preset("rlbench").encoder.hidden == 768
     tiny = get_preset("tiny")
@@ -240,10 +240,10 @@ def test_config_round_trip_and_presets():
 
 @pytest.mark.parametrize("name", ["tiny", "rlbench", "calvin", "aloha"])
 def test_preset_noise_schedules_reach_pure_noise(name):
-    from geomola.models.future_diffusion import make_scheduler
+    from geomola.models.future_diffusion import latent_scheduler
 
     cfg = get_preset(name).diffusion
-    sched = make_scheduler(cfg)
+    sched = latent_scheduler(cfg)
     assert sched.config.clip_sample is False and sched.config.prediction_type == cfg.prediction
     assert cfg.prediction == ("sample" if name == "tiny" else "epsilon")  # the paper's, beyond tiny
     assert sched.alphas_cumprod[-1].item() < 0.01  # sampling starts from N(0, I): x_T must be noise

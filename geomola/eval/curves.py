@@ -8,7 +8,6 @@ utilisation falling while dead codes climb.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,8 +18,8 @@ from matplotlib.figure import Figure
 
 from geomola.data.preview import save_figure
 from geomola.errors import ConfigError, InputError
+from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file
 
-METRICS_NAME = "metrics.jsonl"
 NOT_PLOTTED = ("step", "epoch", "split")
 
 
@@ -88,27 +87,6 @@ def find_metrics(run: str | Path) -> list[Path]:
     return found
 
 
-def read_records(path: Path) -> list[dict[str, Any]]:
-    """The records of one metrics.jsonl; a torn final line (a crash mid-write) is skipped, any other bad
-    line is an error naming the file (eval may not import train, whose MetricsWriter writes this format)."""
-
-    records = []
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:
-                break
-            raise InputError(path, f"line {i + 1} is not JSON") from None
-        if not isinstance(record, dict):
-            raise InputError(path, f"line {i + 1} is not a JSON object")
-        records.append(record)
-    return records
-
-
 def series(records: Sequence[dict[str, Any]]) -> dict[tuple[str, str], tuple[list[int], list[float]]]:
     """Per (split, key): the steps and finite values of every numeric metric, in record order."""
     out: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
@@ -172,7 +150,7 @@ def plot_run(run: str | Path, out: str | Path | None = None) -> list[Path]:
     out = Path(out) if out is not None else (run if run.is_dir() else run.parent) / "plots"
     written = []
     for path in files:
-        records = read_records(path)
+        records = read_metrics_file(path)
         name = plot_name(run, path)
         try:
             fig = curves_figure(records, f"{name}: {path}")
@@ -200,7 +178,7 @@ def write_tensorboard(run: str | Path) -> list[Path]:
         tmp = path.parent / ".tensorboard.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         writer = SummaryWriter(log_dir=str(tmp))
-        for (split, key), (xs, ys) in series(read_records(path)).items():
+        for (split, key), (xs, ys) in series(read_metrics_file(path)).items():
             for x, y in zip(xs, ys):
                 writer.add_scalar(f"{split}/{key}", y, global_step=x)
         writer.close()

@@ -8,7 +8,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-METRICS_NAME = "metrics.jsonl"
+from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file
+
 
 
 def _clean(value: Any) -> Any:
@@ -60,20 +61,7 @@ class MetricsWriter:
 def read_metrics(run: str | Path) -> list[dict[str, Any]]:
     """All records of a run folder's metrics.jsonl (a torn final line from a crash is skipped)."""
     path = _metrics_path(run)
-    if not path.is_file():
-        return []
-    records = []
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:
-                break
-            raise ValueError(f"{path}: line {i + 1} is not JSON") from None
-    return records
+    return read_metrics_file(path) if path.is_file() else []
 
 
 def truncate_metrics(run: str | Path, max_step: int) -> None:

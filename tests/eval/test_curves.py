@@ -10,6 +10,7 @@ import pytest
 
 from geomola.errors import InputError
 from geomola.eval import curves
+from geomola.runs.metrics_log import read_metrics_file
 
 RECORDS = [
     {"split": "train", "step": 10, "epoch": 0, "loss": 4.0, "loss_pointmap": 3.0, "loss_rgb": 0.5, "loss_vq": 0.5,
@@ -61,7 +62,7 @@ def test_plot_run_writes_one_png_per_metrics_file(tmp_path):
     pngs = curves.plot_run(run)
     assert [p.name for p in pngs] == ["latents.png", "vae_rgb.png"] and all(p.parent == run / "plots" for p in pngs)
     big = np.asarray(Image.open(pngs[0]).convert("RGB"))
-    fig = curves.curves_figure(curves.read_records(run / "latents" / "metrics.jsonl"), "x")
+    fig = curves.curves_figure(read_metrics_file(run / "latents" / "metrics.jsonl"), "x")
     w, h = fig.get_size_inches() * 110
     assert big.shape[:2] == (round(h), round(w))  # 3 columns x 3 rows of panels at 110 dpi
     assert big.std() > 10  # not a blank canvas
@@ -71,7 +72,7 @@ def test_plot_run_writes_one_png_per_metrics_file(tmp_path):
 
 def test_torn_and_bad_lines(tmp_path):
     run = _write(tmp_path / "torn", tail='{"split": "train", "st')
-    assert len(curves.read_records(run / "metrics.jsonl")) == 3  # a crash mid-line: the last line is skipped
+    assert len(read_metrics_file(run / "metrics.jsonl")) == 3  # a crash mid-line: the last line is skipped
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "metrics.jsonl").write_text('{"step": 1, "loss": 1}\nnot json\n{"step": 2, "loss": 0.5}\n')

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from geomola.errors import InputError
 from geomola.train.metrics import MetricsWriter, read_metrics, truncate_metrics
 from geomola.runs.progress import Progress, format_fields, track
 
@@ -29,7 +30,7 @@ def test_metrics_round_trip_torn_line_and_truncate(tmp_path):
 
 def test_corrupt_middle_line_is_an_error(tmp_path):
     (tmp_path / "metrics.jsonl").write_text('{"step": 1}\nnot json\n{"step": 2}\n')
-    with pytest.raises(ValueError, match="line 2"):
+    with pytest.raises(InputError, match="line 2"):
         read_metrics(tmp_path)
 
 

@@ -132,9 +132,9 @@ def _tiny() -> LatentModelConfig:
     """CPU / CI scale: 64x64 frames, 0.7M-parameter VAEs, small transformers, 100 DDPM steps.
 
     The cosine schedule reaches pure noise in 100 steps (DDPM's linear 1e-4..0.02 does not: it
-    would leave 60 % of the signal at the last step). Measured on the real RLBench sample (see the
-    README), a denoiser that predicts the clean residual from 4x4-latent patches, trained on noise
-    levels leaning towards pure noise and sampled with 2 DDIM steps, beats copy-the-last-frame
+    would leave 60 % of the signal at the last step). On the real RLBench sample (benchmarks/RESULTS.md)
+    a denoiser that predicts the clean residual from 4x4-latent patches, trained on noise levels
+    leaning towards pure noise and sampled with 2 DDIM steps, beats copy-the-last-frame
     within a few thousand CPU steps; epsilon prediction over 2x2 patches sampled with 20 steps
     did not (worse than copying the last frame after 1500 steps).
     """

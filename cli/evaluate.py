@@ -1,4 +1,4 @@
-"""`geomola evaluate --policy POLICY --data OUT`: offline action metrics per task and overall."""
+"""`geomola evaluate --policy POLICY --data OUT`: offline action metrics per task, per keypose index and overall."""
 
 from __future__ import annotations
 
@@ -29,6 +29,17 @@ def print_report(report, title: str) -> None:
     console.print(table)
 
 
+def print_keypose_table(report) -> None:
+    """A rich table of the position error per keypose index (median and p90 show the step a policy misses)."""
+    table = Table(title="next-keypose position error per keypose index")
+    for col in ("keypose", "samples", "median (cm)", "p90 (cm)", "mean (cm)", "rot err (deg)", "gripper acc"):
+        table.add_column(col, justify="right")
+    for index, m in report.per_keypose.items():
+        table.add_row(str(index), str(m.n), f"{m.position_error_cm_median:.2f}", f"{m.position_error_cm_p90:.2f}",
+                      f"{m.position_error_cm:.2f}", f"{m.rotation_error_deg:.2f}", f"{100 * m.gripper_accuracy:.1f} %")
+    console.print(table)
+
+
 def evaluate(
     policy: Path = typer.Option(..., "--policy", help="policy run folder (from train-policy)"),
     data: Path = typer.Option(..., "--data", help="converted dataset folder"),
@@ -54,6 +65,7 @@ def evaluate(
     png = plot_trajectories(report, folder / "trajectories.png")
     steps = report.steps if report.steps is not None else pol.model.config.diffusion_steps
     print_report(report, f"{policy} on {data} ({episodes} episodes, {report.sampler} {steps} steps)")
+    print_keypose_table(report)
     console.print(f"wrote {json_path} and {png}")
 
 

@@ -24,12 +24,14 @@ from geomola.models.trajectory import PositionNormalizer, resample_path
 
 @dataclass(frozen=True)
 class SampleRef:
-    """One sample: episode, observed frame, target keypose frame, and the earlier keyposes."""
+    """One sample: episode, observed frame, target keypose frame, the earlier keyposes, and the
+    target's place in the episode's keypose list (0: the first keypose)."""
 
     episode: int
     frame: int
     target: int
     history: tuple[int, ...]
+    target_index: int = 0
 
 
 def keypose_pairs(keyposes: Sequence[int], length: int, dense_stride: int = 0) -> list[tuple[int, int]]:
@@ -113,9 +115,10 @@ class KeyposeSampleDataset(TorchDataset):
         for e in self.episodes:
             rec = ds.episodes[e]
             keys = sorted(int(k) for k in rec.keyposes)
+            order = {k: i for i, k in enumerate(sorted({k for k in keys if 0 <= k < rec.length}))}
             for frame, target in keypose_pairs(keys, rec.length, dense_stride):
                 past = tuple(k for k in keys if k < frame)[-self.history :] if self.history else ()
-                self.samples.append(SampleRef(e, frame, target, past))
+                self.samples.append(SampleRef(e, frame, target, past, order[target]))
         self._states: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
@@ -198,6 +201,7 @@ class KeyposeSampleDataset(TorchDataset):
             episode=ref.episode,
             frame=ref.frame,
             target_frame=ref.target,
+            keypose_index=ref.target_index,
         )
         emb = ep.lang_embedding
         if emb is not None:

@@ -1,9 +1,11 @@
-"""Offline action metrics of a policy on held-out keypose samples, per task and overall.
+"""Offline action metrics of a policy on keypose samples, per task, per keypose index and overall.
 
 For every sample and arm, the predicted pose at the last horizon step (the next keypose) is
 compared with the true one: position error (cm), geodesic rotation error (degrees), gripper
 accuracy (probability > 0.5 against target > 0.5), and whether the keypose is within 1 cm and
 5 degrees. In trajectory mode the mean position error over the whole horizon is reported too.
+Per keypose index (the target's place in its episode's keypose list) the same metrics show which
+step of a task the policy misses, e.g. the pose above the cube.
 """
 
 from __future__ import annotations
@@ -35,11 +37,12 @@ class Metrics:
     gripper_accuracy: float
     within_1cm_5deg: float
     trajectory_position_error_cm: float
+    position_error_cm_p90: float
 
 
 @dataclass
 class OfflineReport:
-    """Metrics overall and per task, the settings that produced them, and the per-sample rows."""
+    """Metrics overall, per task and per keypose index, the settings that produced them, and the rows."""
 
     overall: Metrics
     per_task: dict[str, Metrics]
@@ -47,10 +50,12 @@ class OfflineReport:
     steps: int | None
     episodes: list[int]
     rows: list[dict[str, Any]] = field(default_factory=list)
+    per_keypose: dict[int, Metrics] = field(default_factory=dict)
 
     def to_dict(self, with_rows: bool = False) -> dict[str, Any]:
         """JSON-ready dict (per-sample rows only when asked: they hold full trajectories)."""
         out = {"overall": asdict(self.overall), "per_task": {k: asdict(v) for k, v in self.per_task.items()},
+               "per_keypose": {str(k): asdict(v) for k, v in self.per_keypose.items()},
                "sampler": self.sampler, "steps": self.steps, "episodes": self.episodes}
         if with_rows:
             out["rows"] = self.rows
@@ -84,14 +89,14 @@ def summarize(rows: Sequence[dict[str, Any]]) -> Metrics:
     """Metrics of per-(sample, arm) rows holding position_cm, rotation_deg, gripper_ok, trajectory_cm."""
     if not rows:
         nan = float("nan")
-        return Metrics(0, nan, nan, nan, nan, nan, nan)
+        return Metrics(0, nan, nan, nan, nan, nan, nan, nan)
     p = np.array([r["position_cm"] for r in rows])
     r = np.array([r_["rotation_deg"] for r_ in rows])
     g = np.array([r_["gripper_ok"] for r_ in rows], dtype=float)
     t = np.array([r_["trajectory_cm"] for r_ in rows])
     within = (p <= WITHIN_CM) & (r <= WITHIN_DEG)
     return Metrics(len(rows), float(p.mean()), float(np.median(p)), float(r.mean()), float(g.mean()),
-                   float(within.mean()), float(t.mean()))
+                   float(within.mean()), float(t.mean()), float(np.percentile(p, 90)))
 
 
 def evaluation_samples(policy: Any, ds: Any, which: str = "val", show_progress: bool = True) -> Any:
@@ -122,6 +127,7 @@ def evaluate_offline(policy: Any, dataset: Any, batch_size: int = 16, show_progr
                     rows.append({
                         "task": batch["task"][i], "episode": int(batch["episode"][i]), "frame": int(batch["frame"][i]),
                         "target_frame": int(batch["target_frame"][i]), "arm": arm,
+                        "keypose_index": int(batch["keypose_index"][i]) if "keypose_index" in batch else -1,
                         "position_cm": float(err["position_cm"][i, arm]), "rotation_deg": float(err["rotation_deg"][i, arm]),
                         "gripper_ok": bool(err["gripper_ok"][i, arm]), "trajectory_cm": float(err["trajectory_cm"][i, arm]),
                         "pred_position": pred["position"][i, :, arm].cpu().tolist(),
@@ -129,11 +135,14 @@ def evaluate_offline(policy: Any, dataset: Any, batch_size: int = 16, show_progr
                     })
             bar.advance(len(batch["task"]))
     by_task: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    by_index: dict[int, list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         by_task[row["task"]].append(row)
+        by_index[row["keypose_index"]].append(row)
     episodes = sorted({r["episode"] for r in rows})
     return OfflineReport(summarize(rows), {k: summarize(v) for k, v in sorted(by_task.items())},
-                         getattr(policy, "sampler", "?"), getattr(policy, "steps", None), episodes, rows)
+                         getattr(policy, "sampler", "?"), getattr(policy, "steps", None), episodes, rows,
+                         {k: summarize(v) for k, v in sorted(by_index.items())})
 
 
 def plot_trajectories(report: OfflineReport, path: str | Path, max_episodes: int = 3) -> Path:

@@ -124,6 +124,9 @@ class Policy3D(nn.Module):
         self.normalizer = PositionNormalizer.from_bounds(cfg.workspace_lo, cfg.workspace_hi, cfg.workspace_margin)
         self.backbone = SceneBackbone(cfg.backbone, d, cfg.feature_stride, cfg.backbone_weights)
         self.camera_embed = nn.Embedding(cfg.n_cameras, d)
+        # absolute position in the scene tokens' values: the rotary encoding only shapes attention
+        # weights, so without it a clean-sample head cannot read where the attended token lies
+        self.scene_position = mlp(3, d, d) if cfg.scene_position_embedding else None
         self.rotary = Rotary3D(d, scale=cfg.rotary_scale)
         self.traj_in = mlp(9, d, d)
         self.step_embed = nn.Embedding(cfg.horizon, d)
@@ -201,6 +204,8 @@ class Policy3D(nn.Module):
         pos = centre.unflatten(0, (b, n_cam)).permute(0, 1, 3, 4, 2).reshape(b, -1, 3)
         tok_valid = (count > 0).reshape(b, -1)
         pos = self.normalizer.normalize(pos)
+        if self.scene_position is not None:
+            feats = feats + self.scene_position(pos)
         k = max(1, round(pos.shape[1] * self.config.fps_ratio))
         if k < pos.shape[1]:
             usable = tok_valid | ~tok_valid.any(dim=1, keepdim=True)
@@ -275,9 +280,10 @@ class Policy3D(nn.Module):
 
     # ------------------------------------------------------------------ denoiser
 
-    def denoise(self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor,
-                t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Noise predictions for position (B, h, A, 3) and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
+    def heads(self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor,
+              t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Raw head outputs (the noise or the clean sample, per `head_output`) for position (B, h, A, 3)
+        and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
         b, h, arms = noisy_pos.shape[:3]
         traj = self.traj_in(torch.cat([noisy_pos, noisy_rot], -1))
         traj = traj + self.step_embed.weight[None, :h, None] + self.arm_embed.weight[None, None]
@@ -291,11 +297,16 @@ class Policy3D(nn.Module):
             x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
         shift, scale = self.out_ada(temb).chunk(2, dim=-1)
         y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale).unflatten(1, (h, arms))
-        out_p, out_r = self.position_head(y), self.rotation_head(y)
+        return self.position_head(y), self.rotation_head(y), self.gripper_head(y)[..., 0]
+
+    def denoise(self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor,
+                t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Noise predictions for position (B, h, A, 3) and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
+        out_p, out_r, logits = self.heads(ctx, noisy_pos, noisy_rot, t)
         if self.config.head_output == "sample":  # heads give the clean sample; turn it into noise
             out_p = self._epsilon_from_sample(self.position_scheduler, noisy_pos, out_p, t)
             out_r = self._epsilon_from_sample(self.rotation_scheduler, noisy_rot, out_r, t)
-        return out_p, out_r, self.gripper_head(y)[..., 0]
+        return out_p, out_r, logits
 
     @staticmethod
     def _epsilon_from_sample(scheduler: DDPMScheduler, noisy: torch.Tensor, clean: torch.Tensor,
@@ -307,7 +318,8 @@ class Policy3D(nn.Module):
     # ------------------------------------------------------------------ training and sampling
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Weighted λp·L1(ε_p) + λr·L1(ε_r) + λg·BCE(gripper) on one batch, and its parts (0-d, detached)."""
+        """Weighted λp·L1_p + λr·L1_r + λg·BCE(gripper) on one batch, and its parts (0-d, detached); the L1
+        terms compare the noise (loss_target "epsilon") or the clean sample ("sample")."""
         cfg, dev = self.config, self._device()
         ctx = self.encode_context(batch)
         pos0 = self.normalizer.normalize(batch["target_position"].to(dev).float())
@@ -318,9 +330,12 @@ class Policy3D(nn.Module):
         noise_p, noise_r = torch.randn_like(pos0), torch.randn_like(rot0)
         noisy_p = self.position_scheduler.add_noise(pos0, noise_p, t)
         noisy_r = self.rotation_scheduler.add_noise(rot0, noise_r, t)
-        eps_p, eps_r, logits = self.denoise(ctx, noisy_p, noisy_r, t)
-        l_pos = F.l1_loss(eps_p, noise_p)
-        l_rot = F.l1_loss(eps_r, noise_r)
+        if cfg.loss_target == "sample":  # the clean trajectory itself: every diffusion step weighs alike
+            out_p, out_r, logits = self.heads(ctx, noisy_p, noisy_r, t)
+            l_pos, l_rot = F.l1_loss(out_p, pos0), F.l1_loss(out_r, rot0)
+        else:
+            eps_p, eps_r, logits = self.denoise(ctx, noisy_p, noisy_r, t)
+            l_pos, l_rot = F.l1_loss(eps_p, noise_p), F.l1_loss(eps_r, noise_r)
         l_grip = F.binary_cross_entropy_with_logits(logits, grip)
         loss = cfg.weight_position * l_pos + cfg.weight_rotation * l_rot + cfg.weight_gripper * l_grip
         metrics = {"loss_position": l_pos.detach(), "loss_rotation": l_rot.detach(), "loss_gripper": l_grip.detach()}

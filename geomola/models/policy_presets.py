@@ -37,6 +37,8 @@ class PolicyConfig:
     feature_stride: int = 8
     fps_ratio: float = 0.2
     rotary_scale: float = 1.0
+    # add an MLP embedding of each scene token's normalised 3D position to its features
+    scene_position_embedding: bool = False
     # conditioning
     no_latents: bool = False
     n_latents: int = 4  # n_s code positions per observation
@@ -61,6 +63,11 @@ class PolicyConfig:
     # single-batch overfit: after 100 steps the DDIM-10 position error is ~1.5 cm with "sample"
     # and ~20 cm with "epsilon", so "sample" is the default
     head_output: str = "sample"
+    # what the position/rotation L1 terms compare: "epsilon" (the noise; with head_output "sample" the
+    # clean-sample error is multiplied by sqrt(a_t) / sqrt(1 - a_t), ~14 at the first step and ~0.1 at
+    # the last of the tiny schedule, so the almost-pure-noise steps that place the pose barely train)
+    # or "sample" (the clean trajectory itself, every step alike; needs head_output "sample")
+    loss_target: str = "epsilon"
     beta_start: float | None = None
     beta_end: float | None = None
     # loss
@@ -85,6 +92,10 @@ class PolicyConfig:
             )
         if self.head_output not in ("epsilon", "sample"):
             raise ConfigError(f"head_output must be 'epsilon' or 'sample', got {self.head_output!r}")
+        if self.loss_target not in ("epsilon", "sample"):
+            raise ConfigError(f"loss_target must be 'epsilon' or 'sample', got {self.loss_target!r}")
+        if self.loss_target == "sample" and self.head_output != "sample":
+            raise ConfigError("loss_target 'sample' needs head_output 'sample' (the heads must give the clean sample)")
         if not 0.0 < self.fps_ratio <= 1.0:
             raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
         if self.image_size % self.feature_stride:

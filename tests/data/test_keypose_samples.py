@@ -49,6 +49,7 @@ def test_keypose_mode_targets_are_the_next_keypose(ds, dense_stride):
         if keys:  # most recent keypose last, padding first
             np.testing.assert_allclose(s["history"][-len(keys):].numpy(), states[keys])
         assert s["instruction"] == ds.episodes[s["episode"]].instructions[0]
+        assert s["keypose_index"] == sorted(ds.episodes[s["episode"]].keyposes).index(s["target_frame"])
 
 
 def test_views_are_unit_rgb_metric_pointmaps_and_masks(ds):

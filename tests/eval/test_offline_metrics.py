@@ -50,3 +50,9 @@ def test_trajectory_error_averages_the_horizon():
 def test_summary_of_nothing_is_nan():
     m = summarize([])
     assert m.n == 0 and math.isnan(m.position_error_cm)
+
+
+def test_summary_p90_and_keypose_groups():
+    rows = [{"position_cm": float(v), "rotation_deg": 0.0, "gripper_ok": True, "trajectory_cm": float(v)} for v in range(11)]
+    m = summarize(rows)  # 0..10 cm: median 5, 90th percentile 9
+    assert m.position_error_cm_median == pytest.approx(5.0) and m.position_error_cm_p90 == pytest.approx(9.0)

@@ -181,3 +181,37 @@ def test_scene_tokens_drop_invalid_points_and_follow_fps_ratio():
     z = float(model.normalizer.normalize(torch.tensor([0.0, 0.0, 0.2]))[2])
     torch.testing.assert_close(pos[..., 2], torch.full_like(pos[..., 2], z), atol=1e-5, rtol=0)
     assert float(pos[0, :, 1].min()) > -0.01  # item 0 kept only the bottom (y > 0) half
+
+
+def test_sample_loss_compares_the_clean_sample_with_every_step_alike():
+    """loss_target="sample": the L1 terms are |head - x0|, whatever the step (known answer with zeroed heads)."""
+    model = Policy3D(tiny(loss_target="sample"))
+    for head in (model.position_head, model.rotation_head):  # heads output exactly 0
+        torch.nn.init.zeros_(head[2].weight)
+        torch.nn.init.zeros_(head[2].bias)
+    batch = make_batch(b=4)
+    _, parts = model.loss(batch)
+    pos0 = model.normalizer.normalize(batch["target_position"])
+    rot0 = quat_to_6d(batch["target_rotation"])
+    torch.testing.assert_close(parts["loss_position"], pos0.abs().mean(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(parts["loss_rotation"], rot0.abs().mean(), atol=1e-6, rtol=0)
+
+
+def test_sample_loss_needs_sample_heads():
+    from geomola.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="head_output 'sample'"):
+        tiny(loss_target="sample", head_output="epsilon")
+    with pytest.raises(ConfigError, match="loss_target"):
+        tiny(loss_target="noise")
+
+
+@pytest.mark.parametrize("embed", [False, True])
+def test_scene_position_embedding_puts_positions_into_token_features(embed):
+    """Without the embedding a token's features are the image's alone; with it they change with its 3D point."""
+    model = Policy3D(tiny(scene_position_embedding=embed))
+    batch = make_batch(b=1)
+    feats, _, _ = model.scene_tokens(batch["rgb"], batch["pointmap"], batch["valid"])
+    moved = batch["pointmap"] + torch.tensor([0.0, 0.0, 0.3])[None, None, :, None, None]
+    feats_moved, _, _ = model.scene_tokens(batch["rgb"], moved, batch["valid"])
+    assert torch.allclose(feats, feats_moved) != embed

@@ -67,9 +67,12 @@ def test_no_latents_train_load_act_evaluate(synthetic_dataset, tmp_path):
     report = evaluate_offline(policy, samples, batch_size=4, show_progress=False)
     assert report.overall.n == len(samples) and set(report.per_task) == {r.task for r in ds.episodes}
     assert sum(m.n for m in report.per_task.values()) == report.overall.n
+    n_keys = max(len(r.keyposes) for r in ds.episodes)  # one group per target keypose index
+    assert set(report.per_keypose) <= set(range(n_keys)) and 0 in report.per_keypose
+    assert sum(m.n for m in report.per_keypose.values()) == report.overall.n
     assert report.sampler == "ddim" and report.steps == 10
     data = json.loads(report.save_json(tmp_path / "eval.json").read_text())
-    assert {"overall", "per_task", "samples"} <= set(data)
+    assert {"overall", "per_task", "per_keypose", "samples"} <= set(data)
     assert plot_trajectories(report, tmp_path / "traj.png").stat().st_size > 1000
 
 

@@ -15,7 +15,8 @@
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
    measures the step time, then the run is resumed to fill the budget (set-up time counts);
 5. roll each policy out on `--episodes` episodes with seeds from 100000 (never recorded), and print
-   success rates and the distribution of best reward stages (0-4) for both.
+   success rates with their 95 % Wilson interval and the distribution of best reward stages (0-4)
+   for both (all in the --json file too: rollout.success_wilson_95, rollout.stages).
 
 Stages whose output already exists in --work are reused (delete the folder for a fresh run).
 """
@@ -202,11 +203,13 @@ def main() -> None:
 
     print(f"\ntransfer-cube, {args.demos} demos recorded, tiny presets, {args.budget_minutes:g} min of policy "
           f"training each, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ (max {args.max_steps} control steps)")
-    print(f"{'policy':14s} {'steps':>6s} {'success':>8s} " + " ".join(f"stage{k:d}" for k in range(5)) + "  >=2")
+    print(f"{'policy':14s} {'steps':>6s} {'success':>8s} {'95% Wilson':>12s} "
+          + " ".join(f"stage{k:d}" for k in range(5)) + "  >=2")
     for name, s in summaries.items():
         tr = figures[name]["training"]
         steps = tr["steps"] if isinstance(tr, dict) else "-"
-        print(f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% "
+        lo, hi = s.success_interval()
+        print(f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% {f'{100 * lo:.0f}-{100 * hi:.0f}%':>12s} "
               + " ".join(f"{v:6d}" for v in s.stages.values()) + f"  {100 * s.at_least(2):.0f}%")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2, default=str))

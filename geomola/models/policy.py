@@ -187,7 +187,8 @@ class Policy3D(nn.Module):
         return self.null_cond.device
 
     def scene_tokens(self, rgb: torch.Tensor, pointmap: torch.Tensor, valid: torch.Tensor):
-        """Backbone features lifted to 3D (normalised) and FPS-subsampled: (feats, positions, valid)."""
+        """Backbone features lifted to 3D (normalised), optionally cropped to the workspace, FPS-subsampled:
+        (feats, positions, valid)."""
         b, n_cam, _, h, w = rgb.shape
         if n_cam != self.config.n_cameras:
             raise InputError(None, f"policy expects {self.config.n_cameras} camera(s), batch has {n_cam}")
@@ -204,6 +205,8 @@ class Policy3D(nn.Module):
         pos = centre.unflatten(0, (b, n_cam)).permute(0, 1, 3, 4, 2).reshape(b, -1, 3)
         tok_valid = (count > 0).reshape(b, -1)
         pos = self.normalizer.normalize(pos)
+        if self.config.crop_to_workspace:  # only tokens inside the (widened) workspace box take part
+            tok_valid = tok_valid & (pos.abs() <= 1.0).all(dim=-1)
         if self.scene_position is not None:
             feats = feats + self.scene_position(pos)
         k = max(1, round(pos.shape[1] * self.config.fps_ratio))
@@ -212,7 +215,9 @@ class Policy3D(nn.Module):
             idx = farthest_point_sampling(pos.detach(), k, valid=usable, seed=0)
             feats = feats.gather(1, idx[..., None].expand(-1, -1, feats.shape[-1]))
             pos = pos.gather(1, idx[..., None].expand(-1, -1, 3))
-            tok_valid = tok_valid.gather(1, idx)
+            # an item with fewer usable tokens than k repeats some: keep one copy of each in attention
+            repeat = (idx[:, :, None] == idx[:, None, :]).tril(-1).any(dim=-1)
+            tok_valid = tok_valid.gather(1, idx) & ~repeat
         return feats, pos, tok_valid
 
     def _pose_features(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -276,6 +281,7 @@ class Policy3D(nn.Module):
         return dict(
             ctx_tok=torch.cat([p_tok, s_tok], 1), ctx_pos=torch.cat([p_pos, s_pos], 1),
             ctx_valid=torch.cat([p_val, s_val], 1), cond=cond, cond_valid=cond_valid, proprio=p_sum,
+            current_pos=p_pos[:, : self.config.n_arms],
         )
 
     # ------------------------------------------------------------------ denoiser
@@ -289,7 +295,11 @@ class Policy3D(nn.Module):
         traj = traj + self.step_embed.weight[None, :h, None] + self.arm_embed.weight[None, None]
         n_traj = h * arms
         x = torch.cat([traj.flatten(1, 2), ctx["ctx_tok"]], 1)
-        pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
+        if self.config.trajectory_rotary == "current":  # each arm's current position at every diffusion step
+            traj_pos = ctx["current_pos"][:, None].expand(b, h, arms, 3).flatten(1, 2)
+        else:
+            traj_pos = noisy_pos.flatten(1, 2)
+        pos = torch.cat([traj_pos, ctx["ctx_pos"]], 1)
         valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
         rope = self.rotary(pos)
         temb = self.time_mlp(timestep_features(t, self.config.embedding_dim)) + ctx["proprio"]

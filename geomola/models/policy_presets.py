@@ -36,9 +36,16 @@ class PolicyConfig:
     backbone_weights: str | None = None
     feature_stride: int = 8
     fps_ratio: float = 0.2
+    # drop scene tokens outside the workspace bounds (plus margin) before FPS, as 3D Diffuser Actor
+    # crops its point cloud: attention then spreads over the few tokens where the task happens
+    crop_to_workspace: bool = False
     rotary_scale: float = 1.0
     # add an MLP embedding of each scene token's normalised 3D position to its features
     scene_position_embedding: bool = False
+    # the position of the trajectory tokens in the rotary encoding: "noisy" (the noisy sample, as 3D
+    # Diffuser Actor) or "current" (each arm's current end-effector position: with clean-sample heads,
+    # attention from the trajectory to the scene then does not change with the noise draw)
+    trajectory_rotary: str = "noisy"
     # conditioning
     no_latents: bool = False
     n_latents: int = 4  # n_s code positions per observation
@@ -92,6 +99,8 @@ class PolicyConfig:
             )
         if self.head_output not in ("epsilon", "sample"):
             raise ConfigError(f"head_output must be 'epsilon' or 'sample', got {self.head_output!r}")
+        if self.trajectory_rotary not in ("noisy", "current"):
+            raise ConfigError(f"trajectory_rotary must be 'noisy' or 'current', got {self.trajectory_rotary!r}")
         if self.loss_target not in ("epsilon", "sample"):
             raise ConfigError(f"loss_target must be 'epsilon' or 'sample', got {self.loss_target!r}")
         if self.loss_target == "sample" and self.head_output != "sample":

@@ -37,7 +37,7 @@ from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache
 from geomola.geometry.rotations import quat_angle_xyzw, quat_normalize, quat_slerp_xyzw
 from geomola.sim.aloha_env import AlohaSimEnv, task_spec
-from geomola.sim.stages import STAGES, SUCCESS_REWARD, stage_counts, success_rate
+from geomola.sim.stages import STAGES, SUCCESS_REWARD, stage_counts, success_rate, wilson_interval
 from geomola.pipelines.aloha import GRIPPER_OPEN_COMMAND
 
 DEFAULT_SEED = 100_000  # far from the recorder's seeds 0, 1, ... so rollouts see unseen object poses
@@ -292,6 +292,11 @@ class RolloutSummary:
         """Episodes per best reward stage 0-4."""
         return stage_counts(e.max_reward for e in self.episodes)
 
+    def success_interval(self, z: float = 1.96) -> tuple[float, float]:
+        """Wilson interval of the success rate (95 % by default)."""
+        n = len(self.episodes)
+        return wilson_interval(round(self.success_rate * n), n, z)
+
     def at_least(self, stage: int) -> float:
         """Fraction of episodes whose best stage is at least `stage` (2 = lifted by the right arm)."""
         return sum(e.max_reward >= stage for e in self.episodes) / max(1, len(self.episodes))
@@ -305,6 +310,7 @@ class RolloutSummary:
             "episodes": n,
             "max_steps": self.max_steps,
             "success_rate": self.success_rate,
+            "success_wilson_95": list(self.success_interval()),
             "stages": {str(k): v for k, v in self.stages.items()},
             "stage_at_least": {str(k): self.at_least(k) for k in STAGES[1:]},
             "mean_max_reward": float(np.mean([e.max_reward for e in self.episodes])) if n else 0.0,

@@ -2,7 +2,7 @@
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0] [--rotary-scale 10]
+                                   [--policy-batch 8] [--dense-stride 0] [--fps-ratio 0.125] [--rotary-scale 10]
                                    [--policies with-latents,no-latents] [--set KEY=VALUE ...] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
@@ -150,10 +150,12 @@ def main() -> None:
     ap.add_argument("--policy-image-size", type=int, default=64,
                     help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token")
     ap.add_argument("--policy-batch", type=int, default=8)
-    ap.add_argument("--dense-stride", type=int, default=10,
-                    help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only)")
-    ap.add_argument("--fps-ratio", type=float, default=1.0,
-                    help="share of scene tokens the policy keeps (model.fps_ratio; the tiny preset's 0.5 can drop the cube)")
+    ap.add_argument("--dense-stride", type=int, default=0,
+                    help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only: "
+                         "frames just before a keypose look like it but have the next target, which blurred the fit)")
+    ap.add_argument("--fps-ratio", type=float, default=0.125,
+                    help="share of the scene tokens the policy keeps (model.fps_ratio): 32 of the 16x16 at 64 px, "
+                         "about the ~30 that lie inside the workspace crop")
     ap.add_argument("--rotary-scale", type=float, default=10.0,
                     help="model.rotary_scale: the tiny preset's 1.0 turns 1 rad per normalised unit (about 25 cm "
                          "here) at the highest frequency, too coarse to attend to a 4 cm cube")
@@ -161,7 +163,7 @@ def main() -> None:
                     help="which policies to train and roll out (comma-separated); e.g. one per process, "
                          "in parallel, once the shared recording and pretraining exist")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="another policy override, e.g. --set model.head_output=epsilon (repeatable)")
+                    help="another policy override, e.g. --set model.embedding_dim=96 (repeatable)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     chosen = [p.strip() for p in args.policies.split(",") if p.strip()]

@@ -206,7 +206,8 @@ class Policy3D(nn.Module):
         tok_valid = (count > 0).reshape(b, -1)
         pos = self.normalizer.normalize(pos)
         if self.config.crop_to_workspace:  # only tokens inside the (widened) workspace box take part
-            tok_valid = tok_valid & (pos.abs() <= 1.0).all(dim=-1)
+            inside = tok_valid & (pos.abs() <= 1.0).all(dim=-1)
+            tok_valid = torch.where(inside.any(dim=1, keepdim=True), inside, tok_valid)  # none inside: keep all
         if self.scene_position is not None:
             feats = feats + self.scene_position(pos)
         k = max(1, round(pos.shape[1] * self.config.fps_ratio))
@@ -281,7 +282,6 @@ class Policy3D(nn.Module):
         return dict(
             ctx_tok=torch.cat([p_tok, s_tok], 1), ctx_pos=torch.cat([p_pos, s_pos], 1),
             ctx_valid=torch.cat([p_val, s_val], 1), cond=cond, cond_valid=cond_valid, proprio=p_sum,
-            current_pos=p_pos[:, : self.config.n_arms],
         )
 
     # ------------------------------------------------------------------ denoiser
@@ -295,11 +295,7 @@ class Policy3D(nn.Module):
         traj = traj + self.step_embed.weight[None, :h, None] + self.arm_embed.weight[None, None]
         n_traj = h * arms
         x = torch.cat([traj.flatten(1, 2), ctx["ctx_tok"]], 1)
-        if self.config.trajectory_rotary == "current":  # each arm's current position at every diffusion step
-            traj_pos = ctx["current_pos"][:, None].expand(b, h, arms, 3).flatten(1, 2)
-        else:
-            traj_pos = noisy_pos.flatten(1, 2)
-        pos = torch.cat([traj_pos, ctx["ctx_pos"]], 1)
+        pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
         valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
         rope = self.rotary(pos)
         temb = self.time_mlp(timestep_features(t, self.config.embedding_dim)) + ctx["proprio"]

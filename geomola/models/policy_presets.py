@@ -37,15 +37,12 @@ class PolicyConfig:
     feature_stride: int = 8
     fps_ratio: float = 0.2
     # drop scene tokens outside the workspace bounds (plus margin) before FPS, as 3D Diffuser Actor
-    # crops its point cloud: attention then spreads over the few tokens where the task happens
+    # crops its point cloud: attention then spreads over the few tokens where the task happens (an
+    # item with no token inside keeps them all)
     crop_to_workspace: bool = False
     rotary_scale: float = 1.0
     # add an MLP embedding of each scene token's normalised 3D position to its features
     scene_position_embedding: bool = False
-    # the position of the trajectory tokens in the rotary encoding: "noisy" (the noisy sample, as 3D
-    # Diffuser Actor) or "current" (each arm's current end-effector position: with clean-sample heads,
-    # attention from the trajectory to the scene then does not change with the noise draw)
-    trajectory_rotary: str = "noisy"
     # conditioning
     no_latents: bool = False
     n_latents: int = 4  # n_s code positions per observation
@@ -99,8 +96,6 @@ class PolicyConfig:
             )
         if self.head_output not in ("epsilon", "sample"):
             raise ConfigError(f"head_output must be 'epsilon' or 'sample', got {self.head_output!r}")
-        if self.trajectory_rotary not in ("noisy", "current"):
-            raise ConfigError(f"trajectory_rotary must be 'noisy' or 'current', got {self.trajectory_rotary!r}")
         if self.loss_target not in ("epsilon", "sample"):
             raise ConfigError(f"loss_target must be 'epsilon' or 'sample', got {self.loss_target!r}")
         if self.loss_target == "sample" and self.head_output != "sample":
@@ -136,9 +131,12 @@ class PolicyConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
+    # tiny: issue 14's fit on 10 ALOHA demos (benchmarks/RESULTS.md) needed the clean-sample loss,
+    # positions in the scene tokens' values, the workspace crop and rotary frequencies x10
     "tiny": dict(
         n_cameras=1, image_size=32, embedding_dim=48, num_heads=4, num_layers=2, feature_stride=4,
-        fps_ratio=0.5, diffusion_steps=20, attn_dropout=0.0,
+        fps_ratio=0.5, diffusion_steps=20, attn_dropout=0.0, loss_target="sample",
+        scene_position_embedding=True, crop_to_workspace=True, rotary_scale=10.0,
     ),
     "rlbench": dict(
         n_cameras=1, image_size=256, embedding_dim=120, num_heads=6, num_layers=4, fps_ratio=0.2,

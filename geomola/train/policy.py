@@ -49,9 +49,16 @@ class PolicyRunConfig(RunConfig):
     options: PolicyOptions = Field(default_factory=PolicyOptions)
 
 
+# policy-only changes to the shared optimiser settings: on the 10-demo ALOHA fit (issue 14) cosine
+# decay took the median error at the fixed keyposes from 0.10-0.38 cm to 0.02-0.07 cm
+POLICY_OPTIM: dict[str, dict[str, Any]] = {"tiny": {"schedule": "cosine"}}
+
+
 def _factory(name: str) -> Callable[[], PolicyRunConfig]:
     def make() -> PolicyRunConfig:
-        return PolicyRunConfig(kind=POLICY_KIND, preset=name, **common_sections(name), model=preset(name))
+        sections = common_sections(name)
+        sections["optim"] = sections["optim"].model_copy(update=POLICY_OPTIM.get(name, {}))
+        return PolicyRunConfig(kind=POLICY_KIND, preset=name, **sections, model=preset(name))
 
     return make
 

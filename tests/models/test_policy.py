@@ -133,7 +133,7 @@ def test_sample_heads_give_the_exact_noise_for_the_true_clean_sample():
 
 
 def test_epsilon_heads_train_and_sample():
-    model = Policy3D(tiny(head_output="epsilon"))
+    model = Policy3D(tiny(head_output="epsilon", loss_target="epsilon"))
     batch = make_batch(b=2)
     loss, _ = model.loss(batch)
     loss.backward()
@@ -215,3 +215,21 @@ def test_scene_position_embedding_puts_positions_into_token_features(embed):
     moved = batch["pointmap"] + torch.tensor([0.0, 0.0, 0.3])[None, None, :, None, None]
     feats_moved, _, _ = model.scene_tokens(batch["rgb"], moved, batch["valid"])
     assert torch.allclose(feats, feats_moved) != embed
+
+
+def test_crop_to_workspace_keeps_only_tokens_inside_the_widened_bounds():
+    """Tokens whose lifted point leaves the workspace (+5 cm) are dropped; FPS repeats are masked, not doubled."""
+    batch = make_batch(b=1)
+    pm = batch["pointmap"].clone()
+    pm[:, :, 0, :, :16] -= 1.0  # left half of the image: x in [-1.5, -1.0) m, outside [-0.55, 0.55]
+    kept = {}
+    for crop in (False, True):
+        model = Policy3D(tiny(crop_to_workspace=crop, fps_ratio=1.0))
+        _, pos, valid = model.scene_tokens(batch["rgb"], pm, batch["valid"])
+        kept[crop] = int(valid.sum())
+        if crop:
+            assert bool((pos[valid].abs() <= 1.0).all())
+    assert kept == {False: 64, True: 32}  # 8 x 8 tokens; the right half lies inside
+    model = Policy3D(tiny(crop_to_workspace=True, fps_ratio=0.75))  # 48 picks from 32 usable tokens
+    _, _, valid = model.scene_tokens(batch["rgb"], pm, batch["valid"])
+    assert valid.shape == (1, 48) and int(valid.sum()) == 32

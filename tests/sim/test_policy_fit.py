@@ -30,7 +30,7 @@ def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
         raw = tmp_path / "raw" / "transfer-cube"
         record(raw, task="transfer-cube", episodes=10, seed=0, height=64, width=64, fps=25)
         convert(AlohaSource(), raw, tmp_path / "data", ConvertOptions(show_progress=False))
-        cfg = load_config("policy/tiny", None, {**FIT_OVERRIDES, "train.steps": 3000})
+        cfg = load_config("policy/tiny", None, {**FIT_OVERRIDES, "train.steps": 4000})
         run_train_policy(cfg, tmp_path / "data", tmp_path / "policy", log=lambda m: None)
         policy = Policy.load(tmp_path / "policy", device="cpu")
         ds = geomola.open_dataset(tmp_path / "data")

@@ -32,7 +32,7 @@ def print_report(report, title: str) -> None:
 def print_keypose_table(report) -> None:
     """A rich table of the position error per keypose index (median and p90 show the step a policy misses)."""
     table = Table(title="next-keypose position error per keypose index")
-    for col in ("keypose", "samples", "median (cm)", "p90 (cm)", "mean (cm)", "rot err (deg)", "gripper acc"):
+    for col in ("keypose index", "keyposes", "median (cm)", "p90 (cm)", "mean (cm)", "rot err (deg)", "gripper acc"):
         table.add_column(col, justify="right")
     for index, m in report.per_keypose.items():
         table.add_row(str(index), str(m.n), f"{m.position_error_cm_median:.2f}", f"{m.position_error_cm_p90:.2f}",

@@ -8,7 +8,8 @@ cross-attend to the motion-latent code embeddings and the instruction; the diffu
 by adaptive layer norm (with the proprioception, as in 3D Diffuser Actor). The position and
 rotation heads give the noise epsilon (directly, or via the clean sample with `head_output=
 "sample"`, the default: see PolicyConfig) and a gripper logit (positive = open, the dataset's 1);
-the loss is lambda_p L1(eps_p) + lambda_r L1(eps_r) + lambda_g BCE. `no_latents=True` is the
+the loss is lambda_p L1_p + lambda_r L1_r + lambda_g BCE, the L1 terms on the noise or, with
+`loss_target="sample"` (the tiny preset), on the clean sample itself. `no_latents=True` is the
 instruction-only baseline (3D Diffuser Actor) with no latent parameters.
 """
 

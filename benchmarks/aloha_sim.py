@@ -2,7 +2,7 @@
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--dense-stride 10] [--fps-ratio 1.0] [--rotary-scale 10]
+                                   [--policy-batch 8] [--dense-stride 0] [--fps-ratio 0.125] [--rotary-scale 10]
                                    [--policies with-latents,no-latents] [--set KEY=VALUE ...] [--json FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
@@ -15,7 +15,8 @@
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
    measures the step time, then the run is resumed to fill the budget (set-up time counts);
 5. roll each policy out on `--episodes` episodes with seeds from 100000 (never recorded), and print
-   success rates and the distribution of best reward stages (0-4) for both.
+   success rates with their 95 % Wilson interval and the distribution of best reward stages (0-4)
+   for both (all in the --json file too: rollout.success_wilson_95, rollout.stages).
 
 Stages whose output already exists in --work are reused (delete the folder for a fresh run).
 """
@@ -149,10 +150,12 @@ def main() -> None:
     ap.add_argument("--policy-image-size", type=int, default=64,
                     help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token")
     ap.add_argument("--policy-batch", type=int, default=8)
-    ap.add_argument("--dense-stride", type=int, default=10,
-                    help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only)")
-    ap.add_argument("--fps-ratio", type=float, default=1.0,
-                    help="share of scene tokens the policy keeps (model.fps_ratio; the tiny preset's 0.5 can drop the cube)")
+    ap.add_argument("--dense-stride", type=int, default=0,
+                    help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only: "
+                         "frames just before a keypose look like it but have the next target, which blurred the fit)")
+    ap.add_argument("--fps-ratio", type=float, default=0.125,
+                    help="share of the scene tokens the policy keeps (model.fps_ratio): 32 of the 16x16 at 64 px, "
+                         "about the ~30 that lie inside the workspace crop")
     ap.add_argument("--rotary-scale", type=float, default=10.0,
                     help="model.rotary_scale: the tiny preset's 1.0 turns 1 rad per normalised unit (about 25 cm "
                          "here) at the highest frequency, too coarse to attend to a 4 cm cube")
@@ -160,7 +163,7 @@ def main() -> None:
                     help="which policies to train and roll out (comma-separated); e.g. one per process, "
                          "in parallel, once the shared recording and pretraining exist")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="another policy override, e.g. --set model.head_output=epsilon (repeatable)")
+                    help="another policy override, e.g. --set model.embedding_dim=96 (repeatable)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     chosen = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -202,11 +205,13 @@ def main() -> None:
 
     print(f"\ntransfer-cube, {args.demos} demos recorded, tiny presets, {args.budget_minutes:g} min of policy "
           f"training each, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ (max {args.max_steps} control steps)")
-    print(f"{'policy':14s} {'steps':>6s} {'success':>8s} " + " ".join(f"stage{k:d}" for k in range(5)) + "  >=2")
+    print(f"{'policy':14s} {'steps':>6s} {'success':>8s} {'95% Wilson':>12s} "
+          + " ".join(f"stage{k:d}" for k in range(5)) + "  >=2")
     for name, s in summaries.items():
         tr = figures[name]["training"]
         steps = tr["steps"] if isinstance(tr, dict) else "-"
-        print(f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% "
+        lo, hi = s.success_interval()
+        print(f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% {f'{100 * lo:.0f}-{100 * hi:.0f}%':>12s} "
               + " ".join(f"{v:6d}" for v in s.stages.values()) + f"  {100 * s.at_least(2):.0f}%")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2, default=str))

@@ -37,7 +37,13 @@ class PolicyConfig:
     backbone_weights: str | None = None
     feature_stride: int = 8
     fps_ratio: float = 0.2
+    # drop scene tokens outside the workspace bounds (plus margin) before FPS, as 3D Diffuser Actor
+    # crops its point cloud: attention then spreads over the few tokens where the task happens (an
+    # item with no token inside keeps them all)
+    crop_to_workspace: bool = False
     rotary_scale: float = 1.0
+    # add an MLP embedding of each scene token's normalised 3D position to its features
+    scene_position_embedding: bool = False
     # conditioning
     no_latents: bool = False
     n_latents: int = 4  # n_s code positions per observation
@@ -62,6 +68,11 @@ class PolicyConfig:
     # single-batch overfit: after 100 steps the DDIM-10 position error is ~1.5 cm with "sample"
     # and ~20 cm with "epsilon", so "sample" is the default
     head_output: str = "sample"
+    # what the position/rotation L1 terms compare: "epsilon" (the noise; with head_output "sample" the
+    # clean-sample error is multiplied by sqrt(a_t) / sqrt(1 - a_t), ~14 at the first step and ~0.1 at
+    # the last of the tiny schedule, so the almost-pure-noise steps that place the pose barely train)
+    # or "sample" (the clean trajectory itself, every step alike; needs head_output "sample")
+    loss_target: str = "epsilon"
     beta_start: float | None = None
     beta_end: float | None = None
     # loss
@@ -86,6 +97,10 @@ class PolicyConfig:
             )
         if self.head_output not in ("epsilon", "sample"):
             raise ConfigError(f"head_output must be 'epsilon' or 'sample', got {self.head_output!r}")
+        if self.loss_target not in ("epsilon", "sample"):
+            raise ConfigError(f"loss_target must be 'epsilon' or 'sample', got {self.loss_target!r}")
+        if self.loss_target == "sample" and self.head_output != "sample":
+            raise ConfigError("loss_target 'sample' needs head_output 'sample' (the heads must give the clean sample)")
         if not 0.0 < self.fps_ratio <= 1.0:
             raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
         if self.image_size % self.feature_stride:
@@ -117,9 +132,12 @@ class PolicyConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
+    # tiny: issue 14's fit on 10 ALOHA demos (benchmarks/RESULTS.md) needed the clean-sample loss,
+    # positions in the scene tokens' values, the workspace crop and rotary frequencies x10
     "tiny": dict(
         n_cameras=1, image_size=32, embedding_dim=48, num_heads=4, num_layers=2, feature_stride=4,
-        fps_ratio=0.5, diffusion_steps=20, attn_dropout=0.0,
+        fps_ratio=0.5, diffusion_steps=20, attn_dropout=0.0, loss_target="sample",
+        scene_position_embedding=True, crop_to_workspace=True, rotary_scale=10.0,
     ),
     "rlbench": dict(
         n_cameras=1, image_size=256, embedding_dim=120, num_heads=6, num_layers=4, fps_ratio=0.2,

@@ -11,15 +11,13 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from geomola.errors import ConfigError
 
 
-def timestep_embedding(k: torch.Tensor, dim: int, sin_first: bool = False) -> torch.Tensor:
-    """Sinusoidal embedding (B, dim) of diffusion steps k (B,): [cos, sin] of k * 10000^(-i/half)
-    (zero-padded for odd dim). `sin_first` gives [sin, cos], the order the policy's checkpoints
-    were trained with (the future-prediction denoisers use [cos, sin], as DiT does)."""
+def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding (B, dim) of diffusion steps k (B,): [cos, sin] of k * 10000^(-i/half), zero-padded
+    for odd dim. One order for every denoiser (the policy's and the future-prediction ones), as DiT does."""
     half = dim // 2
     freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=k.device, dtype=torch.float32) / half)
     ang = k.float()[:, None] * freqs[None]
-    parts = [ang.sin(), ang.cos()] if sin_first else [ang.cos(), ang.sin()]
-    return F.pad(torch.cat(parts, dim=1), (0, dim % 2))
+    return F.pad(torch.cat([ang.cos(), ang.sin()], dim=1), (0, dim % 2))
 
 
 def make_scheduler(kind: str, train_steps: int, beta_schedule: str, beta_start: float, beta_end: float,

@@ -257,7 +257,7 @@ class Policy3D(nn.Module):
         pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
         valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
         rope = self.rotary(pos)
-        temb = self.time_mlp(timestep_embedding(t, self.config.embedding_dim, sin_first=True)) + ctx["proprio"]
+        temb = self.time_mlp(timestep_embedding(t, self.config.embedding_dim)) + ctx["proprio"]
         for block in self.blocks:
             x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
         shift, scale = self.out_ada(temb).chunk(2, dim=-1)

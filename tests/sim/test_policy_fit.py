@@ -21,7 +21,7 @@ def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
     from geomola.pipelines.aloha import AlohaSource
     from geomola.pipelines.driver import ConvertOptions, convert
     from geomola.sim.recorder import record
-    from geomola.train.config import load_config
+    from geomola.runs.config import load_config
     from geomola.train.policy import run_train_policy
 
     threads = torch.get_num_threads()

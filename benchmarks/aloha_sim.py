@@ -39,7 +39,6 @@ from pathlib import Path  # noqa: E402
 
 from geomola.sim.rollout import DEFAULT_SEED, RolloutSummary  # noqa: E402
 
-
 POLICIES = ("with-latents", "no-latents")
 
 
@@ -55,8 +54,11 @@ def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[P
         t0 = time.perf_counter()
         s = record(raw, task="transfer-cube", episodes=demos, seed=0, height=size[0], width=size[1], fps=25)
         info = {"scripted_success": s.success_rate, "written": len(s.written), "record_s": time.perf_counter() - t0}
-        print(f"recorded {len(s.written)}/{demos} demos (scripted success {s.success_rate:.0%}) "
-              f"in {info['record_s']:.0f} s", flush=True)
+        print(
+            f"recorded {len(s.written)}/{demos} demos (scripted success {s.success_rate:.0%}) "
+            f"in {info['record_s']:.0f} s",
+            flush=True,
+        )
     if not (data / "manifest.json").is_file():
         t0 = time.perf_counter()
         m = convert(AlohaSource(), raw, data, ConvertOptions(show_progress=False))
@@ -74,9 +76,20 @@ def pretrain(work: Path, data: Path, steps: int) -> tuple[Path, float]:
     if (run / "latents" / "eval.json").is_file():
         return run, 0.0
     t0 = time.perf_counter()
-    cfg = load_config("pretrain/tiny", None, {"train.steps": steps, "train.epochs": None, "train.ckpt_every": steps,
-                                              "vae_train.steps": steps, "vae_train.ckpt_every": steps, "options.rgb_vae_steps": steps,
-                                              "options.eval_windows": 8, "options.calib_frames": 128})
+    cfg = load_config(
+        "pretrain/tiny",
+        None,
+        {
+            "train.steps": steps,
+            "train.epochs": None,
+            "train.ckpt_every": steps,
+            "vae_train.steps": steps,
+            "vae_train.ckpt_every": steps,
+            "options.rgb_vae_steps": steps,
+            "options.eval_windows": 8,
+            "options.calib_frames": 128,
+        },
+    )
     run_pretrain(cfg, data, run, resume=run.exists(), log=lambda m: print(m, flush=True))
     return run, time.perf_counter() - t0
 
@@ -91,8 +104,9 @@ def training_rate(out: Path) -> float:
     return float(train[-1]["samples_per_s"]) / batch
 
 
-def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: float, overrides: dict,
-                     first_steps: int = 50) -> dict:
+def train_for_budget(
+    data: Path, out: Path, latents: Path | None, budget_s: float, overrides: dict, first_steps: int = 50
+) -> dict:
     """Train the tiny policy for about `budget_s` seconds of wall time (set-up included), by resuming.
 
     A first short run measures the training rate (steps/s, from metrics.jsonl) and the set-up time
@@ -107,8 +121,9 @@ def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: floa
         values["model.no_latents"] = True
     t0 = time.perf_counter()
     steps = first_steps
-    result = run_train_policy(load_config("policy/tiny", None, {**values, "train.steps": steps}), data, out,
-                              latents=latents, log=log)
+    result = run_train_policy(
+        load_config("policy/tiny", None, {**values, "train.steps": steps}), data, out, latents=latents, log=log
+    )
     for _ in range(3):
         rate = training_rate(out)
         remaining = budget_s - (time.perf_counter() - t0)
@@ -121,8 +136,11 @@ def train_for_budget(data: Path, out: Path, latents: Path | None, budget_s: floa
         cfg = load_run_config(out).with_overrides({"train.steps": steps})
         result = run_train_policy(cfg, data, out, latents=latents, resume=True, log=log)
         log(f"resumed {more} steps in {time.perf_counter() - t1:.0f} s ({rate:.1f} steps/s measured before)")
-    return {"steps": result["step"], "seconds": time.perf_counter() - t0,
-            "final_loss": (result.get("train") or {}).get("loss")}
+    return {
+        "steps": result["step"],
+        "seconds": time.perf_counter() - t0,
+        "final_loss": (result.get("train") or {}).get("loss"),
+    }
 
 
 def roll_out(policy_dir: Path, episodes: int, max_steps: int) -> RolloutSummary:
@@ -130,10 +148,15 @@ def roll_out(policy_dir: Path, episodes: int, max_steps: int) -> RolloutSummary:
     from geomola.sim.rollout import load_policy, policy_env_settings, rollout
 
     policy = load_policy(policy_dir)
-    return rollout(policy, episodes=episodes, seed=DEFAULT_SEED, max_steps=max_steps, policy_name=policy_dir.name,
-                   on_episode=lambda e: print(f"  {policy_dir.name} seed {e.seed}: best reward {e.max_reward}",
-                                              flush=True),
-                   **policy_env_settings(policy))
+    return rollout(
+        policy,
+        episodes=episodes,
+        seed=DEFAULT_SEED,
+        max_steps=max_steps,
+        policy_name=policy_dir.name,
+        on_episode=lambda e: print(f"  {policy_dir.name} seed {e.seed}: best reward {e.max_reward}", flush=True),
+        **policy_env_settings(policy),
+    )
 
 
 def main() -> None:
@@ -147,23 +170,48 @@ def main() -> None:
     ap.add_argument("--size", default="64x64", help="recorded image size HxW")
     ap.add_argument("--max-steps", type=int, default=600, help="control steps per rollout episode")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (2 spin badly on a loaded 2-core machine)")
-    ap.add_argument("--policy-image-size", type=int, default=64,
-                    help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token")
+    ap.add_argument(
+        "--policy-image-size",
+        type=int,
+        default=64,
+        help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token",
+    )
     ap.add_argument("--policy-batch", type=int, default=8)
-    ap.add_argument("--dense-stride", type=int, default=0,
-                    help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only: "
-                         "frames just before a keypose look like it but have the next target, which blurred the fit)")
-    ap.add_argument("--fps-ratio", type=float, default=0.125,
-                    help="share of the scene tokens the policy keeps (model.fps_ratio): 32 of the 16x16 at 64 px, "
-                         "about the ~30 that lie inside the workspace crop")
-    ap.add_argument("--rotary-scale", type=float, default=10.0,
-                    help="model.rotary_scale: the tiny preset's 1.0 turns 1 rad per normalised unit (about 25 cm "
-                         "here) at the highest frequency, too coarse to attend to a 4 cm cube")
-    ap.add_argument("--policies", default="with-latents,no-latents",
-                    help="which policies to train and roll out (comma-separated); e.g. one per process, "
-                         "in parallel, once the shared recording and pretraining exist")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="another policy override, e.g. --set model.embedding_dim=96 (repeatable)")
+    ap.add_argument(
+        "--dense-stride",
+        type=int,
+        default=0,
+        help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only: "
+        "frames just before a keypose look like it but have the next target, which blurred the fit)",
+    )
+    ap.add_argument(
+        "--fps-ratio",
+        type=float,
+        default=0.125,
+        help="share of the scene tokens the policy keeps (model.fps_ratio): 32 of the 16x16 at 64 px, "
+        "about the ~30 that lie inside the workspace crop",
+    )
+    ap.add_argument(
+        "--rotary-scale",
+        type=float,
+        default=10.0,
+        help="model.rotary_scale: the tiny preset's 1.0 turns 1 rad per normalised unit (about 25 cm "
+        "here) at the highest frequency, too coarse to attend to a 4 cm cube",
+    )
+    ap.add_argument(
+        "--policies",
+        default="with-latents,no-latents",
+        help="which policies to train and roll out (comma-separated); e.g. one per process, "
+        "in parallel, once the shared recording and pretraining exist",
+    )
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="another policy override, e.g. --set model.embedding_dim=96 (repeatable)",
+    )
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     chosen = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -182,13 +230,24 @@ def main() -> None:
     if "with-latents" in chosen:
         latents, pre_s = pretrain(args.work, data, args.pretrain_steps)
         print(f"pretraining: {pre_s:.0f} s", flush=True)
-    figures: dict = {"setup": {**info, "pretrain_s": pre_s, "pretrain_steps": args.pretrain_steps,
-                               "budget_minutes": args.budget_minutes, "threads": args.threads,
-                               "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1]}}
-    policy_overrides = {"model.image_size": args.policy_image_size, "train.batch_size": args.policy_batch,
-                        "options.dense_stride": args.dense_stride, "model.fps_ratio": args.fps_ratio,
-                        "model.rotary_scale": args.rotary_scale,
-                        **dict(parse_override(o) for o in args.overrides)}
+    figures: dict = {
+        "setup": {
+            **info,
+            "pretrain_s": pre_s,
+            "pretrain_steps": args.pretrain_steps,
+            "budget_minutes": args.budget_minutes,
+            "threads": args.threads,
+            "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1],
+        }
+    }
+    policy_overrides = {
+        "model.image_size": args.policy_image_size,
+        "train.batch_size": args.policy_batch,
+        "options.dense_stride": args.dense_stride,
+        "model.fps_ratio": args.fps_ratio,
+        "model.rotary_scale": args.rotary_scale,
+        **dict(parse_override(o) for o in args.overrides),
+    }
     figures["setup"]["policy_overrides"] = policy_overrides
     summaries = {}
     for name in chosen:
@@ -203,16 +262,24 @@ def main() -> None:
         figures[name]["rollout"] = {k: v for k, v in summaries[name].to_dict().items() if k != "per_episode"}
         figures[name]["rollout_s"] = time.perf_counter() - t0
 
-    print(f"\ntransfer-cube, {args.demos} demos recorded, tiny presets, {args.budget_minutes:g} min of policy "
-          f"training each, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ (max {args.max_steps} control steps)")
-    print(f"{'policy':14s} {'steps':>6s} {'success':>8s} {'95% Wilson':>12s} "
-          + " ".join(f"stage{k:d}" for k in range(5)) + "  >=2")
+    print(
+        f"\ntransfer-cube, {args.demos} demos recorded, tiny presets, {args.budget_minutes:g} min of policy "
+        f"training each, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ (max {args.max_steps} control steps)"
+    )
+    print(
+        f"{'policy':14s} {'steps':>6s} {'success':>8s} {'95% Wilson':>12s} "
+        + " ".join(f"stage{k:d}" for k in range(5))
+        + "  >=2"
+    )
     for name, s in summaries.items():
         tr = figures[name]["training"]
         steps = tr["steps"] if isinstance(tr, dict) else "-"
         lo, hi = s.success_interval()
-        print(f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% {f'{100 * lo:.0f}-{100 * hi:.0f}%':>12s} "
-              + " ".join(f"{v:6d}" for v in s.stages.values()) + f"  {100 * s.at_least(2):.0f}%")
+        print(
+            f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% {f'{100 * lo:.0f}-{100 * hi:.0f}%':>12s} "
+            + " ".join(f"{v:6d}" for v in s.stages.values())
+            + f"  {100 * s.at_least(2):.0f}%"
+        )
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2, default=str))
         print(f"figures: {args.json}")

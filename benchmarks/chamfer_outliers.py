@@ -24,8 +24,10 @@ sys.path.insert(0, str(REPO))
 
 def _line(name: str, r: dict, prefix: str = "") -> str:
     """One printed row: raw and cleaned Chamfer and the points removed."""
-    return (f"{name:<28} raw {r[prefix + 'raw']:7.2f} mm   cleaned {r[prefix + 'clean']:7.2f} mm   "
-            f"removed {100 * r[prefix + 'removed_pred']:.1f} % / {100 * r[prefix + 'removed_true']:.1f} % of points")
+    return (
+        f"{name:<28} raw {r[prefix + 'raw']:7.2f} mm   cleaned {r[prefix + 'clean']:7.2f} mm   "
+        f"removed {100 * r[prefix + 'removed_pred']:.1f} % / {100 * r[prefix + 'removed_true']:.1f} % of points"
+    )
 
 
 def main() -> None:
@@ -59,14 +61,17 @@ def main() -> None:
         for e in episodes:
             ep = ds.episode(e)
             ts = np.linspace(0, ep.length - 1 - args.gap, min(args.windows, ep.length - args.gap)).round().astype(int)
-            rows.append(frame_pair_chamfer(ep, cam, [(int(t), int(t) + args.gap) for t in ts], args.max_points, **clean))
+            rows.append(
+                frame_pair_chamfer(ep, cam, [(int(t), int(t) + args.gap) for t in ts], args.max_points, **clean)
+            )
         mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
         print(_line(f"data {cam} t vs t+{args.gap} (stored)", mean))
     if run is None:
         return
     m = run.cfg
-    windows = FrameWindowDataset(ds, episodes, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size),
-                                 stride=run.stride)
+    windows = FrameWindowDataset(
+        ds, episodes, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=run.stride
+    )
     idx = [int(i) for i in np.linspace(0, len(windows) - 1, min(args.windows, len(windows))).round()]
     res = future_chamfer(run.model, windows, idx, steps=args.steps, max_points=args.max_points, **clean)
     print(f"run {args.latents} (step {run.step}), {len(idx)} held-out windows at {m.image_size[0]}x{m.image_size[1]}:")

@@ -23,6 +23,7 @@ import cv2
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from benchmarks.timing import best_time  # noqa: E402
+
 SHARED = REPO.parent / "shared" / "data"
 
 
@@ -105,7 +106,9 @@ def bench_rss(name: str, counts=(10, 100)) -> dict:
     for n in counts:
         tmp = Path(tempfile.mkdtemp(prefix=f"rss-{name}-"))
         for write in (True, False):  # the fixture is written by its own process first
-            code = RSS_CHILD.format(repo=str(REPO), name=name, raw=str(tmp / "raw"), n=n, out=str(tmp / "out"), write=write)
+            code = RSS_CHILD.format(
+                repo=str(REPO), name=name, raw=str(tmp / "raw"), n=n, out=str(tmp / "out"), write=write
+            )
             proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
             if proc.returncode:
                 raise SystemExit(proc.stderr)
@@ -133,7 +136,9 @@ def main() -> None:
         if args.rss:
             rss = bench_rss(name)
             r["peak_rss_mb"] = rss
-            print(f"{name:8s} peak RSS: {rss[10]:.0f} MB for 10 episodes, {rss[100]:.0f} MB for 100 episodes (must not grow with the count)")
+            print(
+                f"{name:8s} peak RSS: {rss[10]:.0f} MB for 10 episodes, {rss[100]:.0f} MB for 100 episodes (must not grow with the count)"
+            )
         results.append(r)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

@@ -13,7 +13,16 @@ from tests.fixtures.aloha_writer import write_aloha_dataset
 from tests.fixtures.calvin_writer import write_calvin_split
 from tests.fixtures.rlbench_writer import write_rlbench_task
 
-CALVIN_KEYS = ("rgb_static", "depth_static", "rgb_gripper", "depth_gripper", "robot_obs", "scene_obs", "actions", "rel_actions")
+CALVIN_KEYS = (
+    "rgb_static",
+    "depth_static",
+    "rgb_gripper",
+    "depth_gripper",
+    "robot_obs",
+    "scene_obs",
+    "actions",
+    "rel_actions",
+)
 
 
 def calvin_bench(n_episodes: int = 4, episode_len: int = 40):

@@ -35,16 +35,21 @@ def tiny_run(ds, run_dir: Path, device: str):
     """A LoadedRun with a fresh `tiny`-preset latent model for the dataset's first camera."""
     from dataclasses import replace
 
-    from geomola.runs.latent_run import LoadedRun
     from geomola.models.latent_model import LatentModel
     from geomola.models.pretrain_presets import get_preset
     from geomola.models.text import WordTokenizer
+    from geomola.runs.latent_run import LoadedRun
 
     cfg = get_preset("tiny")
     b = ds.statistics.scene_bounds
     vocab = WordTokenizer.from_texts([i for r in ds.episodes for i in r.instructions] or ["none"]).vocab()
-    cfg = replace(cfg, cameras=(ds.camera_names[0],), bounds_lo=tuple(b.lo), bounds_hi=tuple(b.hi),
-                  text=replace(cfg.text, kind="builtin", vocab=vocab))
+    cfg = replace(
+        cfg,
+        cameras=(ds.camera_names[0],),
+        bounds_lo=tuple(b.lo),
+        bounds_hi=tuple(b.hi),
+        text=replace(cfg.text, kind="builtin", vocab=vocab),
+    )
     torch.manual_seed(0)
     model = LatentModel.from_config(cfg).to(device).eval().requires_grad_(False)
     return LoadedRun(run_dir, 0, model)
@@ -76,8 +81,9 @@ def main() -> None:
         if args.data is None:
             from tests.fixtures.synthetic import write_synthetic_dataset
 
-            data = write_synthetic_dataset(Path(tmp) / "ds", n_episodes=args.episodes, length=args.length,
-                                           size=(args.size, args.size))
+            data = write_synthetic_dataset(
+                Path(tmp) / "ds", n_episodes=args.episodes, length=args.length, size=(args.size, args.size)
+            )
         else:
             data = args.data
         ds = open_dataset(data)
@@ -92,7 +98,9 @@ def main() -> None:
                 ds.read_frames(e, list(range(ds.episodes[e].length)), names)
 
         def loader_only() -> None:
-            windows = FrameWindowDataset(ds, episodes=episodes, window=1, cameras=cams, image_size=tuple(run.cfg.image_size))
+            windows = FrameWindowDataset(
+                ds, episodes=episodes, window=1, cameras=cams, image_size=tuple(run.cfg.image_size)
+            )
             for _ in DataLoader(windows, batch_size=args.batch_size, collate_fn=collate_windows):
                 pass
 
@@ -103,11 +111,15 @@ def main() -> None:
 
         encode()  # warm-up (allocator, kernels)
         t_bare, t_load, t_enc = (best_time(f, args.repeats) for f in (bare, loader_only, encode))
-        print(f"dataset {data}: {len(episodes)} episodes, {n} frames, cameras {cams}, model image "
-              f"{tuple(run.cfg.image_size)}, batch {args.batch_size}, device {args.device}, threads {args.threads}")
+        print(
+            f"dataset {data}: {len(episodes)} episodes, {n} frames, cameras {cams}, model image "
+            f"{tuple(run.cfg.image_size)}, batch {args.batch_size}, device {args.device}, threads {args.threads}"
+        )
         print(f"bare read (rgb + pointmap)   {n / t_bare:9.1f} frames/s")
         print(f"frame loader only            {n / t_load:9.1f} frames/s")
-        print(f"encoding pass (loader+model) {n / t_enc:9.1f} frames/s  ({100 * t_bare / t_enc:.1f} % of the bare read)")
+        print(
+            f"encoding pass (loader+model) {n / t_enc:9.1f} frames/s  ({100 * t_bare / t_enc:.1f} % of the bare read)"
+        )
 
 
 if __name__ == "__main__":

@@ -75,24 +75,37 @@ def main() -> None:
             from tests.fixtures.synthetic import write_synthetic_dataset
 
             t = time.perf_counter()
-            data = write_synthetic_dataset(Path(tmp) / "ds", n_episodes=args.episodes, length=args.length,
-                                           cameras=("front", "wrist"), size=(args.size, args.size))
-            print(f"synthetic dataset: {args.episodes} episodes x {args.length} frames, 2 cameras "
-                  f"{args.size}x{args.size} ({time.perf_counter() - t:.1f} s)")
+            data = write_synthetic_dataset(
+                Path(tmp) / "ds",
+                n_episodes=args.episodes,
+                length=args.length,
+                cameras=("front", "wrist"),
+                size=(args.size, args.size),
+            )
+            print(
+                f"synthetic dataset: {args.episodes} episodes x {args.length} frames, 2 cameras "
+                f"{args.size}x{args.size} ({time.perf_counter() - t:.1f} s)"
+            )
         ds = geomola.open_dataset(data)
         sampler = build_sampler(ds, args.kind)
         t = time.perf_counter()
-        index = export_training_samples(ds, Path(tmp) / "wds", args.kind, {"train": sampler}, parse_bytes(args.shard_size))
+        index = export_training_samples(
+            ds, Path(tmp) / "wds", args.kind, {"train": sampler}, parse_bytes(args.shard_size)
+        )
         shards = index["splits"]["train"]["shards"]
         mb = sum(s["bytes"] for s in shards) / 1e6
-        print(f"export: {len(sampler)} {args.kind} samples -> {len(shards)} shards, {mb:.1f} MB "
-              f"({len(sampler) / (time.perf_counter() - t):.1f} samples/s)")
+        print(
+            f"export: {len(sampler)} {args.kind} samples -> {len(shards)} shards, {mb:.1f} MB "
+            f"({len(sampler) / (time.perf_counter() - t):.1f} samples/s)"
+        )
         print(f"{'workers':>7}  {'store samples/s':>15}  {'tar samples/s':>13}  {'tar/store':>9}")
         for workers in [int(w) for w in args.workers.split(",")]:
             common = dict(batch_size=args.batch, num_workers=workers, persistent_workers=workers > 0)
             store = DataLoader(sampler, sampler=ResumableSampler(len(sampler), seed=0, rank=0, world_size=1), **common)
-            tars = DataLoader(ShardSamples(str(Path(tmp) / "wds"), batch_size=args.batch, resample=False,
-                                           rank=0, world_size=1), **common)
+            tars = DataLoader(
+                ShardSamples(str(Path(tmp) / "wds"), batch_size=args.batch, resample=False, rank=0, world_size=1),
+                **common,
+            )
             store_rate, n_store = epoch_rate(store, args.repeats)
             tar_rate, n_tar = epoch_rate(tars, args.repeats)
             assert n_store == n_tar == len(sampler), (n_store, n_tar, len(sampler))

@@ -68,8 +68,10 @@ def main() -> None:
     print(f"matmul {args.n}x{args.n} {args.dtype} on {device}: {rate / 1e9:.1f} GFLOP/s")
     layer, x = torch.nn.Linear(512, 512), torch.randn(64, 512, requires_grad=True)
     counted = measure_step_flops(lambda: layer(x).sum().backward())
-    print(f"Linear(512,512) fwd+bwd on batch 64: counted {counted / 1e6:.1f} MFLOP (known 3 x 2x64x512x512 = "
-          f"{3 * 2 * 64 * 512 * 512 / 1e6:.1f} MFLOP)")
+    print(
+        f"Linear(512,512) fwd+bwd on batch 64: counted {counted / 1e6:.1f} MFLOP (known 3 x 2x64x512x512 = "
+        f"{3 * 2 * 64 * 512 * 512 / 1e6:.1f} MFLOP)"
+    )
 
 
 if __name__ == "__main__":

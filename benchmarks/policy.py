@@ -51,7 +51,9 @@ def preset_batch(name: str, ds: Any, batch: int) -> tuple[Any, dict[str, Any]]:
     items = [samples[i % len(samples)] for i in range(batch)]
     data = torch.utils.data.default_collate(items)
     m = cfg.model
-    data["latent_codes"] = torch.randint(0, m.codebook_size, (batch, m.n_latents), generator=torch.Generator().manual_seed(0))
+    data["latent_codes"] = torch.randint(
+        0, m.codebook_size, (batch, m.n_latents), generator=torch.Generator().manual_seed(0)
+    )
     torch.manual_seed(0)
     return build_policy(cfg), data
 
@@ -83,11 +85,15 @@ def step_figures(name: str, ds: Any, args: argparse.Namespace, matmul: float) ->
     flops = measure_step_flops(fwd_bwd)
     achieved = flops / step_s
     n_params = sum(p.numel() for p in model.parameters()) / 1e6
-    print(f"[{name}] {m.image_size}x{m.image_size}, {m.n_cameras} camera, embedding {m.embedding_dim}, "
-          f"{m.num_layers} layers, {n_params:.2f} M parameters, batch {args.batch}")
-    print(f"[{name}] training step: {step_s * 1e3:.1f} ms ({args.batch / step_s:.1f} samples/s), "
-          f"{flops / 1e9:.2f} GFLOP counted -> {achieved / 1e9:.2f} GFLOP/s = {100 * achieved / matmul:.1f} % "
-          f"of the matmul's {matmul / 1e9:.1f} GFLOP/s")
+    print(
+        f"[{name}] {m.image_size}x{m.image_size}, {m.n_cameras} camera, embedding {m.embedding_dim}, "
+        f"{m.num_layers} layers, {n_params:.2f} M parameters, batch {args.batch}"
+    )
+    print(
+        f"[{name}] training step: {step_s * 1e3:.1f} ms ({args.batch / step_s:.1f} samples/s), "
+        f"{flops / 1e9:.2f} GFLOP counted -> {achieved / 1e9:.2f} GFLOP/s = {100 * achieved / matmul:.1f} % "
+        f"of the matmul's {matmul / 1e9:.1f} GFLOP/s"
+    )
 
     model.eval()
     one = first_item(batch)
@@ -95,8 +101,10 @@ def step_figures(name: str, ds: Any, args: argparse.Namespace, matmul: float) ->
     with torch.no_grad():
         ddpm = best_time(lambda: model.sample(one, sampler="ddpm", generator=g), args.repeats, args.warmup)
         ddim = best_time(lambda: model.sample(one, sampler="ddim", steps=10, generator=g), args.repeats, args.warmup)
-    print(f"[{name}] one action: DDPM-{m.diffusion_steps} {ddpm * 1e3:.1f} ms, DDIM-10 {ddim * 1e3:.1f} ms, "
-          f"speed-up {ddpm / ddim:.1f}x")
+    print(
+        f"[{name}] one action: DDPM-{m.diffusion_steps} {ddpm * 1e3:.1f} ms, DDIM-10 {ddim * 1e3:.1f} ms, "
+        f"speed-up {ddpm / ddim:.1f}x"
+    )
 
 
 def convert_rlbench(raw: Path, out: Path) -> Path:
@@ -113,9 +121,15 @@ def train_tiny(data: Path, out: Path, steps: int, batch: int) -> Path:
     from geomola.runs.config import load_config
     from geomola.train.policy import run_train_policy
 
-    values = {"model.no_latents": True, "train.steps": steps, "train.batch_size": batch,
-              "train.log_every": max(steps // 4, 1), "train.ckpt_every": steps, "data.val_episodes": 0,
-              "options.augment": False}
+    values = {
+        "model.no_latents": True,
+        "train.steps": steps,
+        "train.batch_size": batch,
+        "train.log_every": max(steps // 4, 1),
+        "train.ckpt_every": steps,
+        "data.val_episodes": 0,
+        "options.augment": False,
+    }
     run_train_policy(load_config("policy/tiny", None, values), data, out, log=lambda s: None)
     return out
 
@@ -132,16 +146,23 @@ def offline_figures(run: Path, data: Path) -> None:
         policy = Policy.load(run, device="cpu", sampler=sampler, steps=steps)
         samples = evaluation_samples(policy, ds, "all", show_progress=False)
         t = time.perf_counter()
-        reports[sampler] = (evaluate_offline(policy, samples, batch_size=16, show_progress=False),
-                            time.perf_counter() - t, policy.model.config.diffusion_steps)
+        reports[sampler] = (
+            evaluate_offline(policy, samples, batch_size=16, show_progress=False),
+            time.perf_counter() - t,
+            policy.model.config.diffusion_steps,
+        )
     for sampler, (rep, secs, n) in reports.items():
         o = rep.overall
         label = f"DDPM-{n}" if sampler == "ddpm" else "DDIM-10"
-        print(f"offline {label:>8}: position {o.position_error_cm:.2f} cm, rotation {o.rotation_error_deg:.1f} deg, "
-              f"gripper {100 * o.gripper_accuracy:.0f} %, n={o.n}, {secs:.1f} s")
+        print(
+            f"offline {label:>8}: position {o.position_error_cm:.2f} cm, rotation {o.rotation_error_deg:.1f} deg, "
+            f"gripper {100 * o.gripper_accuracy:.0f} %, n={o.n}, {secs:.1f} s"
+        )
     ddpm, ddim = reports["ddpm"][0].overall, reports["ddim"][0].overall
-    print(f"offline DDIM-10 / DDPM position error: {ddim.position_error_cm / ddpm.position_error_cm:.2f} "
-          f"(goal <= 1.10); evaluation time DDPM / DDIM: {reports['ddpm'][1] / reports['ddim'][1]:.1f}x")
+    print(
+        f"offline DDIM-10 / DDPM position error: {ddim.position_error_cm / ddpm.position_error_cm:.2f} "
+        f"(goal <= 1.10); evaluation time DDPM / DDIM: {reports['ddpm'][1] / reports['ddim'][1]:.1f}x"
+    )
 
 
 def main() -> None:
@@ -166,8 +187,9 @@ def main() -> None:
     from tests.fixtures.synthetic import write_synthetic_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
-        ds = geomola.open_dataset(write_synthetic_dataset(Path(tmp) / "synthetic", n_episodes=2, length=12,
-                                                          size=(64, 64)))
+        ds = geomola.open_dataset(
+            write_synthetic_dataset(Path(tmp) / "synthetic", n_episodes=2, length=12, size=(64, 64))
+        )
         for name in [p for p in args.presets.split(",") if p]:
             matmul = measure_matmul_flops(args.matmul_n, torch.float32, "cpu")  # beside each preset: same load
             step_figures(name, ds, args, matmul)
@@ -187,8 +209,10 @@ def main() -> None:
         t_conv = time.perf_counter() - t
         t = time.perf_counter()
         run = train_tiny(data, Path(tmp) / "policy", args.steps, args.batch)
-        print(f"offline: converted {args.rlbench.name} in {t_conv:.1f} s, trained the tiny preset "
-              f"{args.steps} steps (batch {args.batch}, no latents) in {time.perf_counter() - t:.1f} s")
+        print(
+            f"offline: converted {args.rlbench.name} in {t_conv:.1f} s, trained the tiny preset "
+            f"{args.steps} steps (batch {args.batch}, no latents) in {time.perf_counter() - t:.1f} s"
+        )
         offline_figures(run, data)
 
 

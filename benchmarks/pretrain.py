@@ -45,8 +45,9 @@ def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
 
     cfg = fill_from_dataset(load_config(f"pretrain/{name}"), ds)
     m = cfg.latent_config()
-    windows = FrameWindowDataset(ds, None, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size),
-                                 stride=cfg.options.stride)
+    windows = FrameWindowDataset(
+        ds, None, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=cfg.options.stride
+    )
     return m, windows
 
 
@@ -77,11 +78,15 @@ def step_rate(name: str, ds: Any, args: argparse.Namespace, matmul: float) -> fl
     n_train = sum(p.numel() for p in params) / 1e6
     n_all = sum(p.numel() for p in model.parameters()) / 1e6
     h, w = m.image_size
-    print(f"[{name}] {h}x{w}, window {m.window}, cameras {list(m.cameras)}, {n_train:.2f} M trainable / "
-          f"{n_all:.2f} M parameters, batch {args.batch}")
-    print(f"[{name}] training step: {step_s * 1e3:.1f} ms = {args.batch / step_s:.3g} samples/s, "
-          f"{flops / 1e9:.2f} GFLOP counted -> {achieved / 1e9:.2f} GFLOP/s = {100 * achieved / matmul:.1f} % "
-          f"of the matmul's {matmul / 1e9:.1f} GFLOP/s")
+    print(
+        f"[{name}] {h}x{w}, window {m.window}, cameras {list(m.cameras)}, {n_train:.2f} M trainable / "
+        f"{n_all:.2f} M parameters, batch {args.batch}"
+    )
+    print(
+        f"[{name}] training step: {step_s * 1e3:.1f} ms = {args.batch / step_s:.3g} samples/s, "
+        f"{flops / 1e9:.2f} GFLOP counted -> {achieved / 1e9:.2f} GFLOP/s = {100 * achieved / matmul:.1f} % "
+        f"of the matmul's {matmul / 1e9:.1f} GFLOP/s"
+    )
     return args.batch / step_s
 
 
@@ -90,8 +95,14 @@ def loader_rate(ds: Any, args: argparse.Namespace) -> tuple[float, int]:
     from geomola.data.windows import collate_windows
 
     _, windows = preset_windows("tiny", ds)
-    loader = DataLoader(windows, batch_size=args.batch, shuffle=True, num_workers=args.workers,
-                        persistent_workers=args.workers > 0, collate_fn=collate_windows)
+    loader = DataLoader(
+        windows,
+        batch_size=args.batch,
+        shuffle=True,
+        num_workers=args.workers,
+        persistent_workers=args.workers > 0,
+        collate_fn=collate_windows,
+    )
     best = 0.0
     for epoch in range(args.warmup + args.repeats):
         t = time.perf_counter()
@@ -126,16 +137,21 @@ def main() -> None:
         if data is None:
             from tests.fixtures.synthetic import write_synthetic_dataset
 
-            data = write_synthetic_dataset(Path(tmp) / "ds", n_episodes=args.episodes, length=args.length,
-                                           size=(args.size, args.size))
-            print(f"synthetic dataset: {args.episodes} episodes x {args.length} frames, 1 camera {args.size}x{args.size}")
+            data = write_synthetic_dataset(
+                Path(tmp) / "ds", n_episodes=args.episodes, length=args.length, size=(args.size, args.size)
+            )
+            print(
+                f"synthetic dataset: {args.episodes} episodes x {args.length} frames, 1 camera {args.size}x{args.size}"
+            )
         ds = geomola.open_dataset(data)
         rates = {}
         for name in [p for p in args.presets.split(",") if p]:
             matmul = measure_matmul_flops(args.matmul_n, torch.float32, "cpu")  # beside each preset: same load
             rates[name] = step_rate(name, ds, args, matmul)
         loader, n = loader_rate(ds, args)
-        line = f"loader: {args.workers} workers, tiny windows ({n} per epoch, batch {args.batch}): {loader:.1f} samples/s"
+        line = (
+            f"loader: {args.workers} workers, tiny windows ({n} per epoch, batch {args.batch}): {loader:.1f} samples/s"
+        )
         if "tiny" in rates:
             line += f" = {loader / rates['tiny']:.1f}x the tiny step's {rates['tiny']:.1f} samples/s (goal >= 5x)"
         print(line)

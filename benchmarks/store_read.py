@@ -52,7 +52,7 @@ def chunk_bytes(root: Path, names: list[str]) -> list[bytes]:
                 if path.is_file():
                     data = path.read_bytes()
                     per = reader.array(name).shards[0]
-                    index = np.frombuffer(data[-(16 * per + 4):-4], "<u8").reshape(per, 2)
+                    index = np.frombuffer(data[-(16 * per + 4) : -4], "<u8").reshape(per, 2)
                     chunks += [data[int(o) : int(o + n)] for o, n in index if o != _EMPTY]
     return chunks
 
@@ -78,8 +78,12 @@ def main() -> None:
             convert(RLBenchSource(), SHARED / "rlbench" / "open_drawer", root, ConvertOptions(show_progress=False))
         ds = geomola.open_dataset(root)
         cams = args.cameras.split(",") if args.cameras else ds.camera_names
-        names = [f"{c}/{f}" for c in cams for f in ("rgb", "pointmap") if f == "rgb" or
-                 next(x for x in ds.manifest.cameras if x.name == c).has_depth]
+        names = [
+            f"{c}/{f}"
+            for c in cams
+            for f in ("rgb", "pointmap")
+            if f == "rgb" or next(x for x in ds.manifest.cameras if x.name == c).has_depth
+        ]
         jobs = [(e, f, n) for e in range(len(ds)) for f in range(ds.episode(e).length) for n in names]
         jobs = [jobs[i] for i in np.random.default_rng(0).permutation(len(jobs))]
         passes = [read_pass(root, jobs) for _ in range(args.repeats)]
@@ -89,11 +93,15 @@ def main() -> None:
         chunks = chunk_bytes(root, [f"cameras/{n}" for n in names])
         crc = best_time(lambda: [google_crc32c.value(c) for c in chunks], args.repeats) if sealed else 0.0
         n = len(jobs)
-        print(f"{root}: schema {ds.manifest.schema_version}, {n} frame reads of {', '.join(names)}, "
-              f"{sum(map(len, chunks)) / len(chunks) / 1e3:.1f} kB stored per frame")
+        print(
+            f"{root}: schema {ds.manifest.schema_version}, {n} frame reads of {', '.join(names)}, "
+            f"{sum(map(len, chunks)) / len(chunks) / 1e3:.1f} kB stored per frame"
+        )
         print(f"read: best wall {wall / n * 1e6:.1f} us/frame, best CPU {cpu / n * 1e6:.1f} us/frame")
-        print(f"of which checksum verification: {crc / n * 1e6:.1f} us/frame"
-              + ("" if sealed else " (the store has no chunk checksums)"))
+        print(
+            f"of which checksum verification: {crc / n * 1e6:.1f} us/frame"
+            + ("" if sealed else " (the store has no chunk checksums)")
+        )
 
 
 if __name__ == "__main__":

@@ -27,7 +27,18 @@ def _register() -> None:
 
     app.add_typer(convert.app, name="convert")
     inspect_dataset.register(app)
-    for module_name in ("pretrain", "train_policy", "evaluate", "inspect_codes", "record", "rollout", "demo", "export", "view", "plot"):
+    for module_name in (
+        "pretrain",
+        "train_policy",
+        "evaluate",
+        "inspect_codes",
+        "record",
+        "rollout",
+        "demo",
+        "export",
+        "view",
+        "plot",
+    ):
         try:
             module = __import__(f"geomola.cli.{module_name}", fromlist=["register"])
         except ModuleNotFoundError as exc:

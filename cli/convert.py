@@ -7,23 +7,32 @@ from pathlib import Path
 import typer
 
 from geomola.cli.console import console
-
 from geomola.cli.options import OnError, parse_list, parse_size
 
 app = typer.Typer(help="Convert raw recordings (RLBench, CALVIN, ALOHA) into a GeoMoLa dataset.", no_args_is_help=True)
 
 JOBS = typer.Option(1, "--jobs", "-j", help="worker processes decoding frames")
-ON_ERROR = typer.Option("fail", "--on-error", help="fail: stop at the first bad episode; skip: convert the rest and record why")
+ON_ERROR = typer.Option(
+    "fail", "--on-error", help="fail: stop at the first bad episode; skip: convert the rest and record why"
+)
 OVERWRITE = typer.Option(False, "--overwrite", help="replace an existing dataset at OUT")
 PER_SHARD = typer.Option(16, "--episodes-per-shard", help="episodes per shard folder")
 QUIET = typer.Option(False, "--quiet", "-q", help="no progress bar or summary")
 
 
-def run_conversion(source, raw: Path, out: Path, jobs: int, on_error: OnError, overwrite: bool, episodes_per_shard: int, quiet: bool) -> None:
+def run_conversion(
+    source, raw: Path, out: Path, jobs: int, on_error: OnError, overwrite: bool, episodes_per_shard: int, quiet: bool
+) -> None:
     """Run the shared driver and print a one-paragraph summary."""
     from geomola.pipelines.driver import ConvertOptions, convert
 
-    opts = ConvertOptions(jobs=jobs, on_error=on_error, overwrite=overwrite, episodes_per_shard=episodes_per_shard, show_progress=not quiet)
+    opts = ConvertOptions(
+        jobs=jobs,
+        on_error=on_error,
+        overwrite=overwrite,
+        episodes_per_shard=episodes_per_shard,
+        show_progress=not quiet,
+    )
     manifest = convert(source, raw, out, opts)
     if not quiet:
         console.print(
@@ -38,7 +47,9 @@ def run_conversion(source, raw: Path, out: Path, jobs: int, on_error: OnError, o
 def convert_rlbench(
     raw: Path = typer.Argument(..., help="a task folder or a folder of task folders (PerAct or upstream layout)"),
     out: Path = typer.Argument(..., help="dataset folder to create"),
-    cameras: str = typer.Option("front", "--cameras", help="comma-separated: front,left_shoulder,right_shoulder,overhead,wrist"),
+    cameras: str = typer.Option(
+        "front", "--cameras", help="comma-separated: front,left_shoulder,right_shoulder,overhead,wrist"
+    ),
     image_size: str = typer.Option(None, "--image-size", help="N or HxW; default: as recorded"),
     jobs: int = JOBS,
     on_error: OnError = ON_ERROR,

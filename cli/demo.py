@@ -13,7 +13,9 @@ from geomola.cli.console import console
 
 def summary_table(result) -> Table:
     """Where every stage's output is and its headline figure."""
-    table = Table(title=f"geomola demo{' --quick' if result.quick else ''}: {result.seconds / 60:.1f} min in {result.out}")
+    table = Table(
+        title=f"geomola demo{' --quick' if result.quick else ''}: {result.seconds / 60:.1f} min in {result.out}"
+    )
     for col in ("stage", "output", "figure", "time"):
         table.add_column(col, justify="right" if col == "time" else "left")
     for s in result.stages:
@@ -31,9 +33,16 @@ def demo(
     """The whole chain on a CPU in one command, on scripted ALOHA sim demos. Example: geomola demo --quick"""
     from geomola.demo import run_demo
 
-    result = run_demo(out, quick=quick, seed=seed, overwrite=overwrite, log=console.print, threads=threads,
-                      show_progress=console.is_terminal,
-                      on_stage=lambda s: console.print(f"  [green]done[/] {s.name} in {s.seconds:.0f} s: {s.figure}"))
+    result = run_demo(
+        out,
+        quick=quick,
+        seed=seed,
+        overwrite=overwrite,
+        log=console.print,
+        threads=threads,
+        show_progress=console.is_terminal,
+        on_stage=lambda s: console.print(f"  [green]done[/] {s.name} in {s.seconds:.0f} s: {s.figure}"),
+    )
     console.print(summary_table(result))
     console.print(f"summary: {Path(result.out) / 'summary.json'}")
 

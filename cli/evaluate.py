@@ -14,16 +14,31 @@ from geomola.cli.options import Sampler, Split
 
 def _row(name: str, m) -> list[str]:
     """Table cells of one Metrics."""
-    return [name, str(m.n), f"{m.position_error_cm:.2f}", f"{m.position_error_cm_median:.2f}",
-            f"{m.rotation_error_deg:.2f}", f"{100 * m.gripper_accuracy:.1f} %", f"{100 * m.within_1cm_5deg:.1f} %",
-            f"{m.trajectory_position_error_cm:.2f}"]
+    return [
+        name,
+        str(m.n),
+        f"{m.position_error_cm:.2f}",
+        f"{m.position_error_cm_median:.2f}",
+        f"{m.rotation_error_deg:.2f}",
+        f"{100 * m.gripper_accuracy:.1f} %",
+        f"{100 * m.within_1cm_5deg:.1f} %",
+        f"{m.trajectory_position_error_cm:.2f}",
+    ]
 
 
 def print_report(report, title: str) -> None:
     """A rich table: one row per task and one overall."""
     table = Table(title=title)
-    for col in ("task", "keyposes", "pos err (cm)", "median (cm)", "rot err (deg)", "gripper acc",
-                "within 1 cm & 5 deg", "traj err (cm)"):
+    for col in (
+        "task",
+        "keyposes",
+        "pos err (cm)",
+        "median (cm)",
+        "rot err (deg)",
+        "gripper acc",
+        "within 1 cm & 5 deg",
+        "traj err (cm)",
+    ):
         table.add_column(col, justify="left" if col == "task" else "right")
     for task, m in report.per_task.items():
         table.add_row(*_row(task, m))
@@ -37,8 +52,15 @@ def print_keypose_table(report) -> None:
     for col in ("keypose index", "keyposes", "median (cm)", "p90 (cm)", "mean (cm)", "rot err (deg)", "gripper acc"):
         table.add_column(col, justify="right")
     for index, m in report.per_keypose.items():
-        table.add_row(str(index), str(m.n), f"{m.position_error_cm_median:.2f}", f"{m.position_error_cm_p90:.2f}",
-                      f"{m.position_error_cm:.2f}", f"{m.rotation_error_deg:.2f}", f"{100 * m.gripper_accuracy:.1f} %")
+        table.add_row(
+            str(index),
+            str(m.n),
+            f"{m.position_error_cm_median:.2f}",
+            f"{m.position_error_cm_p90:.2f}",
+            f"{m.position_error_cm:.2f}",
+            f"{m.rotation_error_deg:.2f}",
+            f"{100 * m.gripper_accuracy:.1f} %",
+        )
     console.print(table)
 
 
@@ -47,9 +69,13 @@ def evaluate(
     data: Path = typer.Option(..., "--data", help="converted dataset folder"),
     episodes: Split = typer.Option("val", "--episodes", help="val, train (the run's own split) or all"),
     sampler: Optional[Sampler] = typer.Option(None, "--sampler", help="ddpm or ddim (default: the run's, ddim)"),
-    sample_steps: int = typer.Option(None, "--sample-steps", help="denoising steps (default: 10 for ddim, all for ddpm)"),
+    sample_steps: int = typer.Option(
+        None, "--sample-steps", help="denoising steps (default: 10 for ddim, all for ddpm)"
+    ),
     batch_size: int = typer.Option(16, "--batch-size", help="samples per forward pass"),
-    out: Path = typer.Option(None, "--out", help="folder for evaluation.json and trajectories.png (default: POLICY/eval)"),
+    out: Path = typer.Option(
+        None, "--out", help="folder for evaluation.json and trajectories.png (default: POLICY/eval)"
+    ),
     seed: int = typer.Option(0, "--seed", help="seed of the sampling noise"),
     device: str = typer.Option(None, "--device", help="cpu or cuda (default: cuda when available)"),
 ) -> None:

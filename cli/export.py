@@ -17,12 +17,16 @@ app = typer.Typer(help="Export a converted dataset's training samples for other 
 def webdataset(
     out: Path = typer.Argument(..., help="converted dataset folder"),
     wds: Path = typer.Argument(..., help="export folder to create (or complete, after an interruption)"),
-    kind: Literal["pretrain", "policy"] = typer.Option(..., "--for", help="pretrain (frame windows) or policy (keypose samples)"),
+    kind: Literal["pretrain", "policy"] = typer.Option(
+        ..., "--for", help="pretrain (frame windows) or policy (keypose samples)"
+    ),
     preset: PresetName = typer.Option("tiny", "--preset", help="the trainer's preset: tiny, rlbench, calvin or aloha"),
     config: Path = typer.Option(None, "--config", help="the trainer's YAML/JSON config file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="the trainer's dotted overrides, e.g. --set model.window=2"),
     cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (as the trainer's --cameras)"),
-    latents: Path = typer.Option(None, "--latents", help="policy: pretraining run whose motion-latent codes go into the samples"),
+    latents: Path = typer.Option(
+        None, "--latents", help="policy: pretraining run whose motion-latent codes go into the samples"
+    ),
     no_latents: bool = typer.Option(False, "--no-latents", help="policy: samples without motion-latent codes"),
     shard_size: str = typer.Option("1GB", "--shard-size", help="target shard size, e.g. 1GB, 200MB, 512MiB"),
     workers: int = typer.Option(0, "--workers", help="processes writing shards in parallel (0: this one)"),
@@ -32,8 +36,8 @@ def webdataset(
     geomola export webdataset out/calvin wds/calvin --for policy --preset calvin --shard-size 1GB"""
     import geomola
     from geomola.data.wds_export import export_training_samples, parse_bytes
-    from geomola.runs.config import load_config, parse_override
     from geomola.errors import ConfigError
+    from geomola.runs.config import load_config, parse_override
     from geomola.runs.progress import Progress
     from geomola.runs.sample_spec import KINDS, export_sets
 
@@ -51,16 +55,34 @@ def webdataset(
     total = len(train) + (len(val) if val is not None else 0)
     options = {"preset": preset, "sampler": spec}
     with Progress(total, f"export {kind}") as bar:
-        index = export_training_samples(ds, wds, kind, {"train": train, "val": val}, shard_bytes, options=options,
-                                        seed=seed, workers=workers, progress=bar.advance)
+        index = export_training_samples(
+            ds,
+            wds,
+            kind,
+            {"train": train, "val": val},
+            shard_bytes,
+            options=options,
+            seed=seed,
+            workers=workers,
+            progress=bar.advance,
+        )
     for split, info in index["splits"].items():
         size = sum(s["bytes"] for s in info["shards"]) / 1e6
         console.print(f"{split}: {info['samples']} samples in {len(info['shards'])} shards ({size:.1f} MB)")
     console.print(f"wrote {wds} (train with --data {wds})")
 
 
-def _scene_file(out: Path, file: Path | None, episode: int, frame: int, fmt: str, cameras: str | None,
-                max_points: int | None, voxel: float | None, clean: bool) -> None:
+def _scene_file(
+    out: Path,
+    file: Path | None,
+    episode: int,
+    frame: int,
+    fmt: str,
+    cameras: str | None,
+    max_points: int | None,
+    voxel: float | None,
+    clean: bool,
+) -> None:
     """Shared body of `export ply` and `export glb`: one frame's points, frusta and end-effector path."""
     import geomola
     from geomola.cli.view import check_episode
@@ -70,8 +92,16 @@ def _scene_file(out: Path, file: Path | None, episode: int, frame: int, fmt: str
     ds = geomola.open_dataset(out)
     check_episode(ds, episode)
     path = file or Path(out) / "views" / f"episode_{episode}_frame_{frame}.{fmt}"
-    export_scene(ds, episode, frame, path, fmt, cameras=parse_list(cameras) or None, max_points=max_points,
-                 point_filter=make_point_filter(voxel, clean))
+    export_scene(
+        ds,
+        episode,
+        frame,
+        path,
+        fmt,
+        cameras=parse_list(cameras) or None,
+        max_points=max_points,
+        point_filter=make_point_filter(voxel, clean),
+    )
     console.print(f"wrote {path}")
 
 
@@ -90,8 +120,10 @@ def _scene_command(fmt: str):
     ) -> None:
         _scene_file(out, file, episode, frame, fmt, cameras, max_points, voxel, clean)
 
-    command.__doc__ = (f"One frame's coloured scene points, camera frusta and end-effector path as {fmt.upper()} "
-                       f"(any 3D viewer). Example: geomola export {fmt} out/rlbench --episode 0 --frame 10")
+    command.__doc__ = (
+        f"One frame's coloured scene points, camera frusta and end-effector path as {fmt.upper()} "
+        f"(any 3D viewer). Example: geomola export {fmt} out/rlbench --episode 0 --frame 10"
+    )
     return command
 
 

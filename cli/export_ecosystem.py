@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Literal
 
 import typer
+
 from geomola.cli.console import console
 from geomola.cli.options import parse_list
 
@@ -13,8 +14,14 @@ from geomola.cli.options import parse_list
 def export_lerobot_cmd(
     out: Path = typer.Argument(..., exists=True, file_okay=False, help="converted dataset folder"),
     dest: Path = typer.Argument(..., help="LeRobotDataset v3.0 folder to create"),
-    video: Literal["lossless", "h264", "av1"] = typer.Option("lossless", "--video", help="lossless (libx264rgb: RGB converts back bit for bit), h264 or av1 (lossy, smaller; LeRobot's own default is av1)"),
-    episodes_per_file: int = typer.Option(100, "--episodes-per-file", help="episodes per data parquet and per mp4 file"),
+    video: Literal["lossless", "h264", "av1"] = typer.Option(
+        "lossless",
+        "--video",
+        help="lossless (libx264rgb: RGB converts back bit for bit), h264 or av1 (lossy, smaller; LeRobot's own default is av1)",
+    ),
+    episodes_per_file: int = typer.Option(
+        100, "--episodes-per-file", help="episodes per data parquet and per mp4 file"
+    ),
 ) -> None:
     """Write a LeRobotDataset v3.0 (parquet frames, mp4 per camera, meta/info.json, stats, tasks, episodes)
     with pointmaps and per-frame cameras as extra features. Example: geomola export lerobot out/transfer lerobot/transfer"""
@@ -25,14 +32,23 @@ def export_lerobot_cmd(
     total = len(geomola.open_dataset(out))
     with Progress(total, "export lerobot") as bar:
         info = export_lerobot(out, dest, codec=video, episodes_per_file=episodes_per_file, progress=bar.advance)
-    console.print(f"wrote {dest}: LeRobotDataset {info['codebase_version']}, {info['total_episodes']} episodes, "
-                  f"{info['total_frames']} frames, {info['total_tasks']} tasks, video {video}")
+    console.print(
+        f"wrote {dest}: LeRobotDataset {info['codebase_version']}, {info['total_episodes']} episodes, "
+        f"{info['total_frames']} frames, {info['total_tasks']} tasks, video {video}"
+    )
 
 
 def export_3dda_cmd(
-    out: Path = typer.Argument(..., exists=True, file_okay=False, help="converted dataset folder (one arm, cameras of one size, all with depth)"),
+    out: Path = typer.Argument(
+        ...,
+        exists=True,
+        file_okay=False,
+        help="converted dataset folder (one arm, cameras of one size, all with depth)",
+    ),
     dest: Path = typer.Argument(..., help="folder to create: DEST/TASK+VARIATION/epN.dat"),
-    cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names in 3D Diffuser Actor's order; default: all"),
+    cameras: str = typer.Option(
+        None, "--cameras", help="comma-separated camera names in 3D Diffuser Actor's order; default: all"
+    ),
 ) -> None:
     """Write 3D Diffuser Actor's packaged .dat episodes (keyframe observations). Example:
     geomola export 3dda out/open_drawer 3dda/train  (then train 3D Diffuser Actor with --dataset 3dda/train)"""
@@ -43,8 +59,10 @@ def export_3dda_cmd(
     total = len(geomola.open_dataset(out))
     with Progress(total, "export 3dda") as bar:
         counts = export_3dda(out, dest, cameras=parse_list(cameras) or None, progress=bar.advance)
-    console.print(f"wrote {dest}: {sum(counts.values())} episodes in {len(counts)} task+variation folders "
-                  f"({', '.join(sorted(counts))}); instruction texts in instructions.json")
+    console.print(
+        f"wrote {dest}: {sum(counts.values())} episodes in {len(counts)} task+variation folders "
+        f"({', '.join(sorted(counts))}); instruction texts in instructions.json"
+    )
 
 
 def register(app: typer.Typer) -> None:

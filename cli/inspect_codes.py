@@ -24,29 +24,50 @@ def _tuple_text(codes: list[int]) -> str:
 def print_report(report) -> None:
     """Rich tables of an InspectReport: usage per position, top tuples, task information, code -> motion."""
     cb = report.codebook
-    console.print(f"[bold]{report.dataset.path}[/] ({report.dataset.source}), {report.episodes} episodes "
-                  f"({len(report.episode_indices)}), {cb.num_frames} frames; run {report.run.path} "
-                  f"step {report.run.checkpoint_step}, codebook {report.run.num_codes} x {report.run.positions} positions")
+    console.print(
+        f"[bold]{report.dataset.path}[/] ({report.dataset.source}), {report.episodes} episodes "
+        f"({len(report.episode_indices)}), {cb.num_frames} frames; run {report.run.path} "
+        f"step {report.run.checkpoint_step}, codebook {report.run.num_codes} x {report.run.positions} positions"
+    )
     usage = Table(title="code usage per position")
     for col in ("position", "perplexity", "utilisation", "dead codes", "most used (frames)"):
         usage.add_column(col, justify="left" if col == "most used (frames)" else "right")
     for p in cb.positions:
         top = sorted(range(len(p.counts)), key=lambda k: -p.counts[k])[:3]
-        usage.add_row(str(p.position), f"{p.perplexity:.1f} / {report.run.num_codes}", f"{100 * p.utilisation:.0f} %",
-                      str(len(p.dead_codes)), ", ".join(f"{k} ({p.counts[k]})" for k in top if p.counts[k]))
+        usage.add_row(
+            str(p.position),
+            f"{p.perplexity:.1f} / {report.run.num_codes}",
+            f"{100 * p.utilisation:.0f} %",
+            str(len(p.dead_codes)),
+            ", ".join(f"{k} ({p.counts[k]})" for k in top if p.counts[k]),
+        )
     console.print(usage)
 
     motion = {tuple(c.codes): c for c in report.motion.tuples.codes}
     tuples = Table(title=f"top code tuples ({cb.distinct_tuples} distinct)")
-    for col in ("tuple", "frames", "share", "cumulative", "consistency", "random", "motion over next "
-                f"{report.motion.horizon} frames"):
-        tuples.add_column(col, justify="left" if col in ("tuple",) or col.startswith("motion") else "right",
-                          no_wrap=col == "tuple")
+    for col in (
+        "tuple",
+        "frames",
+        "share",
+        "cumulative",
+        "consistency",
+        "random",
+        f"motion over next {report.motion.horizon} frames",
+    ):
+        tuples.add_column(
+            col, justify="left" if col in ("tuple",) or col.startswith("motion") else "right", no_wrap=col == "tuple"
+        )
     for t in cb.top_tuples:
         m = motion.get(tuple(t.codes))
-        tuples.add_row(_tuple_text(t.codes), str(t.count), f"{100 * t.fraction:.1f} %", f"{100 * t.cumulative:.1f} %",
-                       _fmt(m.consistency if m else None), _fmt(m.consistency_random if m else None),
-                       m.description if m else "")
+        tuples.add_row(
+            _tuple_text(t.codes),
+            str(t.count),
+            f"{100 * t.fraction:.1f} %",
+            f"{100 * t.cumulative:.1f} %",
+            _fmt(m.consistency if m else None),
+            _fmt(m.consistency_random if m else None),
+            m.description if m else "",
+        )
     console.print(tuples)
 
     info = Table(title="task information (NMI, arithmetic normalisation; chance = permuted tasks)")
@@ -58,28 +79,51 @@ def print_report(report) -> None:
 
     per_code = Table(title="code -> end-effector motion (per position)")
     for col in ("position", "code", "frames", "consistency", "random", "mean translation (cm)", "motion"):
-        per_code.add_column(col, justify="left" if col in ("motion", "mean translation (cm)") else "right",
-                            no_wrap=col == "mean translation (cm)")
+        per_code.add_column(
+            col,
+            justify="left" if col in ("motion", "mean translation (cm)") else "right",
+            no_wrap=col == "mean translation (cm)",
+        )
     for lab in report.motion.positions:
         for c in lab.codes:
             d = c.translation_mean[0]
-            per_code.add_row(lab.labeling.split()[-1], str(c.codes[0]), str(c.count), _fmt(c.consistency),
-                             _fmt(c.consistency_random), " ".join(f"{100 * v:+.1f}" for v in d), c.description)
+            per_code.add_row(
+                lab.labeling.split()[-1],
+                str(c.codes[0]),
+                str(c.count),
+                _fmt(c.consistency),
+                _fmt(c.consistency_random),
+                " ".join(f"{100 * v:+.1f}" for v in d),
+                c.description,
+            )
     console.print(per_code)
-    summary = ", ".join(f"{lab.labeling} {_fmt(lab.consistency)} (random {_fmt(lab.consistency_random)})"
-                        for lab in report.motion.positions)
-    console.print(f"consistency: {summary}; top tuples {_fmt(report.motion.tuples.consistency)} "
-                  f"(random {_fmt(report.motion.tuples.consistency_random)})")
+    summary = ", ".join(
+        f"{lab.labeling} {_fmt(lab.consistency)} (random {_fmt(lab.consistency_random)})"
+        for lab in report.motion.positions
+    )
+    console.print(
+        f"consistency: {summary}; top tuples {_fmt(report.motion.tuples.consistency)} "
+        f"(random {_fmt(report.motion.tuples.consistency_random)})"
+    )
     if report.transfer is not None:
         tr = report.transfer
-        moved = ("no point moved more than the threshold" if tr.mean_displacement is None else
-                 "(" + ", ".join(f"{100 * v:+.1f}" for v in tr.mean_displacement) + f") cm: {tr.description}")
-        console.print(f"transfer [{_tuple_text(tr.codes)}] on {len(tr.scenes)} scenes, mean displacement of the points "
-                      f"moving more than {100 * tr.move_threshold_m:.0f} cm {moved} -> {tr.png}")
+        moved = (
+            "no point moved more than the threshold"
+            if tr.mean_displacement is None
+            else "(" + ", ".join(f"{100 * v:+.1f}" for v in tr.mean_displacement) + f") cm: {tr.description}"
+        )
+        console.print(
+            f"transfer [{_tuple_text(tr.codes)}] on {len(tr.scenes)} scenes, mean displacement of the points "
+            f"moving more than {100 * tr.move_threshold_m:.0f} cm {moved} -> {tr.png}"
+        )
         for s in tr.scenes:
-            mean = "-" if s.mean_displacement is None else " ".join(f"{100 * v:+.1f}" for v in s.mean_displacement) + " cm"
-            console.print(f"  ep {s.episode} t={s.frame} ({s.task}), own codes [{_tuple_text(s.encoded_codes)}]: "
-                          f"moving {_fmt(s.moving_fraction and 100 * s.moving_fraction, '.1f')} %, mean {mean}")
+            mean = (
+                "-" if s.mean_displacement is None else " ".join(f"{100 * v:+.1f}" for v in s.mean_displacement) + " cm"
+            )
+            console.print(
+                f"  ep {s.episode} t={s.frame} ({s.task}), own codes [{_tuple_text(s.encoded_codes)}]: "
+                f"moving {_fmt(s.moving_fraction and 100 * s.moving_fraction, '.1f')} %, mean {mean}"
+            )
     for p in report.plots:
         console.print(f"plot {p}")
 
@@ -90,7 +134,9 @@ def inspect_codes(
     episodes: Split = typer.Option("all", "--episodes", help="all | train | val (the run's own seeded split)"),
     json_file: Path = typer.Option(None, "--json", help="write the JSON report (schemas/inspect_report.schema.json)"),
     plots: Path = typer.Option(None, "--plots", help="folder for PNG plots"),
-    transfer: str = typer.Option(None, "--transfer", help="a code tuple, e.g. 1,1,5,7: predict its future on --scenes scenes"),
+    transfer: str = typer.Option(
+        None, "--transfer", help="a code tuple, e.g. 1,1,5,7: predict its future on --scenes scenes"
+    ),
     scenes: int = typer.Option(4, "--scenes", help="number of scenes for --transfer"),
     batch_size: int = typer.Option(32, "--batch-size", help="frames per encoding batch"),
     workers: int = typer.Option(0, "--workers", help="data-loading worker processes"),
@@ -105,11 +151,25 @@ def inspect_codes(
         raise ConfigError(f"--episodes must be all, train or val, got {episodes!r}")
     if scenes < 1:
         raise ConfigError(f"--scenes must be >= 1, got {scenes}")
-    result = run_inspection(data, latents, episodes, json_path=json_file, plots_dir=plots, transfer=transfer,
-                            scenes=scenes, batch_size=batch_size, num_workers=workers, top_k=top, seed=seed,
-                            show_progress=True)
-    origin = (f"encoded {result.encoded_now} frames in {result.encode_seconds:.1f} s" if result.encoded_now
-              else "assignments read back from the run folder")
+    result = run_inspection(
+        data,
+        latents,
+        episodes,
+        json_path=json_file,
+        plots_dir=plots,
+        transfer=transfer,
+        scenes=scenes,
+        batch_size=batch_size,
+        num_workers=workers,
+        top_k=top,
+        seed=seed,
+        show_progress=True,
+    )
+    origin = (
+        f"encoded {result.encoded_now} frames in {result.encode_seconds:.1f} s"
+        if result.encoded_now
+        else "assignments read back from the run folder"
+    )
     console.print(f"{origin}: {result.report.run.assignments}")
     print_report(result.report)
     if json_file is not None:

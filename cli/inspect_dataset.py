@@ -6,10 +6,9 @@ import json
 from pathlib import Path
 
 import typer
-
-from geomola.cli.console import console
 from rich.table import Table
 
+from geomola.cli.console import console
 
 
 def info(
@@ -24,7 +23,9 @@ def info(
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
-    cams = ", ".join(f"{c['name']} {c['height']}x{c['width']}{'' if c['depth'] else ' (rgb only)'}" for c in summary["cameras"])
+    cams = ", ".join(
+        f"{c['name']} {c['height']}x{c['width']}{'' if c['depth'] else ' (rgb only)'}" for c in summary["cameras"]
+    )
     console.print(
         f"[bold]{summary['path']}[/]  source {summary['source']}, {summary['episodes']} episodes, {summary['frames']} frames "
         f"at {summary['fps']:g} fps, {summary['n_arms']} arm(s), cameras {cams}, keyposes {summary['keypose_method']['name']}, "
@@ -34,7 +35,9 @@ def info(
     for col in ("task", "episodes", "frames", "keyposes/ep", "instructions"):
         table.add_column(col, justify="right" if col in ("episodes", "frames", "keyposes/ep") else "left")
     for name, t in summary["tasks"].items():
-        instr = "; ".join(t["instructions"][:3]) + (f" (+{len(t['instructions']) - 3})" if len(t["instructions"]) > 3 else "")
+        instr = "; ".join(t["instructions"][:3]) + (
+            f" (+{len(t['instructions']) - 3})" if len(t["instructions"]) > 3 else ""
+        )
         table.add_row(name, str(t["episodes"]), str(t["frames"]), f"{t['keyposes_per_episode']:.1f}", instr)
     console.print(table)
     for s in summary["skipped"]:

@@ -13,7 +13,9 @@ from geomola.cli.console import console
 def plot(
     run: Path = typer.Argument(..., help="run folder (pretrain or policy), or one metrics.jsonl"),
     out: Path = typer.Option(None, "--out", help="folder for the PNGs (default: RUN/plots)"),
-    log: Literal["tensorboard"] = typer.Option(None, "--log", help="tensorboard: also write TensorBoard event files beside each metrics.jsonl"),
+    log: Literal["tensorboard"] = typer.Option(
+        None, "--log", help="tensorboard: also write TensorBoard event files beside each metrics.jsonl"
+    ),
 ) -> None:
     """Draw losses per branch, learning rate, codebook perplexity, utilisation and dead codes per step.
     Example: geomola plot runs/pretrain --log tensorboard"""

@@ -28,7 +28,9 @@ def record_aloha_sim(
     seed: Annotated[int, typer.Option(help="seed of the first episode's object poses")] = 0,
     camera: Annotated[str, typer.Option(help="MuJoCo camera to render")] = "top",
     size: Annotated[str, typer.Option(help="image size HxW")] = "240x320",
-    fps: Annotated[int, typer.Option(help="recorded frame rate; divides the 50 Hz control rate (25 = every 2nd step)")] = 25,
+    fps: Annotated[
+        int, typer.Option(help="recorded frame rate; divides the 50 Hz control rate (25 = every 2nd step)")
+    ] = 25,
     keep_failures: Annotated[bool, typer.Option(help="also write episodes that did not reach reward 4")] = False,
 ) -> None:
     """Record scripted bimanual demonstrations of a gym-aloha end-effector task and print the success rate."""

@@ -37,9 +37,13 @@ def summary_table(summary, title: str | None = None) -> Table:
 def add_summary_row(table: Table, summary, name: str | None = None) -> None:
     """Append one summary's row to a table made by `summary_table`."""
     n = max(1, len(summary.episodes))
-    table.add_row(name or summary.policy, f"{100 * summary.success_rate:.0f} %",
-                  *(str(v) for v in summary.stages.values()), f"{100 * summary.at_least(2):.0f} %",
-                  f"{summary.seconds / n:.1f}")
+    table.add_row(
+        name or summary.policy,
+        f"{100 * summary.success_rate:.0f} %",
+        *(str(v) for v in summary.stages.values()),
+        f"{100 * summary.at_least(2):.0f} %",
+        f"{summary.seconds / n:.1f}",
+    )
 
 
 @app.command("aloha-sim")
@@ -47,7 +51,9 @@ def rollout_aloha_sim(
     policy: Annotated[Path, typer.Option("--policy", help="policy run folder (geomola train-policy --out)")],
     task: Annotated[SimTask, typer.Option(help="transfer-cube or insertion")] = "transfer-cube",
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 10,
-    seed: Annotated[int, typer.Option(help="seed of the first episode; keep it away from the recorded demos' seeds")] = 100_000,
+    seed: Annotated[
+        int, typer.Option(help="seed of the first episode; keep it away from the recorded demos' seeds")
+    ] = 100_000,
     max_steps: Annotated[int, typer.Option(help="control steps (50 Hz) per episode")] = 600,
     camera: Annotated[str, typer.Option(help="camera to render (default: the policy's)")] = None,
     size: Annotated[str, typer.Option(help="render size HxW (default: the policy's training camera size)")] = None,
@@ -56,8 +62,13 @@ def rollout_aloha_sim(
     json_path: Annotated[Path, typer.Option("--json", help="JSON report (default POLICY/rollout-TASK.json)")] = None,
     sampler: Annotated[Optional[Sampler], typer.Option(help="ddpm or ddim (default: the run's)")] = None,
     sample_steps: Annotated[int, typer.Option(help="denoising steps per action (default: the run's)")] = None,
-    gripper_threshold: Annotated[float, typer.Option(help="predicted gripper above it is commanded open, else closed")] = 0.5,
-    settle_steps: Annotated[int, typer.Option(help="control steps to wait, at most, for the arms to arrive at each predicted pose (0: none)")] = 40,
+    gripper_threshold: Annotated[
+        float, typer.Option(help="predicted gripper above it is commanded open, else closed")
+    ] = 0.5,
+    settle_steps: Annotated[
+        int,
+        typer.Option(help="control steps to wait, at most, for the arms to arrive at each predicted pose (0: none)"),
+    ] = 40,
     threads: Annotated[int, typer.Option(help="torch CPU threads")] = 1,
 ) -> None:
     """Roll a policy out in closed loop; print success and reward stages (0-4). Example:
@@ -74,9 +85,15 @@ def rollout_aloha_sim(
         settings["camera"] = camera
     if size is not None:
         settings["height"], settings["width"] = parse_size(size, "--size")
-    with Progress(TextColumn("[bold]rollout {task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("ok {task.fields[ok]}"), TimeRemainingColumn(), console=console,
-                  disable=not console.is_terminal) as progress:
+    with Progress(
+        TextColumn("[bold]rollout {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("ok {task.fields[ok]}"),
+        TimeRemainingColumn(),
+        console=console,
+        disable=not console.is_terminal,
+    ) as progress:
         bar = progress.add_task(task, total=episodes, ok=0)
         n_ok = 0
 
@@ -85,9 +102,19 @@ def rollout_aloha_sim(
             n_ok += int(outcome.success)
             progress.update(bar, advance=1, ok=n_ok)
 
-        summary = rollout(pol, task=task, episodes=episodes, seed=seed, max_steps=max_steps, video_dir=video,
-                          video_format=video_format, policy_name=str(policy), on_episode=tick,
-                          execution=execution, **settings)
+        summary = rollout(
+            pol,
+            task=task,
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            video_dir=video,
+            video_format=video_format,
+            policy_name=str(policy),
+            on_episode=tick,
+            execution=execution,
+            **settings,
+        )
     console.print(summary_table(summary))
     out = summary.save(json_path or Path(policy) / f"rollout-{task}.json")
     console.print(f"report: {out}" + (f"; videos: {video}" if video else ""))

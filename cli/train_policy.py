@@ -12,14 +12,28 @@ from geomola.cli.options import PresetName, parse_list
 
 
 def train_policy(
-    data: str = typer.Option(..., "--data", help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)"),
+    data: str = typer.Option(
+        ...,
+        "--data",
+        help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)",
+    ),
     out: Path = typer.Option(..., "--out", help="policy run folder to create (or resume)"),
     latents: Path = typer.Option(None, "--latents", help="pretraining run folder (frozen encoder + codebook)"),
-    no_latents: bool = typer.Option(False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"),
+    no_latents: bool = typer.Option(
+        False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"
+    ),
     preset: PresetName = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
-    backbone: Optional[Literal["cnn", "clip-rn50"]] = typer.Option(None, "--backbone", help="cnn (from scratch, default) or clip-rn50 (frozen)"),
-    backbone_weights: Path = typer.Option(None, "--backbone-weights", help="local CLIP ResNet-50 weights (OpenAI CLIP .pt, a state dict, safetensors, or a 3D Diffuser Actor checkpoint) with --backbone clip-rn50"),
-    cameras: str = typer.Option(None, "--cameras", help="comma-separated camera names (default: the dataset's first ones)"),
+    backbone: Optional[Literal["cnn", "clip-rn50"]] = typer.Option(
+        None, "--backbone", help="cnn (from scratch, default) or clip-rn50 (frozen)"
+    ),
+    backbone_weights: Path = typer.Option(
+        None,
+        "--backbone-weights",
+        help="local CLIP ResNet-50 weights (OpenAI CLIP .pt, a state dict, safetensors, or a 3D Diffuser Actor checkpoint) with --backbone clip-rn50",
+    ),
+    cameras: str = typer.Option(
+        None, "--cameras", help="comma-separated camera names (default: the dataset's first ones)"
+    ),
     steps: int = typer.Option(None, "--steps", help="optimiser steps (instead of the preset's epochs)"),
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.embedding_dim=96"),
@@ -32,9 +46,13 @@ def train_policy(
     from geomola.train.policy import run_train_policy
 
     values = dict(parse_override(o) for o in overrides)
-    flags = {"model.no_latents": True if no_latents else None, "model.backbone": backbone,
-             "model.backbone_weights": None if backbone_weights is None else str(backbone_weights.resolve()),
-             "model.cameras": parse_list(cameras) or None, "train.steps": steps}
+    flags = {
+        "model.no_latents": True if no_latents else None,
+        "model.backbone": backbone,
+        "model.backbone_weights": None if backbone_weights is None else str(backbone_weights.resolve()),
+        "model.cameras": parse_list(cameras) or None,
+        "train.steps": steps,
+    }
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:
         values["train.epochs"] = None
@@ -43,8 +61,10 @@ def train_policy(
         result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown
     val = result.get("val") or {}
-    console.print(f"policy trained to step {result['step']} -> {out}"
-                  + (f"; validation loss {val['loss']:.4f}" if "loss" in val else ""))
+    console.print(
+        f"policy trained to step {result['step']} -> {out}"
+        + (f"; validation loss {val['loss']:.4f}" if "loss" in val else "")
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -21,9 +21,13 @@ def view(
     out: Path = typer.Argument(..., help="converted dataset folder"),
     episode: int = typer.Option(0, "--episode", "-e", help="episode index"),
     rrd: Path = typer.Option(None, "--rrd", help="recording to write (default: OUT/views/episode_K.rrd)"),
-    policy: Path = typer.Option(None, "--policy", help="policy run: add its predicted next keyposes beside the true ones"),
+    policy: Path = typer.Option(
+        None, "--policy", help="policy run: add its predicted next keyposes beside the true ones"
+    ),
     latents: Path = typer.Option(None, "--latents", help="pretraining run: add the motion-latent code tuple per frame"),
-    cameras: str = typer.Option(None, "--cameras", help="comma-separated cameras whose points are drawn (default: all with depth)"),
+    cameras: str = typer.Option(
+        None, "--cameras", help="comma-separated cameras whose points are drawn (default: all with depth)"
+    ),
     max_points: int = typer.Option(None, "--max-points", min=1, help="at most this many points per camera and frame"),
     every: int = typer.Option(1, "--every", min=1, help="log every k-th frame only (keyposes are always kept)"),
     voxel: float = typer.Option(None, "--voxel", min=0.0, help="voxel downsampling edge in metres (open3d)"),
@@ -52,11 +56,23 @@ def view(
         codes = assignments(load_run(latents, device=device), ds, [episode], show_progress=False)[0][episode]
     path = rrd or Path(out) / "views" / f"episode_{episode}.rrd"
     with Progress(len(recorded_frames(ds.episode(episode), every, predictions)), "recording") as bar:
-        write_recording(ds, episode, path, cameras=parse_list(cameras) or None, max_points=max_points, every=every,
-                        point_filter=point_filter, predictions=predictions, codes=codes, progress=bar.advance)
+        write_recording(
+            ds,
+            episode,
+            path,
+            cameras=parse_list(cameras) or None,
+            max_points=max_points,
+            every=every,
+            point_filter=point_filter,
+            predictions=predictions,
+            codes=codes,
+            progress=bar.advance,
+        )
     for p in predictions:
-        console.print(f"t={p.frame} -> key t={p.target_frame}: predicted keypose off by "
-                      + ", ".join(f"{e:.0f} mm" for e in p.error_mm))
+        console.print(
+            f"t={p.frame} -> key t={p.target_frame}: predicted keypose off by "
+            + ", ".join(f"{e:.0f} mm" for e in p.error_mm)
+        )
     console.print(f"wrote {path} (open with: rerun {path})")
     if spawn:
         spawn_viewer(path)

@@ -28,8 +28,15 @@ from typing import Any
 
 from geomola.errors import ConfigError
 
-STAGE_DIRS = {"record": "raw", "convert": "data", "pretrain": "pretrain", "policy": "policy",
-              "inspect": "inspect", "evaluate": "eval", "rollout": "rollout"}
+STAGE_DIRS = {
+    "record": "raw",
+    "convert": "data",
+    "pretrain": "pretrain",
+    "policy": "policy",
+    "inspect": "inspect",
+    "evaluate": "eval",
+    "rollout": "rollout",
+}
 SUMMARY = "summary.json"
 
 
@@ -50,10 +57,29 @@ class DemoScale:
     eval_steps: int = 5
 
 
-QUICK = DemoScale(episodes=3, size=(64, 64), vae_steps=4, latent_steps=4, policy_steps=6,
-                  rollout_episodes=1, rollout_max_steps=60, batch_size=2, calib_frames=16, eval_windows=2, eval_steps=2)
-FULL = DemoScale(episodes=8, size=(64, 64), vae_steps=60, latent_steps=80, policy_steps=400,
-                 rollout_episodes=3, rollout_max_steps=400, calib_frames=128)
+QUICK = DemoScale(
+    episodes=3,
+    size=(64, 64),
+    vae_steps=4,
+    latent_steps=4,
+    policy_steps=6,
+    rollout_episodes=1,
+    rollout_max_steps=60,
+    batch_size=2,
+    calib_frames=16,
+    eval_windows=2,
+    eval_steps=2,
+)
+FULL = DemoScale(
+    episodes=8,
+    size=(64, 64),
+    vae_steps=60,
+    latent_steps=80,
+    policy_steps=400,
+    rollout_episodes=3,
+    rollout_max_steps=400,
+    calib_frames=128,
+)
 
 
 @dataclass
@@ -118,13 +144,25 @@ def stage_record(out: Path, scale: DemoScale, seed: int, log: Log) -> StageResul
 
     raw = raw_folder(out)
     h, w = scale.size
-    summary = record(raw, task="transfer-cube", episodes=scale.episodes, seed=seed, height=h, width=w, fps=25,
-                     on_episode=lambda r: log(f"  episode seed {r.seed}: best reward {r.max_reward}"))
+    summary = record(
+        raw,
+        task="transfer-cube",
+        episodes=scale.episodes,
+        seed=seed,
+        height=h,
+        width=w,
+        fps=25,
+        on_episode=lambda r: log(f"  episode seed {r.seed}: best reward {r.max_reward}"),
+    )
     if len(summary.written) < 2:
         raise ConfigError(f"{raw}: the scripted recorder succeeded on only {len(summary.written)} episodes")
-    return StageResult("record", str(raw), f"scripted success {summary.success_rate:.0%} "
-                       f"({len(summary.written)}/{len(summary.results)} episodes kept)", 0.0,
-                       {"success_rate": summary.success_rate, "written": len(summary.written)})
+    return StageResult(
+        "record",
+        str(raw),
+        f"scripted success {summary.success_rate:.0%} ({len(summary.written)}/{len(summary.results)} episodes kept)",
+        0.0,
+        {"success_rate": summary.success_rate, "written": len(summary.written)},
+    )
 
 
 def stage_convert(out: Path, log: Log, show_progress: bool) -> StageResult:
@@ -134,9 +172,13 @@ def stage_convert(out: Path, log: Log, show_progress: bool) -> StageResult:
 
     raw, data = raw_folder(out), out / STAGE_DIRS["convert"]
     manifest = convert(AlohaSource(), raw, data, ConvertOptions(show_progress=show_progress))
-    return StageResult("convert", str(data), f"{manifest.num_episodes} episodes, {manifest.num_frames} frames "
-                       f"at {manifest.fps:g} fps", 0.0,
-                       {"episodes": manifest.num_episodes, "frames": manifest.num_frames})
+    return StageResult(
+        "convert",
+        str(data),
+        f"{manifest.num_episodes} episodes, {manifest.num_frames} frames at {manifest.fps:g} fps",
+        0.0,
+        {"episodes": manifest.num_episodes, "frames": manifest.num_frames},
+    )
 
 
 def stage_pretrain(out: Path, scale: DemoScale, log: Log) -> StageResult:
@@ -145,14 +187,23 @@ def stage_pretrain(out: Path, scale: DemoScale, log: Log) -> StageResult:
     from geomola.train.pretrain import run_pretrain
 
     data, run = out / STAGE_DIRS["convert"], out / STAGE_DIRS["pretrain"]
-    cfg = load_config("pretrain/tiny", None, {
-        "train.steps": scale.latent_steps, "train.epochs": None, "train.ckpt_every": scale.latent_steps,
-        "vae_train.steps": scale.vae_steps, "vae_train.ckpt_every": scale.vae_steps,
-        "options.rgb_vae_steps": scale.vae_steps,
-        "train.batch_size": scale.batch_size, "vae_train.batch_size": scale.batch_size,
-        "options.calib_frames": scale.calib_frames, "options.eval_windows": scale.eval_windows,
-        "options.eval_steps": scale.eval_steps,
-    })
+    cfg = load_config(
+        "pretrain/tiny",
+        None,
+        {
+            "train.steps": scale.latent_steps,
+            "train.epochs": None,
+            "train.ckpt_every": scale.latent_steps,
+            "vae_train.steps": scale.vae_steps,
+            "vae_train.ckpt_every": scale.vae_steps,
+            "options.rgb_vae_steps": scale.vae_steps,
+            "train.batch_size": scale.batch_size,
+            "vae_train.batch_size": scale.batch_size,
+            "options.calib_frames": scale.calib_frames,
+            "options.eval_windows": scale.eval_windows,
+            "options.eval_steps": scale.eval_steps,
+        },
+    )
     report = run_pretrain(cfg, data, run, log=log)
     vae = json.loads((run / "vae" / "metrics.json").read_text())
     pm = vae["pointmap"]["val"]["median_mm"]
@@ -166,9 +217,16 @@ def stage_policy(out: Path, scale: DemoScale, log: Log) -> StageResult:
     from geomola.train.policy import run_train_policy
 
     data, run, pol = out / STAGE_DIRS["convert"], out / STAGE_DIRS["pretrain"], out / STAGE_DIRS["policy"]
-    cfg = load_config("policy/tiny", None, {"train.steps": scale.policy_steps, "train.epochs": None,
-                                            "train.ckpt_every": scale.policy_steps,
-                                            "train.batch_size": scale.batch_size})
+    cfg = load_config(
+        "policy/tiny",
+        None,
+        {
+            "train.steps": scale.policy_steps,
+            "train.epochs": None,
+            "train.ckpt_every": scale.policy_steps,
+            "train.batch_size": scale.batch_size,
+        },
+    )
     result = run_train_policy(cfg, data, pol, latents=run, log=log)
     loss = (result.get("train") or {}).get("loss")
     figure = f"trained {result['step']} steps" + (f", final training loss {loss:.3f}" if loss is not None else "")
@@ -183,8 +241,13 @@ def stage_inspect(out: Path, show_progress: bool) -> StageResult:
     ins = inspect_codes(data, run, json_path=folder / "report.json", plots_dir=folder, show_progress=show_progress)
     positions = ins.report.codebook.positions
     perp = ", ".join(f"{p.perplexity:.1f}" for p in positions)
-    return StageResult("inspect", str(folder), f"code perplexity per position {perp} (of {ins.report.run.num_codes})",
-                       0.0, {"plots": [str(p) for p in ins.plots]})
+    return StageResult(
+        "inspect",
+        str(folder),
+        f"code perplexity per position {perp} (of {ins.report.run.num_codes})",
+        0.0,
+        {"plots": [str(p) for p in ins.plots]},
+    )
 
 
 def stage_evaluate(out: Path, show_progress: bool) -> StageResult:
@@ -200,9 +263,14 @@ def stage_evaluate(out: Path, show_progress: bool) -> StageResult:
     report.save_json(folder / "evaluation.json")
     plot_trajectories(report, folder / "trajectories.png")
     m = report.overall
-    return StageResult("evaluate", str(folder), f"next-keypose position error {m.position_error_cm:.1f} cm, "
-                       f"rotation {m.rotation_error_deg:.1f} deg, gripper {100 * m.gripper_accuracy:.0f} %", 0.0,
-                       asdict(m))
+    return StageResult(
+        "evaluate",
+        str(folder),
+        f"next-keypose position error {m.position_error_cm:.1f} cm, "
+        f"rotation {m.rotation_error_deg:.1f} deg, gripper {100 * m.gripper_accuracy:.0f} %",
+        0.0,
+        asdict(m),
+    )
 
 
 def stage_rollout(out: Path, scale: DemoScale, log: Log) -> StageResult:
@@ -211,14 +279,26 @@ def stage_rollout(out: Path, scale: DemoScale, log: Log) -> StageResult:
 
     pol, folder = out / STAGE_DIRS["policy"], out / STAGE_DIRS["rollout"]
     policy = load_policy(pol)
-    summary = rollout(policy, episodes=scale.rollout_episodes, seed=DEFAULT_SEED, max_steps=scale.rollout_max_steps,
-                      video_dir=folder, video_format="mp4", policy_name=str(pol),
-                      on_episode=lambda e: log(f"  seed {e.seed}: best reward {e.max_reward} in {e.steps} steps"),
-                      **policy_env_settings(policy))
+    summary = rollout(
+        policy,
+        episodes=scale.rollout_episodes,
+        seed=DEFAULT_SEED,
+        max_steps=scale.rollout_max_steps,
+        video_dir=folder,
+        video_format="mp4",
+        policy_name=str(pol),
+        on_episode=lambda e: log(f"  seed {e.seed}: best reward {e.max_reward} in {e.steps} steps"),
+        **policy_env_settings(policy),
+    )
     summary.save(folder / "rollout.json")
     stages = " ".join(f"{k}:{v}" for k, v in summary.stages.items())
-    return StageResult("rollout", str(folder), f"success {summary.success_rate:.0%} of {len(summary.episodes)}, "
-                       f"best reward stages {stages}", 0.0, summary.to_dict())
+    return StageResult(
+        "rollout",
+        str(folder),
+        f"success {summary.success_rate:.0%} of {len(summary.episodes)}, best reward stages {stages}",
+        0.0,
+        summary.to_dict(),
+    )
 
 
 def _jsonable(value: Any) -> Any:
@@ -227,9 +307,16 @@ def _jsonable(value: Any) -> Any:
 
 
 # ----------------------------------------------------------------------------- the chain
-def run_demo(out: str | Path = "geomola-demo", quick: bool = False, seed: int = 0, overwrite: bool = False,
-             log: Log = print, show_progress: bool = True, threads: int = 1,
-             on_stage: Callable[[StageResult], None] | None = None) -> DemoResult:
+def run_demo(
+    out: str | Path = "geomola-demo",
+    quick: bool = False,
+    seed: int = 0,
+    overwrite: bool = False,
+    log: Log = print,
+    show_progress: bool = True,
+    threads: int = 1,
+    on_stage: Callable[[StageResult], None] | None = None,
+) -> DemoResult:
     """Run all seven stages into `out` and write its summary.json (see the module doc).
 
     `threads`: torch CPU threads. 1 by default: on a loaded 2-core machine two OpenMP threads made

@@ -30,10 +30,10 @@ from geomola.geometry import RayCache, matrix_to_quat_xyzw, quat_normalize, quat
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import gripper_stop_keyposes
-
-GRIPPER_OPEN_COMMAND = 0.5  # normalised gripper command above which the gripper counts as open
 from geomola.schemas.calibration import AlohaCalibration, load_calibration, missing_calibration_message
 from geomola.schemas.models import CameraSpec, KeyposeMethod
+
+GRIPPER_OPEN_COMMAND = 0.5  # normalised gripper command above which the gripper counts as open
 
 ALOHA_FPS = 50.0
 GRIPPER_INDEX = (6, 13)
@@ -113,7 +113,9 @@ class AlohaSource:
             raise ConfigError(f"--depth-scale must be positive metres per depth unit, got {depth_scale}")
         if fps is not None and fps <= 0:
             raise ConfigError(f"--fps must be positive, got {fps}")
-        self.calibration_path = None if calibration is None or isinstance(calibration, AlohaCalibration) else Path(calibration)
+        self.calibration_path = (
+            None if calibration is None or isinstance(calibration, AlohaCalibration) else Path(calibration)
+        )
         self.calibration = calibration if isinstance(calibration, AlohaCalibration) else None
         self.cameras = tuple(cameras) if cameras else None
         self.rgb_only = rgb_only
@@ -130,7 +132,9 @@ class AlohaSource:
         """Options recorded in the manifest (the calibration's content too, so a changed file never resumes)."""
         return {
             "calibration": str(self.calibration_path) if self.calibration_path else None,
-            "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True) if self.calibration else None,
+            "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True)
+            if self.calibration
+            else None,
             "cameras": list(self.cameras) if self.cameras else None,
             "rgb_only": self.rgb_only,
             "depth_scale": self.depth_scale,
@@ -154,7 +158,11 @@ class AlohaSource:
             self.instructions_file = default_map  # what the sim recorder writes beside its episodes
         if self.instructions_file is not None:
             self.instruction_map = _load_instruction_map(self.instructions_file)
-        files = [raw] if raw.is_file() else sorted((p for p in raw.rglob("*.hdf5") if p.is_file()), key=lambda p: _natural(p.relative_to(raw)))
+        files = (
+            [raw]
+            if raw.is_file()
+            else sorted((p for p in raw.rglob("*.hdf5") if p.is_file()), key=lambda p: _natural(p.relative_to(raw)))
+        )
         root = raw.parent if raw.is_file() else raw
         items = []
         for f in files:
@@ -196,7 +204,10 @@ class AlohaSource:
             arrays = {"qvel": _low_dim(f, path, "/observations/qvel"), "action": _low_dim(f, path, "/action")}
             for name, arr in arrays.items():
                 if len(arr) != T:
-                    raise InputError(path, f"mismatched lengths: /{'observations/' if name == 'qvel' else ''}{name} has {len(arr)} frames but /observations/qpos has {T}")
+                    raise InputError(
+                        path,
+                        f"mismatched lengths: /{'observations/' if name == 'qvel' else ''}{name} has {len(arr)} frames but /observations/qpos has {T}",
+                    )
             cams, shapes = self._cameras(f, path, T)
             fps = self._fps(f, path)
             ee, ee_from = self._ee_pose(f, path, qpos)
@@ -208,8 +219,16 @@ class AlohaSource:
         gripper = (arrays["action"][:, list(GRIPPER_INDEX)] > GRIPPER_OPEN_COMMAND).astype(np.float32)
         arm_vel = np.stack([arrays["qvel"][:, s] for s in ARM_JOINTS], axis=1)
         ctx = _Context(
-            path=str(path), cameras=cams, image_size=self.image_size, ee_pose=ee, gripper=gripper,
-            gripper_raw=grip_raw, joints=qpos, extras=arrays, fps=fps, shapes=shapes,
+            path=str(path),
+            cameras=cams,
+            image_size=self.image_size,
+            ee_pose=ee,
+            gripper=gripper,
+            gripper_raw=grip_raw,
+            joints=qpos,
+            extras=arrays,
+            fps=fps,
+            shapes=shapes,
         )
         meta = EpisodeMeta(
             source_path=str(path),
@@ -217,7 +236,13 @@ class AlohaSource:
             length=T,
             instructions=self._instructions(item),
             keyposes=gripper_stop_keyposes(gripper, arm_vel, **KEYPOSE_PARAMS),
-            extra={"file": item.info["rel"], "fps": fps, "compressed": any(c.compressed for c in cams.values()), "sim": sim, "ee_pose_from": ee_from},
+            extra={
+                "file": item.info["rel"],
+                "fps": fps,
+                "compressed": any(c.compressed for c in cams.values()),
+                "sim": sim,
+                "ee_pose_from": ee_from,
+            },
         )
         return OpenedEpisode(meta=meta, context=ctx)
 
@@ -238,34 +263,61 @@ class AlohaSource:
         else:
             names = [c for c in present if c in calib.cameras]
             if not names:
-                raise InputError(self.calibration_path, f"calibrates none of the cameras in {path} ({present}); calibrated: {sorted(calib.cameras)}")
+                raise InputError(
+                    self.calibration_path,
+                    f"calibrates none of the cameras in {path} ({present}); calibrated: {sorted(calib.cameras)}",
+                )
         cams, shapes = {}, {}
         for name in names:
             ds = images[name]
             where = f"/observations/images/{name}"
             compressed = ds.ndim == 2
             if not compressed and (ds.ndim != 4 or ds.shape[-1] != 3 or ds.dtype != np.uint8):
-                raise InputError(path, f"{where} is {ds.dtype} {ds.shape}: expected (T, H, W, 3) uint8 RGB or (T, L) uint8 JPEG buffers")
+                raise InputError(
+                    path,
+                    f"{where} is {ds.dtype} {ds.shape}: expected (T, H, W, 3) uint8 RGB or (T, L) uint8 JPEG buffers",
+                )
             if len(ds) != T:
-                raise InputError(path, f"mismatched lengths: {where} has {len(ds)} frames but /observations/qpos has {T}")
-            hw = decode_jpeg_rgb(_read(ds, 0, path, where), f"{path}:{where}[0]").shape[:2] if compressed else tuple(ds.shape[1:3])
+                raise InputError(
+                    path, f"mismatched lengths: {where} has {len(ds)} frames but /observations/qpos has {T}"
+                )
+            hw = (
+                decode_jpeg_rgb(_read(ds, 0, path, where), f"{path}:{where}[0]").shape[:2]
+                if compressed
+                else tuple(ds.shape[1:3])
+            )
             cal = calib.camera(name, self.calibration_path)
             if (cal.height, cal.width) != hw:
-                raise InputError(self.calibration_path, f"camera {name!r} is calibrated at {cal.width}x{cal.height} but {path} records {hw[1]}x{hw[0]}")
+                raise InputError(
+                    self.calibration_path,
+                    f"camera {name!r} is calibrated at {cal.width}x{cal.height} but {path} records {hw[1]}x{hw[0]}",
+                )
             depth, depth_compressed, scale = self._depth(f, path, name, T, hw, cal.depth_scale)
-            cams[name] = _Camera(rgb=where, compressed=compressed, depth=depth, depth_compressed=depth_compressed,
-                                 depth_scale=scale, K=cal.intrinsics(), c2w=cal.camera_to_world())
+            cams[name] = _Camera(
+                rgb=where,
+                compressed=compressed,
+                depth=depth,
+                depth_compressed=depth_compressed,
+                depth_scale=scale,
+                K=cal.intrinsics(),
+                c2w=cal.camera_to_world(),
+            )
             shapes[name] = hw
         self._check_layout(path, cams, shapes)
         return cams, shapes
 
-    def _depth(self, f: h5py.File, path: Path, cam: str, T: int, hw: tuple[int, int], calib_scale: float | None) -> tuple[str | None, bool, float]:
+    def _depth(
+        self, f: h5py.File, path: Path, cam: str, T: int, hw: tuple[int, int], calib_scale: float | None
+    ) -> tuple[str | None, bool, float]:
         """The camera's depth dataset, whether it is encoded per frame, and metres per unit."""
         found = next((p for p in depth_paths(cam) if isinstance(f.get(p), h5py.Dataset)), None)
         if found is None:
             if self.rgb_only:
                 return None, False, 1.0
-            raise InputError(path, f"camera {cam!r} has no depth: looked for {' and '.join(depth_paths(cam))}; pass --rgb-only to keep it as RGB only")
+            raise InputError(
+                path,
+                f"camera {cam!r} has no depth: looked for {' and '.join(depth_paths(cam))}; pass --rgb-only to keep it as RGB only",
+            )
         ds = f[found]
         if len(ds) != T:
             raise InputError(path, f"mismatched lengths: {found} has {len(ds)} frames but /observations/qpos has {T}")
@@ -307,7 +359,9 @@ class AlohaSource:
         else:
             fps = ALOHA_FPS
         if self._layout is not None and abs(fps - self._layout.fps) > 1e-6:
-            raise InputError(path, f"records at {fps} fps but the first episode at {self._layout.fps} fps (convert them separately)")
+            raise InputError(
+                path, f"records at {fps} fps but the first episode at {self._layout.fps} fps (convert them separately)"
+            )
         return fps
 
     def _ee_pose(self, f: h5py.File, path: Path, qpos: np.ndarray) -> tuple[np.ndarray, str]:
@@ -319,7 +373,10 @@ class AlohaSource:
                 arr = arr.reshape(T, 2, 7)
                 arr[..., 3:] = quat_normalize(arr[..., 3:])
                 return arr, "file"
-            raise InputError(path, f"/observations/ee_pose has shape {arr.shape}, expected ({T}, 2, 7): arm x [x, y, z, qx, qy, qz, qw]")
+            raise InputError(
+                path,
+                f"/observations/ee_pose has shape {arr.shape}, expected ({T}, 2, 7): arm x [x, y, z, qx, qy, qz, qw]",
+            )
         if self.ee_pose == "file":
             raise InputError(path, "lacks /observations/ee_pose (asked for with --ee-pose file)")
         from geomola.pipelines.aloha_fk import forward_kinematics
@@ -334,8 +391,15 @@ class AlohaSource:
             h, w = self.image_size or ctx.shapes[name]
             specs.append(CameraSpec(name=name, height=h, width=w, has_depth=cam.depth is not None))
         self._layout = DatasetLayout(
-            cameras=specs, n_arms=2, joint_dim=14, fps=ctx.fps, extras={"action": (14,), "qvel": (14,)},
-            keypose_method=KeyposeMethod(name="gripper_stop_union", params={**KEYPOSE_PARAMS, "arms": 2, "velocities": "qvel of the 6 arm joints (rad/s)"}),
+            cameras=specs,
+            n_arms=2,
+            joint_dim=14,
+            fps=ctx.fps,
+            extras={"action": (14,), "qvel": (14,)},
+            keypose_method=KeyposeMethod(
+                name="gripper_stop_union",
+                params={**KEYPOSE_PARAMS, "arms": 2, "velocities": "qvel of the 6 arm joints (rad/s)"},
+            ),
         )
         return self._layout
 
@@ -356,7 +420,9 @@ class AlohaSource:
                     raw = _read(f[cam.rgb], t, path, cam.rgb)
                     rgb = decode_jpeg_rgb(raw, f"{path}:{cam.rgb}[{t}]") if cam.compressed else np.asarray(raw)
                     if rgb.shape[:2] != context.shapes[name]:
-                        raise InputError(path, f"{cam.rgb}[{t}] is {rgb.shape[:2]}, the episode's frames are {context.shapes[name]}")
+                        raise InputError(
+                            path, f"{cam.rgb}[{t}] is {rgb.shape[:2]}, the episode's frames are {context.shapes[name]}"
+                        )
                     pm = None
                     if cam.depth is not None:
                         d = _read(f[cam.depth], t, path, cam.depth)

@@ -20,7 +20,7 @@ from geomola.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 ARMS = ("left", "right")
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 MODEL_XML = "bimanual_viperx_end_effector_transfer_cube.xml"
-_MODEL_CACHE: dict[str, "ViperXForwardKinematics"] = {}
+_MODEL_CACHE: dict[str, ViperXForwardKinematics] = {}
 
 
 def _import_mujoco():

@@ -107,4 +107,7 @@ def check_finite(opened: OpenedEpisode) -> None:
             t = int(np.argmax(bad))
             frame_file = getattr(ctx, "paths", None)
             where = f" ({frame_file[t]})" if frame_file is not None else ""
-            raise InputError(opened.meta.source_path, f"frame {t}{where}: {name} holds NaN or Inf ({int(bad.sum())} of {len(arr)} frames); source poses and joints must be finite")
+            raise InputError(
+                opened.meta.source_path,
+                f"frame {t}{where}: {name} holds NaN or Inf ({int(bad.sum())} of {len(arr)} frames); source poses and joints must be finite",
+            )

@@ -70,7 +70,12 @@ class CalvinCamera:
 
 DEFAULT_CAMERAS = {
     "static": CalvinCamera(
-        "static", 10.0, 200, 200, 0.01, 10.0,
+        "static",
+        10.0,
+        200,
+        200,
+        0.01,
+        10.0,
         look_from=(2.871459009488717, -2.166602199425597, 2.555159848480571),
         look_at=(-0.026242351159453392, -0.0302329882979393, 0.3920000493526459),
         up=(0.4041403970338857, 0.22629790978217404, 0.8862616969685161),
@@ -216,7 +221,9 @@ def _load_int_npy(path: Path) -> np.ndarray:
 
 def is_split_dir(path: Path) -> bool:
     """Whether `path` looks like a CALVIN split folder."""
-    return path.is_dir() and ((path / "ep_start_end_ids.npy").is_file() or (path / LANG_ANN).is_file() or _first_frame_name(path) is not None)
+    return path.is_dir() and (
+        (path / "ep_start_end_ids.npy").is_file() or (path / LANG_ANN).is_file() or _first_frame_name(path) is not None
+    )
 
 
 def split_dirs(raw: Path) -> list[Path]:
@@ -296,7 +303,9 @@ class CalvinSource:
         if keyposes not in KEYPOSE_METHODS:
             raise ConfigError(f"--keyposes must be one of {list(KEYPOSE_METHODS)}, not {keyposes!r}")
         if tasks and segments == "play":
-            raise ConfigError("--tasks filters language segments; play episodes have no task (drop --tasks or use --segments lang)")
+            raise ConfigError(
+                "--tasks filters language segments; play episodes have no task (drop --tasks or use --segments lang)"
+            )
         self.segments = segments
         self.tasks = tuple(tasks) if tasks else None
         self.cameras = tuple(cameras)
@@ -326,7 +335,10 @@ class CalvinSource:
         raw = Path(raw)
         splits = split_dirs(raw)
         if not splits:
-            raise InputError(raw, "is not a CALVIN split folder (no ep_start_end_ids.npy, lang_annotations/ or episode_*.npz) nor a dataset root holding training/ and validation/ splits")
+            raise InputError(
+                raw,
+                "is not a CALVIN split folder (no ep_start_end_ids.npy, lang_annotations/ or episode_*.npz) nor a dataset root holding training/ and validation/ splits",
+            )
         items: list[EpisodeInput] = []
         for split in splits:
             digits = frame_digits(split)
@@ -356,15 +368,23 @@ class CalvinSource:
         if key not in self._annotations:
             path = split / LANG_ANN
             if not path.is_file():
-                raise InputError(path, "is missing: this split has no language annotations; pass --segments play to convert the recorded play episodes of ep_start_end_ids.npy instead")
+                raise InputError(
+                    path,
+                    "is missing: this split has no language annotations; pass --segments play to convert the recorded play episodes of ep_start_end_ids.npy instead",
+                )
             ann = load_pickled_npy(path)
             try:
                 lang, indx = ann["language"], list(ann["info"]["indx"])
                 texts, tasks, emb = list(lang["ann"]), list(lang["task"]), np.asarray(lang["emb"], dtype=np.float32)
             except (KeyError, TypeError, IndexError) as exc:
-                raise InputError(path, f"lacks {exc}: expected {{'language': {{'ann', 'task', 'emb'}}, 'info': {{'indx'}}}}") from None
+                raise InputError(
+                    path, f"lacks {exc}: expected {{'language': {{'ann', 'task', 'emb'}}, 'info': {{'indx'}}}}"
+                ) from None
             if not len(texts) == len(tasks) == len(indx) == len(emb):
-                raise InputError(path, f"has {len(texts)} instructions, {len(tasks)} tasks, {len(indx)} ranges and {len(emb)} embeddings; they must be equal")
+                raise InputError(
+                    path,
+                    f"has {len(texts)} instructions, {len(tasks)} tasks, {len(indx)} ranges and {len(emb)} embeddings; they must be equal",
+                )
             self._annotations[key] = {"ann": texts, "task": tasks, "emb": emb.reshape(len(emb), -1), "indx": indx}
         return self._annotations[key]
 
@@ -376,8 +396,18 @@ class CalvinSource:
             if self.tasks and task not in self.tasks:
                 continue
             start, end = (int(v) for v in rng)
-            info = {**base, "start": start, "end": end, "segment": i, "task": str(task), "instruction": str(text), "scene": _scene_label(scenes, start)}
-            items.append(EpisodeInput(key=f"{split.name}/lang-{i:06d}-{start}-{end}", path=f"{split}:{start}-{end}", info=info))
+            info = {
+                **base,
+                "start": start,
+                "end": end,
+                "segment": i,
+                "task": str(task),
+                "instruction": str(text),
+                "scene": _scene_label(scenes, start),
+            }
+            items.append(
+                EpisodeInput(key=f"{split.name}/lang-{i:06d}-{start}-{end}", path=f"{split}:{start}-{end}", info=info)
+            )
         return items
 
     def _play_items(self, split: Path, base: dict, scenes: dict | None) -> list[EpisodeInput]:
@@ -390,7 +420,15 @@ class CalvinSource:
         for start, end in sorted((int(a), int(b)) for a, b in ids):
             if end < start:
                 raise InputError(path, f"episode [{start}, {end}] ends before it starts")
-            info = {**base, "start": start, "end": end, "segment": None, "task": "play", "instruction": None, "scene": _scene_label(scenes, start)}
+            info = {
+                **base,
+                "start": start,
+                "end": end,
+                "segment": None,
+                "task": "play",
+                "instruction": None,
+                "scene": _scene_label(scenes, start),
+            }
             items.append(EpisodeInput(key=f"{split.name}/play-{start}-{end}", path=f"{split}:{start}-{end}", info=info))
         return items
 
@@ -415,7 +453,9 @@ class CalvinSource:
         paths = [frame_path(split, i, info["digits"]) for i in ids]
         lows = {k: np.empty((len(paths), *shape)) for k, shape in LOW_DIM.items()}
         for t, path in enumerate(paths):
-            for k, v in _read_npz(path, tuple(LOW_DIM), f"frame {ids[t]} of episode {info['start']}-{info['end']}").items():
+            for k, v in _read_npz(
+                path, tuple(LOW_DIM), f"frame {ids[t]} of episode {info['start']}-{info['end']}"
+            ).items():
                 if v.shape != LOW_DIM[k]:
                     raise InputError(split, f"{path.name}: {k} has shape {v.shape}, expected {LOW_DIM[k]}")
                 lows[k][t] = v
@@ -441,7 +481,14 @@ class CalvinSource:
             instructions=[info["instruction"]] if lang else [],
             keyposes=self._keyposes(ctx),
             lang_embedding=self.annotations(split)["emb"][info["segment"]].copy() if lang else None,
-            extra={"split": info["split"], "scene": info["scene"], "frame_start": info["start"], "frame_end": info["end"], "segment": info["segment"], "kind": self.segments},
+            extra={
+                "split": info["split"],
+                "scene": info["scene"],
+                "frame_start": info["start"],
+                "frame_end": info["end"],
+                "segment": info["segment"],
+                "kind": self.segments,
+            },
         )
         return OpenedEpisode(meta=meta, context=ctx)
 
@@ -469,8 +516,12 @@ class CalvinSource:
             specs.append(CameraSpec(name=name, height=h, width=w))
         method, params = KEYPOSE_METHODS[self.keyposes]
         return DatasetLayout(
-            cameras=specs, n_arms=1, joint_dim=7, fps=CALVIN_FPS,
-            extras=dict(LOW_DIM), keypose_method=KeyposeMethod(name=method, params=params),
+            cameras=specs,
+            n_arms=1,
+            joint_dim=7,
+            fps=CALVIN_FPS,
+            extras=dict(LOW_DIM),
+            keypose_method=KeyposeMethod(name=method, params=params),
         )
 
     # ------------------------------------------------------------------ decode
@@ -486,9 +537,15 @@ class CalvinSource:
             for name, cam in context.cameras.items():
                 rgb, depth = data[f"rgb_{name}"], data[f"depth_{name}"]
                 if rgb.shape != (cam.height, cam.width, 3) or rgb.dtype != np.uint8:
-                    raise InputError(path.parent, f"{path.name}: rgb_{name} is {rgb.dtype} {rgb.shape}, expected uint8 {(cam.height, cam.width, 3)} (camera config)")
+                    raise InputError(
+                        path.parent,
+                        f"{path.name}: rgb_{name} is {rgb.dtype} {rgb.shape}, expected uint8 {(cam.height, cam.width, 3)} (camera config)",
+                    )
                 if depth.shape != (cam.height, cam.width):
-                    raise InputError(path.parent, f"{path.name}: depth_{name} has shape {depth.shape}, expected {(cam.height, cam.width)} (camera config)")
+                    raise InputError(
+                        path.parent,
+                        f"{path.name}: depth_{name} has shape {depth.shape}, expected {(cam.height, cam.width)} (camera config)",
+                    )
                 K, c2w = context.intrinsics[name], context.extrinsics[name][t]
                 # Depth at (or beyond) the far plane means the ray hit nothing.
                 pm = rays.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
@@ -513,5 +570,12 @@ def _read_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndar
             return {k: z[k] for k in keys}
     except FileNotFoundError:
         raise InputError(split, f"{name} is missing ({what})") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:  # zlib: a corrupt deflate stream
+    except (
+        OSError,
+        ValueError,
+        EOFError,
+        zipfile.BadZipFile,
+        KeyError,
+        zlib.error,
+    ) as exc:  # zlib: a corrupt deflate stream
         raise InputError(split, f"{name} cannot be read as a CALVIN frame npz ({type(exc).__name__}: {exc})") from None

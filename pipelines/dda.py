@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.safe_pickle import RefusedGlobal, RestrictedUnpickler
-from geomola.schemas.calibration import AlohaCalibration, load_calibration
-from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.errors import InputError
 from geomola.geometry.camera_fit import fit_pinhole
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
+from geomola.pipelines.safe_pickle import RefusedGlobal, RestrictedUnpickler
+from geomola.schemas.calibration import AlohaCalibration, load_calibration
+from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 MAX_FIT_RMS = 0.5  # pixels: a fitted camera worse than this is not a pinhole back-projection
 _EP = re.compile(r"ep(\d+)\.dat$")
@@ -86,7 +86,10 @@ def _array(x: Any) -> np.ndarray:
 def _check(ep: Any, path: Path) -> list:
     """The episode list with items 1, 2 and 4 checked against each other."""
     if not isinstance(ep, (list, tuple)) or len(ep) < 5:
-        raise InputError(path, f"holds a {type(ep).__name__} of {len(ep) if hasattr(ep, '__len__') else '?'} items; expected 3D Diffuser Actor's list of 6 (frame ids, observations, actions, camera dicts, grippers, trajectories)")
+        raise InputError(
+            path,
+            f"holds a {type(ep).__name__} of {len(ep) if hasattr(ep, '__len__') else '?'} items; expected 3D Diffuser Actor's list of 6 (frame ids, observations, actions, camera dicts, grippers, trajectories)",
+        )
     obs = _array(ep[1])
     if obs.ndim != 6 or obs.shape[2:4] != (2, 3):
         raise InputError(path, f"observations have shape {obs.shape}, expected (frames, cameras, 2, 3, H, W)")
@@ -94,7 +97,10 @@ def _check(ep: Any, path: Path) -> list:
     for item, what in ((2, "actions"), (4, "grippers")):
         poses = [_array(p).reshape(-1) for p in ep[item]]
         if len(poses) != k or any(p.shape != (8,) for p in poses):
-            raise InputError(path, f"{what} must be {k} poses of 8 values (xyz, quaternion xyzw, gripper); got {[p.shape for p in poses][:3]}")
+            raise InputError(
+                path,
+                f"{what} must be {k} poses of 8 values (xyz, quaternion xyzw, gripper); got {[p.shape for p in poses][:3]}",
+            )
     return list(ep)
 
 
@@ -119,15 +125,21 @@ class DDASource:
 
     def __init__(self, cameras: Sequence[str] | None = None, calibration: str | Path | AlohaCalibration | None = None):
         self.cameras = tuple(cameras) if cameras else None
-        self.calibration_path = None if calibration is None or isinstance(calibration, AlohaCalibration) else Path(calibration)
+        self.calibration_path = (
+            None if calibration is None or isinstance(calibration, AlohaCalibration) else Path(calibration)
+        )
         self.calibration = calibration if isinstance(calibration, AlohaCalibration) else None
         self._layout: DatasetLayout | None = None
 
     def options(self) -> dict[str, Any]:
         """Options recorded in the manifest."""
-        return {"cameras": list(self.cameras) if self.cameras else None,
-                "calibration": str(self.calibration_path) if self.calibration_path else None,
-                "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True) if self.calibration else None}
+        return {
+            "cameras": list(self.cameras) if self.cameras else None,
+            "calibration": str(self.calibration_path) if self.calibration_path else None,
+            "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True)
+            if self.calibration
+            else None,
+        }
 
     def discover(self, raw: Path) -> list[EpisodeInput]:
         """Every TASK+VAR/epN.dat under RAW (or RAW itself), by task, variation and episode number."""
@@ -144,7 +156,10 @@ class DDASource:
             items.append((task, int(var), int(m.group(1)) if m else 0, f))
         items.sort(key=lambda x: (x[0], x[1], x[2], x[3].name))
         root = raw.parent if raw.is_file() else raw
-        return [EpisodeInput(key=f.relative_to(root).as_posix(), path=str(f), info={"task": t, "variation": v}) for t, v, _, f in items]
+        return [
+            EpisodeInput(key=f.relative_to(root).as_posix(), path=str(f), info={"task": t, "variation": v})
+            for t, v, _, f in items
+        ]
 
     def open_episode(self, item: EpisodeInput) -> OpenedEpisode:
         """Read the file, its poses and its cameras (fitted to the first keyframe's pointmaps when uncalibrated)."""
@@ -152,27 +167,41 @@ class DDASource:
         ep = read_dat(path)
         obs = _array(ep[1])
         k, n_cam = obs.shape[:2]
-        names = list(ep[3][0].keys()) if len(ep) > 3 and ep[3] and isinstance(ep[3][0], dict) and len(ep[3][0]) == n_cam else [f"cam{i}" for i in range(n_cam)]
+        names = (
+            list(ep[3][0].keys())
+            if len(ep) > 3 and ep[3] and isinstance(ep[3][0], dict) and len(ep[3][0]) == n_cam
+            else [f"cam{i}" for i in range(n_cam)]
+        )
         if self.cameras:
             if len(self.cameras) != n_cam:
                 raise InputError(path, f"holds {n_cam} cameras; --cameras names {len(self.cameras)}")
             names = list(self.cameras)
         if self._layout is not None and names != [c.name for c in self._layout.cameras]:
-            raise InputError(path, f"cameras {names} differ from the first episode's {[c.name for c in self._layout.cameras]}")
+            raise InputError(
+                path, f"cameras {names} differ from the first episode's {[c.name for c in self._layout.cameras]}"
+            )
         gripper_poses = np.stack([_array(p).reshape(8) for p in ep[4]]).astype(np.float64)
         actions = np.stack([_array(p).reshape(8) for p in ep[2]]).astype(np.float32)
         calib = {}
-        for c, name in enumerate(names):
+        for name in names:
             cal = self.calibration.cameras.get(name) if self.calibration else None
             calib[name] = (cal.intrinsics(), cal.camera_to_world()) if cal is not None else None
         trajectory = [_array(t).reshape(-1, 8).tolist() for t in ep[5]] if len(ep) > 5 else []
         ctx = _Context(
-            path=str(path), cameras=names, calib=calib, ee_pose=gripper_poses[:, None, :7],
-            gripper=(gripper_poses[:, None, 7] > 0.5).astype(np.float32), gripper_raw=gripper_poses[:, None, 7].astype(np.float32),
-            joints=np.zeros((k, 0), np.float32), extras={"action": actions},
+            path=str(path),
+            cameras=names,
+            calib=calib,
+            ee_pose=gripper_poses[:, None, :7],
+            gripper=(gripper_poses[:, None, 7] > 0.5).astype(np.float32),
+            gripper_raw=gripper_poses[:, None, 7].astype(np.float32),
+            joints=np.zeros((k, 0), np.float32),
+            extras={"action": actions},
         )
         meta = EpisodeMeta(
-            source_path=str(path), task=item.info["task"], length=k, variation=item.info["variation"],
+            source_path=str(path),
+            task=item.info["task"],
+            length=k,
+            variation=item.info["variation"],
             keyposes=list(range(1, k)),
             extra={"keyframe_observations": True, "frame_ids": [int(i) for i in ep[0]], "trajectory": trajectory},
         )
@@ -183,9 +212,15 @@ class DDASource:
         obs_shape = read_dat(Path(first.context.path))[1][0].shape  # (n_cam, 2, 3, H, W)
         h, w = int(obs_shape[-2]), int(obs_shape[-1])
         self._layout = DatasetLayout(
-            cameras=[CameraSpec(name=n, height=h, width=w) for n in first.context.cameras], n_arms=1, joint_dim=0, fps=1.0,
+            cameras=[CameraSpec(name=n, height=h, width=w) for n in first.context.cameras],
+            n_arms=1,
+            joint_dim=0,
+            fps=1.0,
             extras={"action": (8,)},
-            keypose_method=KeyposeMethod(name="3dda_keyframes", params={"frames": "each frame is a keyframe observation; fps 1 stands for one keyframe per step"}),
+            keypose_method=KeyposeMethod(
+                name="3dda_keyframes",
+                params={"frames": "each frame is a keyframe observation; fps 1 stands for one keyframe per step"},
+            ),
         )
         return self._layout
 
@@ -211,7 +246,13 @@ class DDASource:
         try:
             K, c2w, rms = fit_pinhole(pm)
         except ValueError as exc:
-            raise InputError(path, f"camera {cam!r} frame {t}: no camera can be fitted to its points ({exc}); pass --calibration FILE") from None
+            raise InputError(
+                path,
+                f"camera {cam!r} frame {t}: no camera can be fitted to its points ({exc}); pass --calibration FILE",
+            ) from None
         if rms > MAX_FIT_RMS:
-            raise InputError(path, f"camera {cam!r} frame {t}: the fitted camera reprojects with {rms:.2f} px RMS error (not a pinhole point cloud); pass --calibration FILE")
+            raise InputError(
+                path,
+                f"camera {cam!r} frame {t}: the fitted camera reprojects with {rms:.2f} px RMS error (not a pinhole point cloud); pass --calibration FILE",
+            )
         return K, c2w

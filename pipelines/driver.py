@@ -28,10 +28,10 @@ from geomola.data.memory import limit_heap_fragmentation
 from geomola.data.stats import statistics_from_shards
 from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
-from geomola.schemas.models import Manifest, ShardInfo, SkippedInput
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, Source, check_finite
 from geomola.pipelines.fingerprint import changed_shards, input_fingerprints
 from geomola.pipelines.outdir import check_paths, recover_swap, staging_path, swap_in
+from geomola.schemas.models import Manifest, ShardInfo, SkippedInput
 
 PLAN_NAME = ".convert-plan.json"
 FRAMES_PER_TASK = 8
@@ -68,7 +68,9 @@ class _Run:
     skipped: list[SkippedInput] = field(default_factory=list)
 
 
-def _decode_task(args: tuple[Source, FrameEncoder, OpenedEpisode, list[int], str | None]) -> list[EncodedFrame] | InputError:
+def _decode_task(
+    args: tuple[Source, FrameEncoder, OpenedEpisode, list[int], str | None],
+) -> list[EncodedFrame] | InputError:
     """Decode a chunk of frames and compress them (in a worker process when --jobs > 1).
 
     In a worker the compressed images go to a spill file in `spill_dir` and only their offsets
@@ -146,8 +148,14 @@ def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> di
     the fingerprints of the raw files (`inputs`, compared apart: a change redoes shards, not the run)."""
     keys = [it.key for it in items]
     groups = [keys[i : i + opts.episodes_per_shard] for i in range(0, len(keys), opts.episodes_per_shard)]
-    return {"source": source.name, "options": source.options(), "seed": opts.seed, "shards": groups, "version": geomola.__version__,
-            "inputs": input_fingerprints(source, items)}
+    return {
+        "source": source.name,
+        "options": source.options(),
+        "seed": opts.seed,
+        "shards": groups,
+        "version": geomola.__version__,
+        "inputs": input_fingerprints(source, items),
+    }
 
 
 def _resumable(folder: Path, plan: dict) -> bool:
@@ -160,7 +168,9 @@ def _resumable(folder: Path, plan: dict) -> bool:
         saved = json.loads(plan_path.read_text())
     except (OSError, ValueError):
         return False
-    if not isinstance(saved, dict) or {k: v for k, v in saved.items() if k != "inputs"} != {k: v for k, v in plan.items() if k != "inputs"}:
+    if not isinstance(saved, dict) or {k: v for k, v in saved.items() if k != "inputs"} != {
+        k: v for k, v in plan.items() if k != "inputs"
+    }:
         return False
     for index in changed_shards(plan["shards"], saved.get("inputs") or {}, plan["inputs"]):
         shutil.rmtree(folder / "shards" / shard_name(index), ignore_errors=True)
@@ -183,7 +193,13 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> tuple[Path, bool]:
             return out, True
         is_ours = (out / MANIFEST_NAME).exists() or (out / PLAN_NAME).exists()
         if not overwrite:
-            what = "a finished dataset" if (out / MANIFEST_NAME).exists() else "an unfinished conversion with other inputs or options" if is_ours else "other files"
+            what = (
+                "a finished dataset"
+                if (out / MANIFEST_NAME).exists()
+                else "an unfinished conversion with other inputs or options"
+                if is_ours
+                else "other files"
+            )
             raise InputError(out, f"already holds {what}; pass --overwrite to replace it")
         if not is_ours:
             raise InputError(out, "is not a GeoMoLa dataset folder; refusing to replace it with --overwrite")
@@ -191,9 +207,13 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> tuple[Path, bool]:
         if staging.exists():
             if _resumable(staging, plan):
                 return staging, True
-            ours = (staging / PLAN_NAME).exists() or (staging / MANIFEST_NAME).exists()  # a manifest: complete, swap cut off
+            ours = (staging / PLAN_NAME).exists() or (
+                staging / MANIFEST_NAME
+            ).exists()  # a manifest: complete, swap cut off
             if not ours and any(staging.iterdir()):
-                raise InputError(staging, "is in the way of --overwrite's staging folder and is not a GeoMoLa conversion; remove it")
+                raise InputError(
+                    staging, "is in the way of --overwrite's staging folder and is not a GeoMoLa conversion; remove it"
+                )
             shutil.rmtree(staging)
         _start(staging, plan)
         return staging, False
@@ -262,7 +282,9 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
             else:
                 opened_items.append((item, opened))
         spill = None if run.pool is None else str(writer.tmp_path)
-        stream = _ordered_results(run, ((run.source, run.encoder, op, c, spill) for _, op in opened_items for c in _chunks(op)))
+        stream = _ordered_results(
+            run, ((run.source, run.encoder, op, c, spill) for _, op in opened_items for c in _chunks(op))
+        )
         for item, opened in opened_items:
             remaining = [len(_chunks(opened))]
 
@@ -303,11 +325,15 @@ def _finish(run: _Run, plan: dict) -> Manifest:
         if n_ep == 0:
             shutil.rmtree(run.out / rel)
             continue
-        shards.append(ShardInfo(path=rel, episode_start=start, episode_end=start + n_ep, num_frames=reader.meta.num_frames))
+        shards.append(
+            ShardInfo(path=rel, episode_start=start, episode_end=start + n_ep, num_frames=reader.meta.num_frames)
+        )
         readers.append(reader)
         start += n_ep
     if not shards:
-        raise InputError(run.out, "no episode could be converted: " + "; ".join(f"{s.path}: {s.reason}" for s in skipped[:5]))
+        raise InputError(
+            run.out, "no episode could be converted: " + "; ".join(f"{s.path}: {s.reason}" for s in skipped[:5])
+        )
     names = [*LOW_DIM_ARRAYS, *(f"extras/{e}" for e in run.layout.extras)]
     statistics = statistics_from_shards(readers, names)
     layout = run.layout
@@ -321,7 +347,11 @@ def _finish(run: _Run, plan: dict) -> Manifest:
         num_episodes=start,
         num_frames=int(sum(s.num_frames for s in shards)),
         keypose_method=layout.keypose_method,
-        conversion={"options": run.source.options(), "episodes_per_shard": run.opts.episodes_per_shard, "seed": run.opts.seed},
+        conversion={
+            "options": run.source.options(),
+            "episodes_per_shard": run.opts.episodes_per_shard,
+            "seed": run.opts.seed,
+        },
         extras={k: list(v) for k, v in layout.extras.items()},
         statistics=statistics,
         shards=shards,
@@ -360,8 +390,9 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
         return manifest
 
 
-def _convert_into(source: Source, raw: Path, work: Path, items: list[EpisodeInput], plan: dict, resuming: bool,
-                  opts: ConvertOptions) -> Manifest:
+def _convert_into(
+    source: Source, raw: Path, work: Path, items: list[EpisodeInput], plan: dict, resuming: bool, opts: ConvertOptions
+) -> Manifest:
     """Run the plan into the folder `work`; on failure remove it (a kill leaves it to resume)."""
     run = _Run(source=source, out=work, opts=opts)
     by_key = {it.key: it for it in items}
@@ -379,13 +410,18 @@ def _convert_into(source: Source, raw: Path, work: Path, items: list[EpisodeInpu
                 run.encoder = FrameEncoder(lay.cameras, lay.n_arms, lay.joint_dim, lay.extras, seed=opts.seed)
                 break
         if run.layout is None:
-            raise InputError(raw, "no episode could be opened: " + "; ".join(f"{s.path}: {s.reason}" for s in run.skipped[:5]))
+            raise InputError(
+                raw, "no episode could be opened: " + "; ".join(f"{s.path}: {s.reason}" for s in run.skipped[:5])
+            )
         run.skipped.clear()
         (work / "shards").mkdir(exist_ok=True)
         if opts.jobs > 1:
             run.pool = mp.get_context("fork").Pool(opts.jobs)
         with Progress(
-            TextColumn(f"convert {source.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TextColumn(f"convert {source.name}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
             disable=not (opts.show_progress and _is_terminal()),
         ) as progress:
             task = progress.add_task("episodes", total=len(items))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def peract_keyposes(gripper_open: np.ndarray, joint_velocities: np.ndarray, stop_delta: float = 0.1, stop_buffer: int = 4) -> list[int]:
+def peract_keyposes(
+    gripper_open: np.ndarray, joint_velocities: np.ndarray, stop_delta: float = 0.1, stop_buffer: int = 4
+) -> list[int]:
     """PerAct's heuristic: gripper changes, arm stops (with a refractory buffer) and the last frame.
 
     Indices i-1, i-2 wrap around at the start exactly as PerAct's list indexing does, so the
@@ -36,7 +38,9 @@ def gripper_change_keyposes(gripper: np.ndarray) -> np.ndarray:
     return np.flatnonzero(changed) + 1
 
 
-def dda_calvin_keyposes(positions: np.ndarray, gripper: np.ndarray, top_fraction: float = 0.2, min_gap: int = 5) -> list[int]:
+def dda_calvin_keyposes(
+    positions: np.ndarray, gripper: np.ndarray, top_fraction: float = 0.2, min_gap: int = 5
+) -> list[int]:
     """3D Diffuser Actor's CALVIN heuristic: sharp accelerations, gripper changes, the last frame.
 
     Velocity is the per-frame position difference (zero at frame 0); acceleration at t is the

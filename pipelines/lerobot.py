@@ -21,10 +21,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.keyposes import gripper_change_keyposes
-from geomola.schemas.calibration import AlohaCalibration, load_calibration
-from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 from geomola.data import lerobot_format as lf
 from geomola.data.arrow_columns import arrow, read_columns
@@ -32,6 +28,10 @@ from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.video import VideoBlocks
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache, quat_normalize
+from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
+from geomola.pipelines.keyposes import gripper_change_keyposes
+from geomola.schemas.calibration import AlohaCalibration, load_calibration
+from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 DEPTH_KEYS = ("observation.depth.{cam}", "observation.images.{cam}_depth")
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
@@ -80,11 +80,19 @@ class LeRobotSource:
 
     name = "lerobot"
 
-    def __init__(self, calibration: str | Path | AlohaCalibration | None = None, rgb_only: bool = False,
-                 cameras: Sequence[str] | None = None, depth_scale: float | None = None, ee_key: str | None = None):
+    def __init__(
+        self,
+        calibration: str | Path | AlohaCalibration | None = None,
+        rgb_only: bool = False,
+        cameras: Sequence[str] | None = None,
+        depth_scale: float | None = None,
+        ee_key: str | None = None,
+    ):
         if depth_scale is not None and depth_scale <= 0:
             raise ConfigError(f"--depth-scale must be positive metres per depth unit, got {depth_scale}")
-        self.calibration_path = None if calibration is None or isinstance(calibration, AlohaCalibration) else Path(calibration)
+        self.calibration_path = (
+            None if calibration is None or isinstance(calibration, AlohaCalibration) else Path(calibration)
+        )
         self.calibration = calibration if isinstance(calibration, AlohaCalibration) else None
         self.rgb_only = rgb_only
         self.cameras = tuple(cameras) if cameras else None
@@ -100,10 +108,15 @@ class LeRobotSource:
         """Options recorded in the manifest, with what the dataset lacks."""
         return {
             "calibration": str(self.calibration_path) if self.calibration_path else None,
-            "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True) if self.calibration else None,
-            "rgb_only": self.rgb_only, "cameras": list(self.cameras) if self.cameras else None,
-            "depth_scale": self.depth_scale, "ee_key": self.ee_key,
-            "lerobot_version": self.info.get("codebase_version"), "lacks": self.lacks,
+            "calibration_data": self.calibration.model_dump(mode="json", exclude_none=True)
+            if self.calibration
+            else None,
+            "rgb_only": self.rgb_only,
+            "cameras": list(self.cameras) if self.cameras else None,
+            "depth_scale": self.depth_scale,
+            "ee_key": self.ee_key,
+            "lerobot_version": self.info.get("codebase_version"),
+            "lacks": self.lacks,
         }
 
     @property
@@ -125,7 +138,10 @@ class LeRobotSource:
         self._tasks = self._read_tasks()
         self._cams = self._plan_cameras()
         rows = self._episode_rows()
-        return [EpisodeInput(key=f"episode_{int(r['episode_index']):06d}", path=str(self._data_file(r)), info={"row": r}) for r in rows]
+        return [
+            EpisodeInput(key=f"episode_{int(r['episode_index']):06d}", path=str(self._data_file(r)), info={"row": r})
+            for r in rows
+        ]
 
     def _read_tasks(self) -> dict[int, str]:
         """task_index -> task text (v3 tasks.parquet, v2 tasks.jsonl)."""
@@ -163,7 +179,9 @@ class LeRobotSource:
         """The parquet file holding an episode's frames."""
         ep = int(row["episode_index"])
         if self.v3:
-            return self.root / self.info["data_path"].format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+            return self.root / self.info["data_path"].format(
+                chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"])
+            )
         chunk = ep // int(self.info.get("chunks_size", lf.CHUNKS_SIZE))
         return self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=ep)
 
@@ -174,7 +192,11 @@ class LeRobotSource:
         if not template:
             raise InputError(self.root / lf.INFO_PATH, f"feature {key!r} is a video but info.json has no video_path")
         if self.v3:
-            path = template.format(video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]), file_index=int(row[f"videos/{key}/file_index"]))
+            path = template.format(
+                video_key=key,
+                chunk_index=int(row[f"videos/{key}/chunk_index"]),
+                file_index=int(row[f"videos/{key}/file_index"]),
+            )
             return self.root / path, float(row[f"videos/{key}/from_timestamp"])
         chunk = ep // int(self.info.get("chunks_size", lf.CHUNKS_SIZE))
         return self.root / template.format(episode_chunk=chunk, video_key=key, episode_index=ep), 0.0
@@ -182,8 +204,14 @@ class LeRobotSource:
     def _plan_cameras(self) -> dict[str, _Camera]:
         """Which features give each camera's RGB, depth or pointmaps, and its camera model."""
         feats = self.info["features"]
-        rgb = {k[len(lf.IMAGES):]: k for k, f in feats.items() if k.startswith(lf.IMAGES) and f.get("dtype") in ("video", "image")
-               and not (f.get("info") or {}).get("video.is_depth_map") and not k.endswith("_depth")}
+        rgb = {
+            k[len(lf.IMAGES) :]: k
+            for k, f in feats.items()
+            if k.startswith(lf.IMAGES)
+            and f.get("dtype") in ("video", "image")
+            and not (f.get("info") or {}).get("video.is_depth_map")
+            and not k.endswith("_depth")
+        }
         if self.cameras:
             missing = [c for c in self.cameras if c not in rgb]
             if missing:
@@ -210,11 +238,17 @@ class LeRobotSource:
         calib = self.calibration.cameras.get(name) if self.calibration else None
         if calib is not None:
             if (calib.height, calib.width) != cam.size:
-                raise InputError(self.calibration_path, f"camera {name!r} is calibrated at {calib.width}x{calib.height} but the dataset records {cam.size[1]}x{cam.size[0]}")
+                raise InputError(
+                    self.calibration_path,
+                    f"camera {name!r} is calibrated at {calib.width}x{calib.height} but the dataset records {cam.size[1]}x{cam.size[0]}",
+                )
             cam.K, cam.c2w = calib.intrinsics(), calib.camera_to_world()
         if key is None or self.rgb_only:
             if key is None and not self.rgb_only:
-                raise InputError(self.root / lf.INFO_PATH, f"camera {name!r} has no depth (looked for {', '.join(k.format(cam=name) for k in DEPTH_KEYS)}); pass --rgb-only to keep it as RGB only")
+                raise InputError(
+                    self.root / lf.INFO_PATH,
+                    f"camera {name!r} has no depth (looked for {', '.join(k.format(cam=name) for k in DEPTH_KEYS)}); pass --rgb-only to keep it as RGB only",
+                )
             self._lack(f"depth of camera {name!r} (RGB only: no pointmaps)")
             if calib is None:
                 self._lack(f"camera model of {name!r} (intrinsics and extrinsics stored as NaN)")
@@ -222,8 +256,11 @@ class LeRobotSource:
             return
         if calib is None:
             where = self.calibration_path or "a calibration file"
-            raise InputError(self.root, f"camera {name!r} has depth ({key}) but {where} gives no camera model for it: pass --calibration FILE "
-                             "(per camera fx, fy, cx, cy, width, height, c2w; schema: geomola/schemas/calibration.schema.json), or --rgb-only")
+            raise InputError(
+                self.root,
+                f"camera {name!r} has depth ({key}) but {where} gives no camera model for it: pass --calibration FILE "
+                "(per camera fx, fy, cx, cy, width, height, c2w; schema: geomola/schemas/calibration.schema.json), or --rgb-only",
+            )
         f = feats[key]
         cam.depth_key = key
         cam.depth_kind = "video" if f.get("dtype") == "video" else "array"
@@ -242,8 +279,13 @@ class LeRobotSource:
         path = Path(item.path)
         ep = int(row["episode_index"])
         feats = self.info["features"]
-        low = [k for k, f in feats.items() if f.get("dtype") not in ("video", "image") and not k.startswith((lf.POINTMAP, "observation.depth."))
-               and not k.endswith("_depth")]
+        low = [
+            k
+            for k, f in feats.items()
+            if f.get("dtype") not in ("video", "image")
+            and not k.startswith((lf.POINTMAP, "observation.depth."))
+            and not k.endswith("_depth")
+        ]
         cols = read_columns(path, low, ep)
         n = len(cols.get("frame_index", cols.get("index", [])))
         if n != int(row["length"]):
@@ -263,8 +305,17 @@ class LeRobotSource:
                 if kind == "video":
                     vpath, t0 = self._video_file(row, key)
                     videos[key] = (str(vpath), round(t0 * fps))
-        ctx = _Context(root=str(self.root), data_path=str(path), episode_index=ep, row_start=int(arrays["index"][0]) if "index" in arrays else 0,
-                       length=n, fps=fps, cameras=self._cams, videos=videos, **low_dim)
+        ctx = _Context(
+            root=str(self.root),
+            data_path=str(path),
+            episode_index=ep,
+            row_start=int(arrays["index"][0]) if "index" in arrays else 0,
+            length=n,
+            fps=fps,
+            cameras=self._cams,
+            videos=videos,
+            **low_dim,
+        )
         return OpenedEpisode(meta=meta, context=ctx)
 
     def _geomola_episode(self, a: dict[str, np.ndarray], row: dict, path: Path, n: int) -> tuple[EpisodeMeta, dict]:
@@ -275,21 +326,40 @@ class LeRobotSource:
         rec = json.loads(row.get(lf.RECORD_COLUMN) or "{}")
         lang = row.get(lf.LANG_COLUMN)
         low = {
-            "ee_pose": state[..., :7], "gripper": state[..., 7], "gripper_raw": np.asarray(a[lf.GRIPPER_RAW], np.float32).reshape(n, n_arms),
-            "joints": np.asarray(a[lf.JOINTS], np.float32).reshape(n, -1) if lf.JOINTS in a else np.zeros((n, 0), np.float32),
-            "extras": {e: np.asarray(a[lf.EXTRAS + e], np.float32).reshape(n, *shape) for e, shape in m.get("extras", {}).items()},
+            "ee_pose": state[..., :7],
+            "gripper": state[..., 7],
+            "gripper_raw": np.asarray(a[lf.GRIPPER_RAW], np.float32).reshape(n, n_arms),
+            "joints": np.asarray(a[lf.JOINTS], np.float32).reshape(n, -1)
+            if lf.JOINTS in a
+            else np.zeros((n, 0), np.float32),
+            "extras": {
+                e: np.asarray(a[lf.EXTRAS + e], np.float32).reshape(n, *shape)
+                for e, shape in m.get("extras", {}).items()
+            },
         }
         extra = dict(rec.get("extra") or {})
         extra["lerobot"] = {"episode_index": int(row["episode_index"]), "exported_from": rec.get("source_path")}
-        meta = EpisodeMeta(source_path=f"{path}#episode_{int(row['episode_index'])}", task=rec.get("task", ""), length=n,
-                           instructions=list(rec.get("instructions") or []), variation=rec.get("variation"),
-                           keyposes=[int(k) for k in rec.get("keyposes") or []],
-                           lang_embedding=None if lang is None else np.asarray(lang, np.float32), extra=extra)
+        meta = EpisodeMeta(
+            source_path=f"{path}#episode_{int(row['episode_index'])}",
+            task=rec.get("task", ""),
+            length=n,
+            instructions=list(rec.get("instructions") or []),
+            variation=rec.get("variation"),
+            keyposes=[int(k) for k in rec.get("keyposes") or []],
+            lang_embedding=None if lang is None else np.asarray(lang, np.float32),
+            extra=extra,
+        )
         return meta, low
 
-    def _generic_episode(self, a: dict[str, np.ndarray], tasks: list[str], path: Path, n: int) -> tuple[EpisodeMeta, dict]:
+    def _generic_episode(
+        self, a: dict[str, np.ndarray], tasks: list[str], path: Path, n: int
+    ) -> tuple[EpisodeMeta, dict]:
         """A LeRobot episode of another origin: joints, actions, and end-effector poses where --ee-key gives them."""
-        joints = np.asarray(a["observation.state"], np.float32).reshape(n, -1) if "observation.state" in a else np.zeros((n, 0), np.float32)
+        joints = (
+            np.asarray(a["observation.state"], np.float32).reshape(n, -1)
+            if "observation.state" in a
+            else np.zeros((n, 0), np.float32)
+        )
         if "observation.state" not in a:
             self._lack("joints (no observation.state)")
         if self.ee_key:
@@ -297,7 +367,10 @@ class LeRobotSource:
                 raise InputError(path, f"has no feature {self.ee_key!r} (asked for with --ee-key)")
             ee = np.asarray(a[self.ee_key], np.float64).reshape(n, -1)
             if ee.shape[1] % 8:
-                raise InputError(path, f"{self.ee_key} has {ee.shape[1]} values per frame, expected n_arms x 8 = x, y, z, qx, qy, qz, qw, gripper")
+                raise InputError(
+                    path,
+                    f"{self.ee_key} has {ee.shape[1]} values per frame, expected n_arms x 8 = x, y, z, qx, qy, qz, qw, gripper",
+                )
             ee = ee.reshape(n, -1, 8)
             pose = np.concatenate([ee[..., :3], quat_normalize(ee[..., 3:7])], axis=-1)
             raw = ee[..., 7].astype(np.float32)
@@ -312,23 +385,42 @@ class LeRobotSource:
         if "action" in a and np.asarray(a["action"]).ndim == 2:
             extras["action"] = np.asarray(a["action"], np.float32)
         task = tasks[0] if tasks else ""
-        meta = EpisodeMeta(source_path=f"{path}#episode_{int(a['episode_index'][0]) if 'episode_index' in a else 0}", task=task, length=n,
-                           instructions=[t for t in tasks if t], keyposes=keyposes, extra={"lacks": list(self.lacks)})
+        meta = EpisodeMeta(
+            source_path=f"{path}#episode_{int(a['episode_index'][0]) if 'episode_index' in a else 0}",
+            task=task,
+            length=n,
+            instructions=[t for t in tasks if t],
+            keyposes=keyposes,
+            extra={"lacks": list(self.lacks)},
+        )
         return meta, {"ee_pose": pose, "gripper": gripper, "gripper_raw": raw, "joints": joints, "extras": extras}
 
     def layout(self, first: OpenedEpisode) -> DatasetLayout:
         """Cameras as recorded, arms and joints from the first episode, the dataset's fps."""
         ctx: _Context = first.context
-        specs = [CameraSpec(name=n, height=c.size[0], width=c.size[1], has_depth=c.pointmap_key is not None or c.depth_key is not None)
-                 for n, c in ctx.cameras.items()]
+        specs = [
+            CameraSpec(
+                name=n,
+                height=c.size[0],
+                width=c.size[1],
+                has_depth=c.pointmap_key is not None or c.depth_key is not None,
+            )
+            for n, c in ctx.cameras.items()
+        ]
         if self.is_geomola:
             method = KeyposeMethod.model_validate(self.info["geomola"]["manifest"]["keypose_method"])
         elif self.ee_key:
             method = KeyposeMethod(name="gripper_change_and_last", params={"threshold": 0.5})
         else:
             method = KeyposeMethod(name="last_frame", params={"why": "no end-effector poses"})
-        return DatasetLayout(cameras=specs, n_arms=ctx.ee_pose.shape[1], joint_dim=ctx.joints.shape[1], fps=ctx.fps,
-                             extras={k: tuple(v.shape[1:]) for k, v in ctx.extras.items()}, keypose_method=method)
+        return DatasetLayout(
+            cameras=specs,
+            n_arms=ctx.ee_pose.shape[1],
+            joint_dim=ctx.joints.shape[1],
+            fps=ctx.fps,
+            extras={k: tuple(v.shape[1:]) for k, v in ctx.extras.items()},
+            keypose_method=method,
+        )
 
     # ------------------------------------------------------------------ decode
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
@@ -337,19 +429,38 @@ class LeRobotSource:
         keys = []
         for c in context.cameras.values():
             keys += [k for k in (c.pointmap_key, *(c.camera_keys or ())) if k]
-            keys += [k for k, kind in ((c.rgb_key, c.rgb_kind), (c.depth_key, c.depth_kind)) if k and kind in ("image", "array")]
-        cols = read_columns(Path(context.data_path), keys, context.episode_index, (context.row_start + lo, context.row_start + hi)) if keys else {}
-        video = {k: _VIDEO.frames(Path(p), first, context.length, lo, hi, context.fps, self._video_size(context, k))
-                 for k, (p, first) in context.videos.items()}
+            keys += [
+                k
+                for k, kind in ((c.rgb_key, c.rgb_kind), (c.depth_key, c.depth_kind))
+                if k and kind in ("image", "array")
+            ]
+        cols = (
+            read_columns(
+                Path(context.data_path), keys, context.episode_index, (context.row_start + lo, context.row_start + hi)
+            )
+            if keys
+            else {}
+        )
+        video = {
+            k: _VIDEO.frames(Path(p), first, context.length, lo, hi, context.fps, self._video_size(context, k))
+            for k, (p, first) in context.videos.items()
+        }
         rays = RayCache()
         out = []
         for t in frames:
             i = t - lo
             cams = {}
             for name, c in context.cameras.items():
-                rgb = video[c.rgb_key][i] if c.rgb_kind == "video" else _decode_image(cols[c.rgb_key][i], context.data_path)
+                rgb = (
+                    video[c.rgb_key][i]
+                    if c.rgb_kind == "video"
+                    else _decode_image(cols[c.rgb_key][i], context.data_path)
+                )
                 if c.camera_keys:
-                    K, c2w = np.asarray(cols[c.camera_keys[0]][i], np.float64), np.asarray(cols[c.camera_keys[1]][i], np.float64)
+                    K, c2w = (
+                        np.asarray(cols[c.camera_keys[0]][i], np.float64),
+                        np.asarray(cols[c.camera_keys[1]][i], np.float64),
+                    )
                 else:
                     K, c2w = c.K, c.c2w
                 pm = None
@@ -389,5 +500,3 @@ def _jsonl(path: Path) -> list[dict]:
             except json.JSONDecodeError as exc:
                 raise InputError(path, f"line {n} is not JSON ({exc})") from None
     return out
-
-

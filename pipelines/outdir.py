@@ -47,7 +47,9 @@ def check_paths(raw: Path, out: Path) -> None:
     if not parent.is_dir():
         raise InputError(parent, f"is a file, so OUT {out} cannot be created under it")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(parent, f"is not writable: cannot create OUT {out} (nor its lock and staging folder beside it)")
+        raise InputError(
+            parent, f"is not writable: cannot create OUT {out} (nor its lock and staging folder beside it)"
+        )
     if out_r.exists() and not os.access(out_r, os.W_OK | os.X_OK):
         raise InputError(out, "is not writable")
 

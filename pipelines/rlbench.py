@@ -38,7 +38,11 @@ def _number(name: str) -> int:
 
 def _variation_dirs(task_dir: Path) -> list[Path]:
     """Variation folders of a task: `all_variations` (PerAct) or `variationN` (upstream)."""
-    dirs = [d for d in task_dir.iterdir() if d.is_dir() and (d.name == "all_variations" or re.fullmatch(r"variation\d+", d.name))]
+    dirs = [
+        d
+        for d in task_dir.iterdir()
+        if d.is_dir() and (d.name == "all_variations" or re.fullmatch(r"variation\d+", d.name))
+    ]
     return sorted(dirs, key=lambda d: (d.name != "all_variations", _number(d.name)))
 
 
@@ -81,14 +85,30 @@ class RLBenchSource:
         raw = Path(raw)
         tasks = [raw] if _variation_dirs(raw) else sorted(d for d in raw.iterdir() if d.is_dir() and _variation_dirs(d))
         if not tasks:
-            raise InputError(raw, "no RLBench task found: expected TASK/all_variations/episodes/episodeK or TASK/variationN/episodes/episodeK")
+            raise InputError(
+                raw,
+                "no RLBench task found: expected TASK/all_variations/episodes/episodeK or TASK/variationN/episodes/episodeK",
+            )
         items = []
         for task in tasks:
             for var in _variation_dirs(task):
                 ep_root = var / "episodes"
-                episodes = sorted((d for d in ep_root.iterdir() if d.is_dir() and d.name.startswith("episode")), key=lambda d: _number(d.name)) if ep_root.is_dir() else []
+                episodes = (
+                    sorted(
+                        (d for d in ep_root.iterdir() if d.is_dir() and d.name.startswith("episode")),
+                        key=lambda d: _number(d.name),
+                    )
+                    if ep_root.is_dir()
+                    else []
+                )
                 for ep in episodes:
-                    items.append(EpisodeInput(key=f"{task.name}/{var.name}/{ep.name}", path=str(ep), info={"task": task.name, "variation_dir": var.name}))
+                    items.append(
+                        EpisodeInput(
+                            key=f"{task.name}/{var.name}/{ep.name}",
+                            path=str(ep),
+                            info={"task": task.name, "variation_dir": var.name},
+                        )
+                    )
         return items
 
     def open_episode(self, item: EpisodeInput) -> OpenedEpisode:
@@ -97,7 +117,9 @@ class RLBenchSource:
         demo = load_restricted(ep_dir / "low_dim_obs.pkl")
         observations = getattr(demo, "_observations", None)
         if not isinstance(observations, list) or not observations:
-            raise InputError(ep_dir / "low_dim_obs.pkl", "holds no observations (expected an rlbench.demo.Demo with _observations)")
+            raise InputError(
+                ep_dir / "low_dim_obs.pkl", "holds no observations (expected an rlbench.demo.Demo with _observations)"
+            )
         n = len(observations)
         instructions = self._instructions(ep_dir)
         variation = self._variation(ep_dir, item, demo)
@@ -157,7 +179,10 @@ class RLBenchSource:
                 misc = getattr(obs, "misc", None) or {}
                 keys = [f"{cam}_camera_{k}" for k in ("intrinsics", "extrinsics", "near", "far")]
                 if any(k not in misc for k in keys):
-                    raise InputError(pkl, f"observation {i} has no calibration for camera {cam!r} (misc lacks {[k for k in keys if k not in misc]})")
+                    raise InputError(
+                        pkl,
+                        f"observation {i} has no calibration for camera {cam!r} (misc lacks {[k for k in keys if k not in misc]})",
+                    )
                 Ks.append(np.asarray(misc[keys[0]], np.float64))
                 Es.append(np.asarray(misc[keys[1]], np.float64))
                 ns.append(float(misc[keys[2]]))
@@ -171,15 +196,30 @@ class RLBenchSource:
         gripper = np.array([[float(_field(o, "gripper_open", pkl, i, ()))] for i, o in enumerate(observations)])
         joints = np.stack([_field(o, "joint_positions", pkl, i, (7,)) for i, o in enumerate(observations)])
         extras = {
-            "joint_velocities": np.stack([_field(o, "joint_velocities", pkl, i, (7,)) for i, o in enumerate(observations)]),
-            "gripper_joint_positions": np.stack([_field(o, "gripper_joint_positions", pkl, i, (2,)) for i, o in enumerate(observations)]),
+            "joint_velocities": np.stack(
+                [_field(o, "joint_velocities", pkl, i, (7,)) for i, o in enumerate(observations)]
+            ),
+            "gripper_joint_positions": np.stack(
+                [_field(o, "gripper_joint_positions", pkl, i, (2,)) for i, o in enumerate(observations)]
+            ),
         }
         if getattr(observations[0], "ignore_collisions", None) is not None:
-            extras["ignore_collisions"] = np.stack([_field(o, "ignore_collisions", pkl, i, ()).reshape(1) for i, o in enumerate(observations)])
+            extras["ignore_collisions"] = np.stack(
+                [_field(o, "ignore_collisions", pkl, i, ()).reshape(1) for i, o in enumerate(observations)]
+            )
         return _Context(
-            episode_dir=str(ep_dir), cameras=self.cameras, image_size=self.image_size,
-            intrinsics=intr, extrinsics=extr, near=near, far=far,
-            ee_pose=pose[:, None, :], gripper=gripper, joints=joints, gripper_raw=gripper, extras=extras,
+            episode_dir=str(ep_dir),
+            cameras=self.cameras,
+            image_size=self.image_size,
+            intrinsics=intr,
+            extrinsics=extr,
+            near=near,
+            far=far,
+            ee_pose=pose[:, None, :],
+            gripper=gripper,
+            joints=joints,
+            gripper_raw=gripper,
+            extras=extras,
         )
 
     def layout(self, first: OpenedEpisode) -> DatasetLayout:
@@ -193,7 +233,10 @@ class RLBenchSource:
                 h, w = read_image(Path(ctx.episode_dir) / f"{cam}_rgb" / "0.png").shape[:2]
             specs.append(CameraSpec(name=cam, height=h, width=w))
         return DatasetLayout(
-            cameras=specs, n_arms=1, joint_dim=7, fps=RLBENCH_FPS,
+            cameras=specs,
+            n_arms=1,
+            joint_dim=7,
+            fps=RLBENCH_FPS,
             extras={k: v.shape[1:] for k, v in ctx.extras.items()},
             keypose_method=KeyposeMethod(name="peract", params=KEYPOSE_PARAMS),
         )
@@ -214,7 +257,9 @@ class RLBenchSource:
                 metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
                 # A pixel at the far plane saw nothing: it has no valid point.
                 pm = rays.backproject(metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0)
-                frame = CameraFrame(rgb=rgb, intrinsics=context.intrinsics[cam][t], extrinsics=context.extrinsics[cam][t], pointmap=pm)
+                frame = CameraFrame(
+                    rgb=rgb, intrinsics=context.intrinsics[cam][t], extrinsics=context.extrinsics[cam][t], pointmap=pm
+                )
                 cams[cam] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
             out.append(frame_at(context, t, cams))
         return out
@@ -247,8 +292,12 @@ def _size_mismatch(ep: Path, cam: str, t: int, rgb_hw: tuple[int, ...], depth_hw
             continue
         hw = f"{ref_rgb[1]}x{ref_rgb[0]}"
         if tuple(depth_hw) == ref_rgb:
-            return InputError(rgb_png, f"is {rgb_hw[1]}x{rgb_hw[0]} but the episode's frames (and this frame's depth) are {hw}")
+            return InputError(
+                rgb_png, f"is {rgb_hw[1]}x{rgb_hw[0]} but the episode's frames (and this frame's depth) are {hw}"
+            )
         if tuple(rgb_hw) == ref_rgb:
-            return InputError(depth_png, f"is {depth_hw[1]}x{depth_hw[0]} but the episode's frames (and this frame's RGB) are {hw}")
+            return InputError(
+                depth_png, f"is {depth_hw[1]}x{depth_hw[0]} but the episode's frames (and this frame's RGB) are {hw}"
+            )
         return InputError(ep, f"frame {t} of camera {cam!r}: {sizes}, the episode's frames are {hw}")
     return InputError(ep, f"frame {t} of camera {cam!r}: the RGB and depth PNGs differ in size ({sizes})")

@@ -24,7 +24,12 @@ CALIBRATION_EXAMPLE = {
     "world_frame": "world",
     "cameras": {
         "cam_high": {
-            "fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480,
+            "fx": 600.0,
+            "fy": 600.0,
+            "cx": 320.0,
+            "cy": 240.0,
+            "width": 640,
+            "height": 480,
             "depth_scale": 0.001,
             "c2w": [[1, 0, 0, 0.0], [0, -1, 0, 0.6], [0, 0, -1, 0.8], [0, 0, 0, 1]],
         }
@@ -67,7 +72,9 @@ class CameraCalibration(BaseModel):
     height: int = Field(gt=0, description="image height in pixels")
     c2w: list[list[float]] = Field(description="4x4 camera-to-world, OpenCV camera axes, metres")
     depth_scale: float | None = Field(
-        default=None, gt=0, description="metres per stored depth unit; absent: 0.001 for uint16 depth, 1.0 for float depth"
+        default=None,
+        gt=0,
+        description="metres per stored depth unit; absent: 0.001 for uint16 depth, 1.0 for float depth",
     )
 
     @field_validator("c2w")
@@ -76,7 +83,7 @@ class CameraCalibration(BaseModel):
         return _check_rigid(v, "c2w")
 
     @model_validator(mode="after")
-    def _principal_point_in_image(self) -> "CameraCalibration":
+    def _principal_point_in_image(self) -> CameraCalibration:
         for name, value, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
             margin = PRINCIPAL_MARGIN * size
             if not -margin <= value <= size + margin:
@@ -125,7 +132,7 @@ class AlohaCalibration(BaseModel):
         return json.dumps(calibration_json_schema(), indent=2, sort_keys=True)
 
     @classmethod
-    def load(cls, path: str | Path) -> "AlohaCalibration":
+    def load(cls, path: str | Path) -> AlohaCalibration:
         """Read and validate a calibration file (same as load_calibration)."""
         return load_calibration(path)
 
@@ -166,7 +173,10 @@ def calibration_help() -> str:
 
 def missing_calibration_message(raw: str | Path) -> str:
     """The error text for a conversion started without a calibration."""
-    return f"no camera calibration given (looked for --calibration and {Path(raw) / 'calibration.json'}). " + calibration_help()
+    return (
+        f"no camera calibration given (looked for --calibration and {Path(raw) / 'calibration.json'}). "
+        + calibration_help()
+    )
 
 
 def calibration_json_schema() -> dict:

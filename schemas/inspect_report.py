@@ -63,7 +63,9 @@ class TaskInformation(_Strict):
 
     labeling: str = Field(description="'position J' or 'tuple'")
     nmi: float | None = Field(ge=0.0, le=1.0, description="null when the frames hold a single task")
-    nmi_chance: float | None = Field(ge=0.0, le=1.0, description="mean NMI against seeded permutations of the task labels")
+    nmi_chance: float | None = Field(
+        ge=0.0, le=1.0, description="mean NMI against seeded permutations of the task labels"
+    )
     mutual_information: float = Field(ge=0.0, description="nats")
 
 
@@ -80,7 +82,8 @@ class TaskSection(_Strict):
     """Per-task code histograms and the task-code information."""
 
     nmi_normalisation: Literal["arithmetic"] = Field(
-        "arithmetic", description="NMI = I(code; task) / ((H(code) + H(task)) / 2), as sklearn's default")
+        "arithmetic", description="NMI = I(code; task) / ((H(code) + H(task)) / 2), as sklearn's default"
+    )
     names: list[str]
     frames: dict[str, int]
     histograms: dict[str, list[list[int]]] = Field(description="task -> (n_s, K) frames per code")
@@ -135,7 +138,9 @@ class TransferScene(_Strict):
     frame: int
     task: str
     encoded_codes: list[int] = Field(description="the codes the encoder itself gives this frame")
-    moving_fraction: float | None = Field(description="valid pixels whose predicted point moved more than the threshold")
+    moving_fraction: float | None = Field(
+        description="valid pixels whose predicted point moved more than the threshold"
+    )
     mean_displacement: list[float] | None = Field(description="mean (x, y, z) metres of the moving points")
 
 

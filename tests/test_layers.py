@@ -123,7 +123,7 @@ def cycles(imports: list[Import], known: set[str] | None = None) -> list[list[st
         stack.append(node)
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                found.append(stack[stack.index(nxt):] + [nxt])
+                found.append(stack[stack.index(nxt) :] + [nxt])
             elif nxt not in state:
                 dfs(nxt, stack)
         stack.pop()
@@ -138,7 +138,9 @@ def cycles(imports: list[Import], known: set[str] | None = None) -> list[list[st
 
 def layer_graph(imports: list[Import]) -> Counter:
     """(importing layer, imported layer) -> number of import statements, across layers only."""
-    statements = {(i.path, i.line, layer(i.source), layer(i.target)) for i in imports if layer(i.source) != layer(i.target)}
+    statements = {
+        (i.path, i.line, layer(i.source), layer(i.target)) for i in imports if layer(i.source) != layer(i.target)
+    }
     return Counter((a, b) for _, _, a, b in statements)
 
 
@@ -155,12 +157,17 @@ def test_no_module_import_cycles():
 
 def test_the_scan_sees_an_upward_and_a_function_local_import():
     """The checker itself: a planted upward import inside a function is reported."""
-    planted = [Import("geomola.data.x", "geomola.train.loop", "geomola/data/x.py", 3, True),
-               Import("geomola.train.x", "geomola.eval.offline", "geomola/train/x.py", 4, False),
-               Import("geomola.train.x", "geomola.runs.samples", "geomola/train/x.py", 5, False)]
+    planted = [
+        Import("geomola.data.x", "geomola.train.loop", "geomola/data/x.py", 3, True),
+        Import("geomola.train.x", "geomola.eval.offline", "geomola/train/x.py", 4, False),
+        Import("geomola.train.x", "geomola.runs.samples", "geomola/train/x.py", 5, False),
+    ]
     bad = violations(planted)
     assert len(bad) == 2 and "function-local" in bad[0] and "(train -> eval)" in bad[1]
-    two = [Import("geomola.eval.a", "geomola.eval.b", "a", 1, False), Import("geomola.eval.b", "geomola.eval.a", "b", 1, True)]
+    two = [
+        Import("geomola.eval.a", "geomola.eval.b", "a", 1, False),
+        Import("geomola.eval.b", "geomola.eval.a", "b", 1, True),
+    ]
     names = {"geomola.eval.a", "geomola.eval.b"}
     assert cycles(two, names) == [["geomola.eval.a", "geomola.eval.b", "geomola.eval.a"]] and not cycles(two[:1], names)
     assert any(i.local for i in scan())  # the scan reads function bodies (the CLI imports lazily)

@@ -37,7 +37,9 @@ def unreadable_frames(reader: ShardReader, name: str) -> list[tuple[str, str]]:
             if (str(exc.path), exc.problem) not in bad[-1:]:  # a bad chunk index: once for its whole block
                 bad.append((str(exc.path), exc.problem))
     if len(bad) > MAX_REPORTED:
-        bad = bad[:MAX_REPORTED] + [(str(reader.path / name), f"{name}: {len(bad) - MAX_REPORTED} more corrupt frame(s)")]
+        bad = bad[:MAX_REPORTED] + [
+            (str(reader.path / name), f"{name}: {len(bad) - MAX_REPORTED} more corrupt frame(s)")
+        ]
     return bad
 
 
@@ -60,6 +62,8 @@ def checksum_note(ds: Dataset) -> str | None:
     absent = [f"{ds.manifest.shards[i].path}/{name}" for i, name in arrays if not ds.shard(i).has_checksums(name)]
     if not absent:
         return None
-    return (f"{len(absent)} of {len(arrays)} arrays have no chunk checksums (schema {ds.manifest.schema_version}, "
-            f"before 1.1; e.g. {absent[0]}): a flipped byte in them is found only where it breaks decoding; "
-            "convert again to add them")
+    return (
+        f"{len(absent)} of {len(arrays)} arrays have no chunk checksums (schema {ds.manifest.schema_version}, "
+        f"before 1.1; e.g. {absent[0]}): a flipped byte in them is found only where it breaks decoding; "
+        "convert again to add them"
+    )

@@ -22,7 +22,9 @@ def arrow():
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError as exc:
-        raise ConfigError(f"LeRobot datasets need pyarrow and pandas (pip install 'geomola[ecosystem]'): {exc}") from None
+        raise ConfigError(
+            f"LeRobot datasets need pyarrow and pandas (pip install 'geomola[ecosystem]'): {exc}"
+        ) from None
     return pa, pq, pd
 
 
@@ -32,7 +34,9 @@ def arrow_column(values: np.ndarray) -> Any:
     values = np.ascontiguousarray(values)
     if values.ndim == 1:
         return pa.array(values)
-    col = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1, values.shape[-1]).reshape(-1)), values.shape[-1])
+    col = pa.FixedSizeListArray.from_arrays(
+        pa.array(values.reshape(-1, values.shape[-1]).reshape(-1)), values.shape[-1]
+    )
     if values.ndim == 2:
         return col
     for depth in range(values.ndim - 2, 0, -1):  # wrap the inner lists into variable lists, innermost first
@@ -42,7 +46,9 @@ def arrow_column(values: np.ndarray) -> Any:
     return col
 
 
-def read_columns(path: Path, columns: list[str], episode: int | None = None, index: tuple[int, int] | None = None) -> dict[str, list]:
+def read_columns(
+    path: Path, columns: list[str], episode: int | None = None, index: tuple[int, int] | None = None
+) -> dict[str, list]:
     """Columns of a parquet file as Python/numpy values, rows of one episode (and `index` range)."""
     _, pq, _ = arrow()
     if not path.is_file():
@@ -79,7 +85,9 @@ def column_values(col: Any) -> Any:
     while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
         if len(arr) == 0:
             break
-        lengths = arr.value_lengths().to_numpy(zero_copy_only=False) if not pa.types.is_fixed_size_list(arr.type) else None
+        lengths = (
+            arr.value_lengths().to_numpy(zero_copy_only=False) if not pa.types.is_fixed_size_list(arr.type) else None
+        )
         if lengths is not None and (len(set(lengths.tolist())) != 1 or arr.null_count):
             return col.to_pylist()
         shape.append(int(lengths[0]) if lengths is not None else arr.type.list_size)

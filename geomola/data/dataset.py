@@ -50,7 +50,9 @@ class Dataset:
             meta = self.shard(shard_id).meta
             expected = info.episode_end - info.episode_start
             if len(meta.episodes) != expected:
-                raise InputError(self.path / info.path, f"holds {len(meta.episodes)} episodes, the manifest says {expected}")
+                raise InputError(
+                    self.path / info.path, f"holds {len(meta.episodes)} episodes, the manifest says {expected}"
+                )
             for local, rec in enumerate(meta.episodes):
                 self.episodes.append(rec.model_copy(update={"index": info.episode_start + local, "shard": shard_id}))
 

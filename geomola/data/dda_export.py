@@ -68,7 +68,10 @@ def episode_items(ep: Episode, cameras: Sequence[str]) -> list:
             views.append(np.stack([rgb.transpose(2, 0, 1), pm.transpose(2, 0, 1)]))
         obs.append(np.stack(views))
     k = len(frames) - 1
-    cams = [{cam: _pixel(state[t, :3], ep.intrinsics(cam, t), ep.extrinsics(cam, t)) for cam in cameras} for t in frames[:-1]]
+    cams = [
+        {cam: _pixel(state[t, :3], ep.intrinsics(cam, t), ep.extrinsics(cam, t)) for cam in cameras}
+        for t in frames[:-1]
+    ]
     return [
         list(range(k)),
         np.stack(obs).astype(np.float32),
@@ -79,8 +82,12 @@ def episode_items(ep: Episode, cameras: Sequence[str]) -> list:
     ]
 
 
-def export_3dda(out: str | Path, dest: str | Path, cameras: Sequence[str] | None = None,
-                progress: Callable[[int], None] | None = None) -> dict[str, int]:
+def export_3dda(
+    out: str | Path,
+    dest: str | Path,
+    cameras: Sequence[str] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, int]:
     """Write every episode of the dataset at `out` as DEST/TASK+VAR/epN.dat; returns files per task+variation."""
     ds = open_dataset(out)
     m = ds.manifest
@@ -95,7 +102,9 @@ def export_3dda(out: str | Path, dest: str | Path, cameras: Sequence[str] | None
     if no_depth:
         raise ConfigError(f"cameras {no_depth} have no pointmaps; 3D Diffuser Actor needs XYZ for every camera")
     if len({(specs[c].height, specs[c].width) for c in cams}) != 1:
-        raise ConfigError(f"cameras {cams} differ in size; 3D Diffuser Actor stacks them: resize at conversion (--image-size)")
+        raise ConfigError(
+            f"cameras {cams} differ in size; 3D Diffuser Actor stacks them: resize at conversion (--image-size)"
+        )
     dest = Path(dest)
     if dest.exists():
         raise InputError(dest, "already exists; choose a new folder for the 3D Diffuser Actor episodes")

@@ -54,8 +54,10 @@ class _Stats:
         mean = self.s / n
         std = np.sqrt(np.maximum(self.s2 / n - mean**2, 0.0))
         shape = (-1, 1, 1) if image else np.shape(mean)
-        out = {k: (np.asarray(v) * scale).reshape(shape).tolist() for k, v in
-               (("min", self.lo), ("max", self.hi), ("mean", mean), ("std", std))}
+        out = {
+            k: (np.asarray(v) * scale).reshape(shape).tolist()
+            for k, v in (("min", self.lo), ("max", self.hi), ("mean", mean), ("std", std))
+        }
         out["count"] = [int(np.max(self.n))]
         return out
 
@@ -67,12 +69,26 @@ def _features(ds: Dataset, codec: str) -> dict:
     feats: dict = {}
     for cam in m.cameras:
         feats[lf.IMAGES + cam.name] = {
-            "dtype": "video", "shape": [cam.height, cam.width, 3], "names": ["height", "width", "channels"],
-            "info": {"video.height": cam.height, "video.width": cam.width, "video.codec": name, "video.pix_fmt": pix_fmt,
-                     "video.is_depth_map": False, "video.fps": m.fps, "video.channels": 3, "has_audio": False},
+            "dtype": "video",
+            "shape": [cam.height, cam.width, 3],
+            "names": ["height", "width", "channels"],
+            "info": {
+                "video.height": cam.height,
+                "video.width": cam.width,
+                "video.codec": name,
+                "video.pix_fmt": pix_fmt,
+                "video.is_depth_map": False,
+                "video.fps": m.fps,
+                "video.channels": 3,
+                "has_audio": False,
+            },
         }
         if cam.has_depth:
-            feats[lf.POINTMAP + cam.name] = {"dtype": "float32", "shape": [cam.height, cam.width, 3], "names": ["height", "width", "xyz"]}
+            feats[lf.POINTMAP + cam.name] = {
+                "dtype": "float32",
+                "shape": [cam.height, cam.width, 3],
+                "names": ["height", "width", "xyz"],
+            }
         feats[lf.INTRINSICS + cam.name] = {"dtype": "float32", "shape": [3, 3], "names": None}
         feats[lf.EXTRINSICS + cam.name] = {"dtype": "float32", "shape": [4, 4], "names": None}
     names = lf.state_names(m.n_arms)
@@ -93,8 +109,13 @@ def _episode_task(ds: Dataset, index: int) -> str:
     return rec.instructions[0] if rec.instructions else rec.task
 
 
-def export_lerobot(out: str | Path, dest: str | Path, codec: str = "lossless", episodes_per_file: int = 100,
-                   progress: Callable[[int], None] | None = None) -> dict:
+def export_lerobot(
+    out: str | Path,
+    dest: str | Path,
+    codec: str = "lossless",
+    episodes_per_file: int = 100,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
     """Write the dataset at `out` as a LeRobotDataset v3.0 at `dest` (which must not exist); returns info.json."""
     pa, pq, pd = arrow()
     codec_info(codec)
@@ -152,17 +173,35 @@ def _write(ds: Dataset, root: Path, codec: str, per_file: int, progress, pa, pq,
                     for cam, images in rgb.items():
                         stats[lf.IMAGES + cam].add(images)
                         videos[cam].write(images)
-                row = {"episode_index": e, "tasks": [task], "length": ep.length,
-                       "data/chunk_index": where["chunk_index"], "data/file_index": where["file_index"],
-                       "dataset_from_index": global_index, "dataset_to_index": global_index + ep.length}
+                row = {
+                    "episode_index": e,
+                    "tasks": [task],
+                    "length": ep.length,
+                    "data/chunk_index": where["chunk_index"],
+                    "data/file_index": where["file_index"],
+                    "dataset_from_index": global_index,
+                    "dataset_to_index": global_index + ep.length,
+                }
                 for cam in m.cameras:
                     key = lf.IMAGES + cam.name
-                    row.update({f"videos/{key}/chunk_index": where["chunk_index"], f"videos/{key}/file_index": where["file_index"],
-                                f"videos/{key}/from_timestamp": file_frames / m.fps,
-                                f"videos/{key}/to_timestamp": (file_frames + ep.length) / m.fps})
-                row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-                            lf.RECORD_COLUMN: json.dumps(_record(ep)),
-                            lf.LANG_COLUMN: None if ep.lang_embedding is None else np.asarray(ep.lang_embedding, np.float32).tolist()})
+                    row.update(
+                        {
+                            f"videos/{key}/chunk_index": where["chunk_index"],
+                            f"videos/{key}/file_index": where["file_index"],
+                            f"videos/{key}/from_timestamp": file_frames / m.fps,
+                            f"videos/{key}/to_timestamp": (file_frames + ep.length) / m.fps,
+                        }
+                    )
+                row.update(
+                    {
+                        "meta/episodes/chunk_index": 0,
+                        "meta/episodes/file_index": 0,
+                        lf.RECORD_COLUMN: json.dumps(_record(ep)),
+                        lf.LANG_COLUMN: None
+                        if ep.lang_embedding is None
+                        else np.asarray(ep.lang_embedding, np.float32).tolist(),
+                    }
+                )
                 episodes_rows.append(row)
                 global_index += ep.length
                 file_frames += ep.length
@@ -183,15 +222,37 @@ def _write(ds: Dataset, root: Path, codec: str, per_file: int, progress, pa, pq,
         out_stats[key] = st.result(scale=1 / 255 if image else 1.0, image=image)
     (root / lf.STATS_PATH).write_text(json.dumps(out_stats))
     info = {
-        "codebase_version": lf.CODEBASE_VERSION, "robot_type": m.source, "total_episodes": len(ds),
-        "total_frames": global_index, "total_tasks": len(tasks), "chunks_size": lf.CHUNKS_SIZE,
-        "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": m.fps,
-        "splits": {"train": f"0:{len(ds)}"}, "data_path": lf.DATA_PATH, "video_path": lf.VIDEO_PATH,
+        "codebase_version": lf.CODEBASE_VERSION,
+        "robot_type": m.source,
+        "total_episodes": len(ds),
+        "total_frames": global_index,
+        "total_tasks": len(tasks),
+        "chunks_size": lf.CHUNKS_SIZE,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": m.fps,
+        "splits": {"train": f"0:{len(ds)}"},
+        "data_path": lf.DATA_PATH,
+        "video_path": lf.VIDEO_PATH,
         "features": feats,
         "geomola": {
             "format": 1,
-            "manifest": m.model_dump(mode="json", include={"source", "created_by", "conventions", "fps", "n_arms", "joint_dim",
-                                                           "cameras", "keypose_method", "conversion", "extras", "schema_version"}),
+            "manifest": m.model_dump(
+                mode="json",
+                include={
+                    "source",
+                    "created_by",
+                    "conventions",
+                    "fps",
+                    "n_arms",
+                    "joint_dim",
+                    "cameras",
+                    "keypose_method",
+                    "conversion",
+                    "extras",
+                    "schema_version",
+                },
+            ),
             "action": "the next frame's observation.state (the last frame repeats its own)",
         },
     }
@@ -202,11 +263,19 @@ def _write(ds: Dataset, root: Path, codec: str, per_file: int, progress, pa, pq,
 def _record(ep) -> dict:
     """The episode record fields that LeRobot has no column for."""
     rec = ep.record
-    return {"task": rec.task, "instructions": rec.instructions, "variation": rec.variation, "keyposes": rec.keyposes,
-            "source_path": rec.source_path, "extra": rec.extra}
+    return {
+        "task": rec.task,
+        "instructions": rec.instructions,
+        "variation": rec.variation,
+        "keyposes": rec.keyposes,
+        "source_path": rec.source_path,
+        "extra": rec.extra,
+    }
 
 
-def _block_columns(ds: Dataset, ep, frames: slice, state: np.ndarray, start: int, task: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def _block_columns(
+    ds: Dataset, ep, frames: slice, state: np.ndarray, start: int, task: int
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """The parquet columns of frames `frames` of one episode, and their RGB per camera (for the videos).
 
     `state` is the whole episode's (T, n_arms * 8) state: a frame's action is the next frame's state.

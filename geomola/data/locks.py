@@ -18,7 +18,6 @@ from pathlib import Path
 
 from geomola.errors import GeomolaError
 
-
 _HELD: set[int] = set()  # fds of the locks this process holds
 
 
@@ -61,7 +60,9 @@ def _acquire(path: Path, folder: Path, what: str) -> int:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise LockedError(f"{folder}: another {what} is writing it (process {_holder(path)}, lock {path}); wait for it to finish") from None
+            raise LockedError(
+                f"{folder}: another {what} is writing it (process {_holder(path)}, lock {path}); wait for it to finish"
+            ) from None
         try:
             same = os.fstat(fd).st_ino == os.stat(path).st_ino
         except FileNotFoundError:

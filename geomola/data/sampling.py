@@ -88,8 +88,14 @@ class ResumableSampler(Sampler[int]):
         offset = self._iter_start + self._yielded if consumed is None else int(consumed)
         if not 0 <= offset <= self.num_samples:
             raise ValueError(f"consumed={offset} outside 0..{self.num_samples}")
-        return {"epoch": self.epoch, "offset": offset, "seed": self.seed, "dataset_len": self.dataset_len,
-                "world_size": self.world_size, "shuffle": self.shuffle}
+        return {
+            "epoch": self.epoch,
+            "offset": offset,
+            "seed": self.seed,
+            "dataset_len": self.dataset_len,
+            "world_size": self.world_size,
+            "shuffle": self.shuffle,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Resume at a saved position; a finished epoch resumes at the start of the next one."""

@@ -15,7 +15,9 @@ def array_stats(values: np.ndarray) -> ArrayStats:
     flat = np.asarray(values, dtype=np.float64).reshape(values.shape[0], -1)
     if flat.shape[0] == 0:
         zeros = [0.0] * flat.shape[1]
-        return ArrayStats(count=0, mean=zeros, std=zeros, min=zeros, max=zeros, q01=zeros, q05=zeros, q50=zeros, q95=zeros, q99=zeros)
+        return ArrayStats(
+            count=0, mean=zeros, std=zeros, min=zeros, max=zeros, q01=zeros, q05=zeros, q50=zeros, q95=zeros, q99=zeros
+        )
     q = np.quantile(flat, QUANTILES, axis=0)
     return ArrayStats(
         count=int(flat.shape[0]),
@@ -68,8 +70,17 @@ def statistics_from_shards(readers: list, names: list[str]) -> Statistics:
         del values
     total = sum(r.array("scene_sample").shape[0] for r in readers)
     stride = max(1, -(-total // MAX_SCENE_POINTS))
-    scene = np.concatenate([r.read_part("scene_sample", slice(None, None, stride)) for r in readers]) if readers else np.zeros((0, 3))
-    return Statistics(arrays=stats, workspace_bounds=bounds, scene_bounds=scene_bounds(scene), scene_points_sampled=int(scene.shape[0]))
+    scene = (
+        np.concatenate([r.read_part("scene_sample", slice(None, None, stride)) for r in readers])
+        if readers
+        else np.zeros((0, 3))
+    )
+    return Statistics(
+        arrays=stats,
+        workspace_bounds=bounds,
+        scene_bounds=scene_bounds(scene),
+        scene_points_sampled=int(scene.shape[0]),
+    )
 
 
 def compute_statistics(arrays: dict[str, np.ndarray], scene_points: np.ndarray) -> Statistics:

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Iterable
-from pathlib import Path
-
 import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numcodecs
 import numpy as np
@@ -39,7 +38,9 @@ def shard_name(index: int) -> str:
     return f"shard-{index:05d}.zarr"
 
 
-def frame_layout(cameras: list[CameraSpec], n_arms: int, joint_dim: int, extras: dict[str, tuple[int, ...]]) -> dict[str, tuple[tuple[int, ...], str]]:
+def frame_layout(
+    cameras: list[CameraSpec], n_arms: int, joint_dim: int, extras: dict[str, tuple[int, ...]]
+) -> dict[str, tuple[tuple[int, ...], str]]:
     """Every per-frame array of a dataset: name -> (frame shape, dtype)."""
     shapes: dict[str, tuple[tuple[int, ...], str]] = {
         "ee_pose": ((n_arms, 7), "float32"),
@@ -77,15 +78,24 @@ class EncodedFrame:
 class FrameEncoder:
     """Checks frames against the dataset layout and compresses their images; picklable."""
 
-    def __init__(self, cameras: list[CameraSpec], n_arms: int, joint_dim: int, extras: dict[str, tuple[int, ...]], seed: int = 0):
+    def __init__(
+        self, cameras: list[CameraSpec], n_arms: int, joint_dim: int, extras: dict[str, tuple[int, ...]], seed: int = 0
+    ):
         self.cameras = cameras
         self.shapes = frame_layout(cameras, n_arms, joint_dim, extras)
         self.seed = seed
-        self._blosc = numcodecs.Blosc(cname=IMAGE_BLOSC["cname"], clevel=IMAGE_BLOSC["clevel"], shuffle=numcodecs.Blosc.SHUFFLE)
+        self._blosc = numcodecs.Blosc(
+            cname=IMAGE_BLOSC["cname"], clevel=IMAGE_BLOSC["clevel"], shuffle=numcodecs.Blosc.SHUFFLE
+        )
 
     def _flatten(self, frame: Frame, source: str) -> dict[str, np.ndarray]:
         """A Frame as the store's array names."""
-        out = {"ee_pose": frame.ee_pose, "gripper": frame.gripper, "gripper_raw": frame.gripper_raw, "joints": frame.joints}
+        out = {
+            "ee_pose": frame.ee_pose,
+            "gripper": frame.gripper,
+            "gripper_raw": frame.gripper_raw,
+            "joints": frame.joints,
+        }
         out.update({f"extras/{k}": v for k, v in frame.extras.items()})
         for cam in self.cameras:
             cf = frame.cameras.get(cam.name)
@@ -103,7 +113,9 @@ class FrameEncoder:
         values = self._flatten(frame, source)
         if set(values) != set(self.shapes):
             missing, unknown = sorted(set(self.shapes) - set(values)), sorted(set(values) - set(self.shapes))
-            raise InputError(source, f"frame {index}: arrays differ from the dataset layout: missing {missing}, unknown {unknown}")
+            raise InputError(
+                source, f"frame {index}: arrays differ from the dataset layout: missing {missing}, unknown {unknown}"
+            )
         images, low_dim, samples = {}, {}, []
         for name, value in values.items():
             shape, dtype = self.shapes[name]
@@ -285,7 +297,12 @@ class ShardWriter:
                 )
             else:
                 data = np.stack(self.low_dim[name]) if self.num_frames else np.zeros((0, *shape), dtype)
-                group.create_array(name, data=data.astype(dtype), chunks=(max(1, min(4096, self.num_frames)), *shape), compressors=lowdim_codec)
+                group.create_array(
+                    name,
+                    data=data.astype(dtype),
+                    chunks=(max(1, min(4096, self.num_frames)), *shape),
+                    compressors=lowdim_codec,
+                )
         embeddings = [e for e in self.lang_embeddings if e is not None]
         if embeddings:
             table = np.zeros((len(self.records), np.asarray(embeddings[0]).size), np.float32)
@@ -359,13 +376,23 @@ class ShardReader:
             arr = self.array(name)
             layout = None
             shards = getattr(arr, "shards", None)
-            if is_image_array(name) and shards is not None and arr.chunks == (1, *arr.shape[1:]) and shards[1:] == arr.shape[1:]:
+            if (
+                is_image_array(name)
+                and shards is not None
+                and arr.chunks == (1, *arr.shape[1:])
+                and shards[1:] == arr.shape[1:]
+            ):
                 codecs = arr.metadata.codecs
                 inner = getattr(codecs[0], "codecs", ())
                 index_codecs = [type(c).__name__ for c in getattr(codecs[0], "index_codecs", ())]
                 loc = str(getattr(getattr(codecs[0], "index_location", None), "value", ""))
                 sealed = has_chunk_checksums(inner)
-                if len(inner) == 2 + sealed and type(inner[1]).__name__ == "BloscCodec" and index_codecs == ["BytesCodec", "Crc32cCodec"] and loc == "end":
+                if (
+                    len(inner) == 2 + sealed
+                    and type(inner[1]).__name__ == "BloscCodec"
+                    and index_codecs == ["BytesCodec", "Crc32cCodec"]
+                    and loc == "end"
+                ):
                     layout = (shards[0], tuple(arr.shape[1:]), np.dtype(arr.dtype), sealed)
             self._fast[name] = layout
         return self._fast[name]
@@ -402,7 +429,9 @@ class ShardReader:
         except ChecksumMismatch as exc:
             raise InputError(path, f"{name} {self.locate(row)}: {exc}") from None
         except (RuntimeError, ValueError) as exc:
-            raise InputError(path, f"{name} {self.locate(row)}: cannot be decompressed ({exc}; the file is corrupt)") from None
+            raise InputError(
+                path, f"{name} {self.locate(row)}: cannot be decompressed ({exc}; the file is corrupt)"
+            ) from None
         return out
 
     def _block_index(self, f, path: Path, name: str, block: int, per_file: int) -> np.ndarray:
@@ -434,7 +463,9 @@ class ShardReader:
             arr = self.array(name)
             if isinstance(rows, (int, np.integer, slice)):
                 return np.asarray(arr[rows])
-            return np.asarray(arr.get_orthogonal_selection((np.asarray(rows, np.int64),) + (slice(None),) * (arr.ndim - 1)))
+            return np.asarray(
+                arr.get_orthogonal_selection((np.asarray(rows, np.int64),) + (slice(None),) * (arr.ndim - 1))
+            )
         if isinstance(rows, (int, np.integer)):
             if not -n <= rows < n:
                 raise IndexError(f"row {rows} out of range for {name} with {n} rows")

@@ -52,9 +52,15 @@ def validate_dataset(root: Path) -> list[Problem]:
         problems += _check_episode(ds, rec.index, bad)
     total = sum(r.length for r in ds.episodes)
     if total != ds.manifest.num_frames:
-        problems.append(Problem(str(manifest_path), f"num_frames is {ds.manifest.num_frames} but the episodes hold {total}"))
+        problems.append(
+            Problem(str(manifest_path), f"num_frames is {ds.manifest.num_frames} but the episodes hold {total}")
+        )
     if len(ds.episodes) != ds.manifest.num_episodes:
-        problems.append(Problem(str(manifest_path), f"num_episodes is {ds.manifest.num_episodes} but the shards hold {len(ds.episodes)}"))
+        problems.append(
+            Problem(
+                str(manifest_path), f"num_episodes is {ds.manifest.num_episodes} but the shards hold {len(ds.episodes)}"
+            )
+        )
     return problems
 
 
@@ -84,7 +90,12 @@ def _check_shards(ds: Dataset) -> list[Problem]:
         cursor = 0
         for rec in reader.meta.episodes:
             if rec.frame_start != cursor:
-                problems.append(Problem(where, f"episode {rec.index} starts at frame {rec.frame_start}, expected {cursor} (gap or overlap)"))
+                problems.append(
+                    Problem(
+                        where,
+                        f"episode {rec.index} starts at frame {rec.frame_start}, expected {cursor} (gap or overlap)",
+                    )
+                )
             cursor = rec.frame_start + rec.length
         if cursor != reader.meta.num_frames:
             problems.append(Problem(where, f"episodes cover {cursor} frames, the shard says {reader.meta.num_frames}"))
@@ -97,7 +108,11 @@ def _check_shards(ds: Dataset) -> list[Problem]:
             if not reader.has(name):
                 problems.append(Problem(where, f"array {name} is missing"))
             elif reader.array(name).shape[0] != reader.meta.num_frames:
-                problems.append(Problem(where, f"array {name} has {reader.array(name).shape[0]} rows, expected {reader.meta.num_frames}"))
+                problems.append(
+                    Problem(
+                        where, f"array {name} has {reader.array(name).shape[0]} rows, expected {reader.meta.num_frames}"
+                    )
+                )
     return problems
 
 
@@ -143,10 +158,17 @@ def _check_episode(ds: Dataset, index: int, unreadable: set[tuple[int, str]] = f
                 continue  # an RGB-only camera without a camera model (LeRobot --rgb-only, uncalibrated)
             bad = np.flatnonzero(~np.asarray(is_rigid(E.astype(np.float64), atol=1e-3)))
             if bad.size:
-                problems.append(Problem(where, f"camera {cam.name}: extrinsics of {bad.size} frame(s) are not rigid transforms (first: frame {bad[0]})"))
+                problems.append(
+                    Problem(
+                        where,
+                        f"camera {cam.name}: extrinsics of {bad.size} frame(s) are not rigid transforms (first: frame {bad[0]})",
+                    )
+                )
             K = ep.intrinsics(cam.name)
             if np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
-                problems.append(Problem(where, f"camera {cam.name}: focal lengths must be positive (OpenCV convention)"))
+                problems.append(
+                    Problem(where, f"camera {cam.name}: focal lengths must be positive (OpenCV convention)")
+                )
             if cam.has_depth:
                 frac = float(np.isnan(ep.pointmap(cam.name)[..., 0]).mean())
                 if frac > MAX_NAN_FRACTION:
@@ -156,7 +178,9 @@ def _check_episode(ds: Dataset, index: int, unreadable: set[tuple[int, str]] = f
             problems.append(Problem(where, "ee_pose holds non-finite values"))
         norms = None if pose is None else np.linalg.norm(pose[..., 3:7], axis=-1)
         if norms is not None and np.any(np.abs(norms - 1.0) > 1e-2):
-            problems.append(Problem(where, f"ee_pose quaternions are not unit length (max deviation {np.abs(norms - 1).max():.3g})"))
+            problems.append(
+                Problem(where, f"ee_pose quaternions are not unit length (max deviation {np.abs(norms - 1).max():.3g})")
+            )
         g = None if "gripper" in corrupt else ep["gripper"]
         if g is not None and np.any((g < 0) | (g > 1)):
             problems.append(Problem(where, "gripper values outside [0, 1] (1 open, 0 closed)"))

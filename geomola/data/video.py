@@ -57,8 +57,16 @@ class Mp4Writer:
         if encoder == "libsvtav1":
             os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration at every start otherwise
         self._gen = _ffmpeg().write_frames(
-            str(path), (w, h), fps=fps, codec=encoder, pix_fmt_in="rgb24", pix_fmt_out=pix_fmt,
-            output_params=[*options, "-g", str(GOP)], macro_block_size=1, ffmpeg_log_level="error", quality=None,
+            str(path),
+            (w, h),
+            fps=fps,
+            codec=encoder,
+            pix_fmt_in="rgb24",
+            pix_fmt_out=pix_fmt,
+            output_params=[*options, "-g", str(GOP)],
+            macro_block_size=1,
+            ffmpeg_log_level="error",
+            quality=None,
         )
         self._gen.send(None)
         self.count = 0
@@ -83,7 +91,9 @@ class Mp4Writer:
         self.close()
 
 
-def write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[int, int], codec: str = "lossless") -> int:
+def write_mp4(
+    path: Path, frames: Iterable[np.ndarray], fps: float, size: tuple[int, int], codec: str = "lossless"
+) -> int:
     """Encode (H, W, 3) uint8 RGB frames of `size` (H, W) into `path`; returns the frame count."""
     with Mp4Writer(path, fps, size, codec) as writer:
         writer.write(frames)
@@ -103,7 +113,9 @@ def read_mp4(path: Path, start: int, count: int, fps: float, size: tuple[int, in
     seek = max(0.0, (start - 0.5) / fps)
     try:
         gen = _ffmpeg().read_frames(
-            str(path), pix_fmt="rgb24", input_params=["-ss", f"{seek:.6f}"] if start > 0 else None,
+            str(path),
+            pix_fmt="rgb24",
+            input_params=["-ss", f"{seek:.6f}"] if start > 0 else None,
             output_params=["-frames:v", str(count)],
         )
         meta = next(gen)
@@ -113,7 +125,9 @@ def read_mp4(path: Path, start: int, count: int, fps: float, size: tuple[int, in
     if tuple(meta.get("size", (w, h))) != (w, h):
         raise InputError(path, f"video frames are {meta['size'][0]}x{meta['size'][1]}, expected {w}x{h}")
     if len(got) != count:
-        raise InputError(path, f"holds {start + len(got)} frames or fewer; frames {start}..{start + count - 1} were asked for")
+        raise InputError(
+            path, f"holds {start + len(got)} frames or fewer; frames {start}..{start + count - 1} were asked for"
+        )
     return np.stack(got).reshape(count, h, w, 3)
 
 
@@ -126,7 +140,9 @@ class VideoBlocks:
     def __init__(self) -> None:
         self._last: dict[tuple[str, int], tuple[int, np.ndarray]] = {}
 
-    def frames(self, path: Path, first: int, length: int, lo: int, hi: int, fps: float, size: tuple[int, int]) -> np.ndarray:
+    def frames(
+        self, path: Path, first: int, length: int, lo: int, hi: int, fps: float, size: tuple[int, int]
+    ) -> np.ndarray:
         """Frames lo..hi-1 of the episode segment starting at frame `first` (of `length` frames)."""
         out = []
         for block in range(lo // VIDEO_BLOCK, (hi - 1) // VIDEO_BLOCK + 1):

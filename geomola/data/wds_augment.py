@@ -25,8 +25,9 @@ class KeyposeAugment:
     seed, scale_range: those of the KeyposeSampleDataset whose augmentation this reproduces.
     """
 
-    def __init__(self, instructions: Mapping[int, Sequence[str]], seed: int = 0,
-                 scale_range: tuple[float, float] = (0.75, 1.25)):
+    def __init__(
+        self, instructions: Mapping[int, Sequence[str]], seed: int = 0, scale_range: tuple[float, float] = (0.75, 1.25)
+    ):
         self.instructions = {int(k): list(v) for k, v in instructions.items()}
         self.seed, self.scale_range = int(seed), (float(scale_range[0]), float(scale_range[1]))
 

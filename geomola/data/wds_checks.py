@@ -41,10 +41,16 @@ def check_split_shards(index: Mapping[str, Any], split: str, where: str) -> list
     for k, shard in enumerate(shards):
         name = shard.get("name") if isinstance(shard, Mapping) else None
         samples = shard.get("samples") if isinstance(shard, Mapping) else None
-        if not isinstance(name, str) or not name.startswith(f"{split}-") or not SHARD_DIGITS_RE.fullmatch(
-                name[len(split) + 1:]):
-            raise InputError(where, f"split {split!r} shard {k}: name {name!r} is not a shard name of the export "
-                                    f"({split}-NNNNNN.tar); refused")
+        if (
+            not isinstance(name, str)
+            or not name.startswith(f"{split}-")
+            or not SHARD_DIGITS_RE.fullmatch(name[len(split) + 1 :])
+        ):
+            raise InputError(
+                where,
+                f"split {split!r} shard {k}: name {name!r} is not a shard name of the export "
+                f"({split}-NNNNNN.tar); refused",
+            )
         if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
             raise InputError(where, f"shard {name}: sample count {samples!r} is not a non-negative integer")
         out.append((name, samples))
@@ -101,8 +107,11 @@ def check_sample(item: Mapping[str, Any], spec: Mapping[str, Mapping[str, Any]],
         if kind != want.get("kind"):
             raise InputError(where, f"field {name!r} is a {kind} value, the export's index says {want.get('kind')}")
         if str(array.dtype) != want.get("dtype") or list(array.shape) != list(want.get("shape", [])):
-            raise InputError(where, f"field {name!r} is {array.dtype} {list(array.shape)}, the export's index says "
-                                    f"{want.get('dtype')} {want.get('shape')}")
+            raise InputError(
+                where,
+                f"field {name!r} is {array.dtype} {list(array.shape)}, the export's index says "
+                f"{want.get('dtype')} {want.get('shape')}",
+            )
 
 
 def decode_checked(raw: Mapping[str, Any], spec: Mapping[str, Mapping[str, Any]] | None) -> dict[str, Any]:

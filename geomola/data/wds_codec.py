@@ -86,7 +86,9 @@ def encode_sample(item: Mapping[str, Any]) -> dict[str, bytes]:
     values: dict[str, Any] = {}
     for name, value in item.items():
         if not NAME_RE.match(name) or name == "meta":
-            raise ValueError(f"sample field {name!r} cannot be a tar member name (use lower-case [a-z0-9_], not 'meta')")
+            raise ValueError(
+                f"sample field {name!r} cannot be a tar member name (use lower-case [a-z0-9_], not 'meta')"
+            )
         if isinstance(value, torch.Tensor):
             kind, array = "torch", value.detach().cpu().numpy()
         elif isinstance(value, np.ndarray):
@@ -97,7 +99,9 @@ def encode_sample(item: Mapping[str, Any]) -> dict[str, bytes]:
         elif _is_plain(value):
             kind, array = "json", None
         else:
-            raise TypeError(f"sample field {name!r}: cannot store a {type(value).__name__} (tensors, arrays, str, numbers)")
+            raise TypeError(
+                f"sample field {name!r}: cannot store a {type(value).__name__} (tensors, arrays, str, numbers)"
+            )
         if array is None:
             values[name] = value
             fields.append([name, kind, ""])

@@ -41,8 +41,22 @@ FORMAT = "geomola-webdataset"
 VERSION = 1
 TAR_BLOCK = 512
 
-_UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9,
-          "t": 10**12, "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+_UNITS = {
+    "": 1,
+    "b": 1,
+    "k": 10**3,
+    "kb": 10**3,
+    "m": 10**6,
+    "mb": 10**6,
+    "g": 10**9,
+    "gb": 10**9,
+    "t": 10**12,
+    "tb": 10**12,
+    "kib": 2**10,
+    "mib": 2**20,
+    "gib": 2**30,
+    "tib": 2**40,
+}
 
 
 def parse_bytes(text: str | int) -> int:
@@ -52,7 +66,9 @@ def parse_bytes(text: str | int) -> int:
     else:
         m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:e[0-9]+)?)\s*([a-z]*)\s*", str(text).lower())
         if not m or m.group(2) not in _UNITS:
-            raise ConfigError(f"size {text!r}: expected a number with an optional unit (B, KB, MB, GB, TB, KiB, MiB, GiB), e.g. 1GB")
+            raise ConfigError(
+                f"size {text!r}: expected a number with an optional unit (B, KB, MB, GB, TB, KiB, MiB, GiB), e.g. 1GB"
+            )
         value = int(float(m.group(1)) * _UNITS[m.group(2)])
     if value <= 0:
         raise ConfigError(f"size {text!r} must be positive")
@@ -111,34 +127,51 @@ class SplitPlan:
         return [(shard_name(self.split, k), order[s : s + n]) for k, s in enumerate(range(0, self.n_samples, n))]
 
 
-def _plan(dataset: TorchDataset, out: Path, split: str, shard_bytes: int, seed: int, shuffle: bool,
-          options: Mapping[str, Any]) -> SplitPlan:
+def _plan(
+    dataset: TorchDataset, out: Path, split: str, shard_bytes: int, seed: int, shuffle: bool, options: Mapping[str, Any]
+) -> SplitPlan:
     """Load the plan of an interrupted export (checking the options match) or make a new one."""
     plan_path = out / f".{split}-plan.json"
     n = len(dataset)
     if plan_path.is_file():
         saved = json.loads(plan_path.read_text())
         if saved.get("options") != json.loads(json.dumps(options)) or saved["n_samples"] != n:
-            raise ConfigError(f"{out}: holds an unfinished export with other options ({saved.get('options')}, "
-                              f"{saved['n_samples']} samples); remove it or choose another folder")
+            raise ConfigError(
+                f"{out}: holds an unfinished export with other options ({saved.get('options')}, "
+                f"{saved['n_samples']} samples); remove it or choose another folder"
+            )
         return SplitPlan(split, n, int(saved["samples_per_shard"]), int(saved["seed"]), bool(saved["shuffle"]))
     if (out / INDEX_NAME).is_file():
         done = read_index(out)
         if done.get("options") != json.loads(json.dumps(options)):
-            raise ConfigError(f"{out}: already holds an export with other options ({done.get('options')}); "
-                              "remove it or choose another folder")
+            raise ConfigError(
+                f"{out}: already holds an export with other options ({done.get('options')}); "
+                "remove it or choose another folder"
+            )
         had = done["splits"].get(split, {}).get("samples", n)
         if had != n:
-            raise ConfigError(f"{out}: already holds an export whose {split} split has {had} samples, the dataset now "
-                              f"gives {n}; remove it or choose another folder")
+            raise ConfigError(
+                f"{out}: already holds an export whose {split} split has {had} samples, the dataset now "
+                f"gives {n}; remove it or choose another folder"
+            )
     elif any(out.glob(f"{split}-*.tar")):
-        raise ConfigError(f"{out}: holds {split}-*.tar shards but no export plan or {INDEX_NAME}; "
-                          "remove them or choose another folder")
+        raise ConfigError(
+            f"{out}: holds {split}-*.tar shards but no export plan or {INDEX_NAME}; "
+            "remove them or choose another folder"
+        )
     first = SplitPlan(split, n, 1, seed, shuffle).order()[0]
     per = max(1, (shard_bytes - 2 * 10240) // entry_bytes(encode_sample(dataset[int(first)])))  # less the tar trailer
     plan = SplitPlan(split, n, int(min(per, n)), seed, shuffle)
-    _atomic_json(plan_path, {"options": options, "n_samples": n, "samples_per_shard": plan.samples_per_shard,
-                             "seed": seed, "shuffle": shuffle})
+    _atomic_json(
+        plan_path,
+        {
+            "options": options,
+            "n_samples": n,
+            "samples_per_shard": plan.samples_per_shard,
+            "seed": seed,
+            "shuffle": shuffle,
+        },
+    )
     return plan
 
 
@@ -160,8 +193,15 @@ def _write_forked(split: str, indices: np.ndarray, path: str) -> int:
 
 
 def export_split(
-    dataset: TorchDataset, out: str | Path, split: str = "train", shard_bytes: int = 10**9, *, seed: int = 0,
-    shuffle: bool = True, options: Mapping[str, Any] | None = None, workers: int = 0,
+    dataset: TorchDataset,
+    out: str | Path,
+    split: str = "train",
+    shard_bytes: int = 10**9,
+    *,
+    seed: int = 0,
+    shuffle: bool = True,
+    options: Mapping[str, Any] | None = None,
+    workers: int = 0,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Write every sample of map-style `dataset` as shards `split-%06d.tar` in `out`; returns the split's index.
@@ -196,18 +236,33 @@ def export_split(
             write_shard(dataset, idx, out / name)
             if progress:
                 progress(len(idx))
-    return {"samples": plan.n_samples, "samples_per_shard": plan.samples_per_shard,
-            "fields": written_fields(out / shards[0][0]),  # what readers check every sample against
-            "shards": [{"name": name, "samples": int(len(idx)), "bytes": (out / name).stat().st_size}
-                       for name, idx in shards]}
+    return {
+        "samples": plan.n_samples,
+        "samples_per_shard": plan.samples_per_shard,
+        "fields": written_fields(out / shards[0][0]),  # what readers check every sample against
+        "shards": [
+            {"name": name, "samples": int(len(idx)), "bytes": (out / name).stat().st_size} for name, idx in shards
+        ],
+    }
 
 
-def write_index(out: str | Path, kind: str, splits: Mapping[str, Mapping[str, Any]], options: Mapping[str, Any],
-                source: str | Path | None = None) -> dict[str, Any]:
+def write_index(
+    out: str | Path,
+    kind: str,
+    splits: Mapping[str, Mapping[str, Any]],
+    options: Mapping[str, Any],
+    source: str | Path | None = None,
+) -> dict[str, Any]:
     """Write WDS/index.json (and copy the source dataset's manifest and statistics beside it); returns the index."""
     out = Path(out)
-    index = {"format": FORMAT, "version": VERSION, "kind": kind, "options": dict(options),
-             "source": None if source is None else str(source), "splits": {k: dict(v) for k, v in splits.items()}}
+    index = {
+        "format": FORMAT,
+        "version": VERSION,
+        "kind": kind,
+        "options": dict(options),
+        "source": None if source is None else str(source),
+        "splits": {k: dict(v) for k, v in splits.items()},
+    }
     if source is not None:
         manifest = Path(source) / "manifest.json"
         tmp = out / ".manifest.json.tmp"
@@ -237,8 +292,15 @@ def read_index(path: str | Path) -> dict[str, Any]:
 
 
 def export_training_samples(
-    ds: Any, out: str | Path, kind: str, sets: Mapping[str, TorchDataset | None], shard_bytes: int = 10**9, *,
-    options: Mapping[str, Any] | None = None, seed: int = 0, workers: int = 0,
+    ds: Any,
+    out: str | Path,
+    kind: str,
+    sets: Mapping[str, TorchDataset | None],
+    shard_bytes: int = 10**9,
+    *,
+    options: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    workers: int = 0,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Export the train/val samplers `sets` built over converted dataset `ds` for `kind`; returns the index.
@@ -252,8 +314,9 @@ def export_training_samples(
     splits = {}
     for split, dataset in sets.items():
         if dataset is not None and len(dataset):
-            splits[split] = export_split(dataset, out, split, shard_bytes, seed=seed, options=opts, workers=workers,
-                                         progress=progress)
+            splits[split] = export_split(
+                dataset, out, split, shard_bytes, seed=seed, options=opts, workers=workers, progress=progress
+            )
     if "train" not in splits:
         raise ConfigError(f"{ds.path}: the {kind} sampler yields no training samples; nothing to export")
     _atomic_json(out / "episodes.json", [rec.model_dump(mode="json") for rec in ds.episodes])

@@ -42,7 +42,6 @@ from geomola.data.wds_export import INDEX_NAME
 from geomola.data.wds_shards import ShardSource, resolve_shards
 from geomola.errors import ConfigError, InputError
 
-
 # --- who reads what ----------------------------------------------------------------------------
 
 
@@ -130,8 +129,15 @@ class EpochPosition:
         offset = self.start if consumed is None else int(consumed)
         if not 0 <= offset <= self.num_samples:
             raise ValueError(f"consumed={offset} outside 0..{self.num_samples}")
-        return {"epoch": self.epoch, "offset": offset, "seed": self.seed, "dataset_len": self.num_samples,
-                "world_size": self.world_size, "shuffle": True, "batch_size": self.batch_size}
+        return {
+            "epoch": self.epoch,
+            "offset": offset,
+            "seed": self.seed,
+            "dataset_len": self.num_samples,
+            "world_size": self.world_size,
+            "shuffle": True,
+            "batch_size": self.batch_size,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Resume at a saved position; a finished epoch resumes at the start of the next one."""
@@ -163,9 +169,19 @@ class ShardSamples(IterableDataset):
     """
 
     def __init__(
-        self, data: str, split: str = "train", *, batch_size: int = 1, shuffle_buffer: int = 64, seed: int = 0,
-        resample: bool = True, samples_per_epoch: int | None = None, index: str | None = None,
-        rank: int | None = None, world_size: int | None = None, transform: Callable[..., dict] | None = None,
+        self,
+        data: str,
+        split: str = "train",
+        *,
+        batch_size: int = 1,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        resample: bool = True,
+        samples_per_epoch: int | None = None,
+        index: str | None = None,
+        rank: int | None = None,
+        world_size: int | None = None,
+        transform: Callable[..., dict] | None = None,
     ):
         super().__init__()
         self.transform = transform
@@ -176,8 +192,10 @@ class ShardSamples(IterableDataset):
         self.rank, self.world_size = rank_and_world(rank, world_size)
         total = samples_per_epoch if samples_per_epoch is not None else self.source.total
         if resample and total is None:
-            raise ConfigError(f"{data}: no {INDEX_NAME} found beside the shards, so the epoch length is unknown; "
-                              "pass samples_per_epoch (or index=)")
+            raise ConfigError(
+                f"{data}: no {INDEX_NAME} found beside the shards, so the epoch length is unknown; "
+                "pass samples_per_epoch (or index=)"
+            )
         self.samples_per_epoch = total
         steps = math.ceil(total / (self.world_size * batch_size)) if total else 0
         self.sampler = EpochPosition(steps * batch_size, seed, self.world_size, batch_size)

@@ -13,10 +13,9 @@ from torch.utils.data import Dataset as TorchDataset
 
 from geomola.data.dataset import open_dataset
 from geomola.data.wds_input import ShardSamples
-from geomola.data.wds_shards import ShardSource, read_url_bytes, read_url_text, is_webdataset_path, resolve_shards
+from geomola.data.wds_shards import ShardSource, is_webdataset_path, read_url_bytes, read_url_text, resolve_shards
 from geomola.errors import ConfigError, InputError
 from geomola.schemas.models import EpisodeRecord, Manifest, Statistics
-
 
 # --- metadata of an export, shaped like a Dataset's --------------------------------------------
 
@@ -38,8 +37,11 @@ class ExportedEpisode:
 
     def get(self, name: str, frames: Any = None) -> np.ndarray:
         """Frame arrays are not available from an export: a clear error instead."""
-        raise InputError(self._where, f"is a webdataset export: it holds training samples, not episode arrays "
-                                      f"({name!r}); read the converted dataset for that")
+        raise InputError(
+            self._where,
+            f"is a webdataset export: it holds training samples, not episode arrays "
+            f"({name!r}); read the converted dataset for that",
+        )
 
     __getitem__ = get
 
@@ -108,8 +110,14 @@ class TrainingData:
 
 
 def open_training_data(
-    data: str, kind: str = "policy", *, batch_size: int = 1, seed: int = 0, shuffle_buffer: int = 64,
-    samples_per_epoch: int | None = None, build_store_sets: Any = None,
+    data: str,
+    kind: str = "policy",
+    *,
+    batch_size: int = 1,
+    seed: int = 0,
+    shuffle_buffer: int = 64,
+    samples_per_epoch: int | None = None,
+    build_store_sets: Any = None,
 ) -> TrainingData:
     """Either the random-access datasets of a converted dataset or the shard streams of an export of it.
 
@@ -126,8 +134,14 @@ def open_training_data(
         ds = open_dataset(data)
         train, val = build_store_sets(ds)
         return TrainingData(ds, train, val, webdataset=False)
-    train = ShardSamples(data, "train", batch_size=batch_size, shuffle_buffer=shuffle_buffer, seed=seed,
-                         samples_per_epoch=samples_per_epoch)
+    train = ShardSamples(
+        data,
+        "train",
+        batch_size=batch_size,
+        shuffle_buffer=shuffle_buffer,
+        seed=seed,
+        samples_per_epoch=samples_per_epoch,
+    )
     made_for = (train.source.index or {}).get("kind")
     if made_for is not None and made_for != kind:
         raise ConfigError(f"{data}: was exported for {made_for!r}, not {kind!r} (re-export with --for {kind})")

@@ -111,8 +111,14 @@ def resolve_shards(data: str, split: str = "train", index: str | None = None) ->
         if split not in idx["splits"]:
             raise InputError(text, f"has no split {split!r} (it has {sorted(idx['splits'])})")
         shards = check_split_shards(idx, split, text)
-        return ShardSource([_join(base, name, suffix) for name, _ in shards], [n for _, n in shards], base,
-                           idx, text, _split_fields(idx, split))
+        return ShardSource(
+            [_join(base, name, suffix) for name, _ in shards],
+            [n for _, n in shards],
+            base,
+            idx,
+            text,
+            _split_fields(idx, split),
+        )
     urls = webdataset().shardlists.expand_urls(text)
     if not urls:
         raise InputError(text, "names no shards")

@@ -42,7 +42,9 @@ def denormalize_points(x: np.ndarray | torch.Tensor, lo: Sequence[float], hi: Se
     return (x + 1.0) * 0.5 * span + lo_a
 
 
-def window_frames(t: int, length: int, window: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def window_frames(
+    t: int, length: int, window: int, stride: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Past and future frame indices of anchor t (edge-clamped) and their real-frame masks.
 
     past = t-(w-1)s, ..., t-s, t; future = t+s, ..., t+ws (s = stride); mask False where clamped.
@@ -68,8 +70,9 @@ def encoder_rgb(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return img.astype(np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0
 
 
-def encoder_pointmap(frames: np.ndarray, size: tuple[int, int], lo: Sequence[float],
-                     hi: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+def encoder_pointmap(
+    frames: np.ndarray, size: tuple[int, int], lo: Sequence[float], hi: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray]:
     """The motion encoder's pointmap input: metric (F, H, W, 3) pointmaps of one camera (NaN invalid) ->
     float32 (F, 3, H', W') normalised to [-1, 1] by the box [lo, hi], 0 where invalid, and valid (F, 1, H', W')."""
     pm = _resize(frames.astype(np.float32), size, nearest=True)
@@ -177,7 +180,9 @@ class FrameWindowDataset(TorchDataset):
         item["instruction"] = instructions[index % len(instructions)] if instructions else rec.task
         item["task"], item["episode"], item["frame"] = rec.task, episode, t
         emb = self.ds.episode(episode).lang_embedding if self.lang_dim else None
-        item["lang_embedding"] = torch.zeros(self.lang_dim) if emb is None else torch.as_tensor(np.asarray(emb, np.float32))
+        item["lang_embedding"] = (
+            torch.zeros(self.lang_dim) if emb is None else torch.as_tensor(np.asarray(emb, np.float32))
+        )
         return item
 
 

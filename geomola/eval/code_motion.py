@@ -41,15 +41,19 @@ class FrameMotion:
     gripper_change: np.ndarray  # (N, A)
     complete: np.ndarray  # (N,) bool: t + h lies inside the episode (no clamping)
 
-    def select(self, mask: np.ndarray) -> "FrameMotion":
+    def select(self, mask: np.ndarray) -> FrameMotion:
         """The frames where `mask` (N,) is True (or the given indices)."""
         return FrameMotion(self.translation[mask], self.rotvec[mask], self.gripper_change[mask], self.complete[mask])
 
     @staticmethod
-    def concatenate(parts: Sequence["FrameMotion"]) -> "FrameMotion":
+    def concatenate(parts: Sequence[FrameMotion]) -> FrameMotion:
         """Frames of several episodes, in order."""
-        return FrameMotion(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                             ("translation", "rotvec", "gripper_change", "complete")))
+        return FrameMotion(
+            *(
+                np.concatenate([getattr(p, f) for p in parts])
+                for f in ("translation", "rotvec", "gripper_change", "complete")
+            )
+        )
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
@@ -76,8 +80,12 @@ def episode_motion(ee_pose: np.ndarray, gripper: np.ndarray, horizon: int) -> Fr
     t = np.arange(length)
     t2 = np.minimum(t + horizon, length - 1)
     q_rel = quat_multiply_xyzw(ee_pose[t2, :, 3:], quat_conjugate_xyzw(ee_pose[t, :, 3:]))
-    return FrameMotion(translation=ee_pose[t2, :, :3] - ee_pose[t, :, :3], rotvec=quat_to_rotvec(q_rel),
-                       gripper_change=gripper[t2] - gripper[t], complete=t + horizon < length)
+    return FrameMotion(
+        translation=ee_pose[t2, :, :3] - ee_pose[t, :, :3],
+        rotvec=quat_to_rotvec(q_rel),
+        gripper_change=gripper[t2] - gripper[t],
+        complete=t + horizon < length,
+    )
 
 
 def pairwise_consistency(translation: np.ndarray, min_distance: float = MIN_DISTANCE) -> tuple[float, int]:
@@ -101,8 +109,9 @@ def pairwise_consistency(translation: np.ndarray, min_distance: float = MIN_DIST
     return (float(np.mean(scores)) if scores else float("nan")), used
 
 
-def label_consistency(translation: np.ndarray, labels: np.ndarray,
-                      min_distance: float = MIN_DISTANCE) -> tuple[dict[int, float], dict[int, int], float]:
+def label_consistency(
+    translation: np.ndarray, labels: np.ndarray, min_distance: float = MIN_DISTANCE
+) -> tuple[dict[int, float], dict[int, int], float]:
     """Per label: consistency score and direction count; and their direction-weighted mean over labels."""
     labels = np.asarray(labels).ravel()
     scores, counts = {}, {}
@@ -114,8 +123,13 @@ def label_consistency(translation: np.ndarray, labels: np.ndarray,
     return scores, counts, overall
 
 
-def random_consistency(translation: np.ndarray, labels: np.ndarray, permutations: int = 5, seed: int = 0,
-                       min_distance: float = MIN_DISTANCE) -> tuple[dict[int, float], float]:
+def random_consistency(
+    translation: np.ndarray,
+    labels: np.ndarray,
+    permutations: int = 5,
+    seed: int = 0,
+    min_distance: float = MIN_DISTANCE,
+) -> tuple[dict[int, float], float]:
     """The same scores for seeded random permutations of the labels (same frequencies), averaged."""
     rng = np.random.default_rng(seed)
     labels = np.asarray(labels).ravel()
@@ -140,8 +154,9 @@ def _axis_name(axis: np.ndarray) -> str:
     return "(" + ", ".join(f"{v:+.2f}" for v in axis) + ")"
 
 
-def describe_arm(translation: np.ndarray, rot_angle_deg: float, rot_axis: np.ndarray,
-                 frac_close: float, frac_open: float) -> str:
+def describe_arm(
+    translation: np.ndarray, rot_angle_deg: float, rot_axis: np.ndarray, frac_close: float, frac_open: float
+) -> str:
     """One phrase for one arm's mean motion, world axes with +z up: e.g. 'down 3.1 cm, gripper closes'."""
     parts = []
     d = np.asarray(translation, np.float64)
@@ -182,8 +197,13 @@ class CodeMotion:
     description: str
 
 
-def summarize_motion(motion: FrameMotion, codes: list[int], consistency: float = float("nan"),
-                     consistency_random: float = float("nan"), directions: int = 0) -> CodeMotion:
+def summarize_motion(
+    motion: FrameMotion,
+    codes: list[int],
+    consistency: float = float("nan"),
+    consistency_random: float = float("nan"),
+    directions: int = 0,
+) -> CodeMotion:
     """Statistics and one-line description of a set of frames' motions."""
     tr, rv, gc = motion.translation, motion.rotvec, motion.gripper_change
     mean_rv = rv.mean(0)
@@ -191,17 +211,27 @@ def summarize_motion(motion: FrameMotion, codes: list[int], consistency: float =
     axis = np.where(angle[:, None] > 1e-12, mean_rv / np.maximum(angle[:, None], 1e-12), [1.0, 0.0, 0.0])
     close, opened = (gc < -0.5).mean(0), (gc > 0.5).mean(0)
     mean_t = tr.mean(0)
-    phrases = [describe_arm(mean_t[a], float(np.degrees(angle[a])), axis[a], float(close[a]), float(opened[a]))
-               for a in range(tr.shape[1])]
+    phrases = [
+        describe_arm(mean_t[a], float(np.degrees(angle[a])), axis[a], float(close[a]), float(opened[a]))
+        for a in range(tr.shape[1])
+    ]
     desc = phrases[0] if len(phrases) == 1 else "; ".join(f"arm {a}: {p}" for a, p in enumerate(phrases))
     return CodeMotion(
-        codes=[int(c) for c in codes], count=int(len(tr)), translation_mean=mean_t.tolist(),
-        translation_std=tr.std(0).tolist(), distance_mean=np.linalg.norm(tr, axis=-1).mean(0).tolist(),
-        rotation_angle_deg=np.degrees(angle).tolist(), rotation_axis=axis.tolist(),
+        codes=[int(c) for c in codes],
+        count=int(len(tr)),
+        translation_mean=mean_t.tolist(),
+        translation_std=tr.std(0).tolist(),
+        distance_mean=np.linalg.norm(tr, axis=-1).mean(0).tolist(),
+        rotation_angle_deg=np.degrees(angle).tolist(),
+        rotation_axis=axis.tolist(),
         rotation_abs_deg=np.degrees(np.linalg.norm(rv, axis=-1)).mean(0).tolist(),
-        gripper_change=gc.mean(0).tolist(), gripper_close_fraction=close.tolist(),
-        gripper_open_fraction=opened.tolist(), consistency=consistency,
-        consistency_random=consistency_random, directions=directions, description=desc,
+        gripper_change=gc.mean(0).tolist(),
+        gripper_close_fraction=close.tolist(),
+        gripper_open_fraction=opened.tolist(),
+        consistency=consistency,
+        consistency_random=consistency_random,
+        directions=directions,
+        description=desc,
     )
 
 
@@ -215,9 +245,16 @@ class LabelingMotion:
     consistency_random: float
 
 
-def labeling_motion(motion: FrameMotion, labels: np.ndarray, label_codes: dict[int, list[int]], name: str,
-                    min_count: int = 1, permutations: int = 5, seed: int = 0,
-                    min_distance: float = MIN_DISTANCE) -> LabelingMotion:
+def labeling_motion(
+    motion: FrameMotion,
+    labels: np.ndarray,
+    label_codes: dict[int, list[int]],
+    name: str,
+    min_count: int = 1,
+    permutations: int = 5,
+    seed: int = 0,
+    min_distance: float = MIN_DISTANCE,
+) -> LabelingMotion:
     """Motion per label (frames labelled `labels` (N,)), with consistency beside the random baseline.
 
     `label_codes` maps each label to report to its codes ([code] or a tuple); the consistency
@@ -233,7 +270,14 @@ def labeling_motion(motion: FrameMotion, labels: np.ndarray, label_codes: dict[i
     for lab, codes in label_codes.items():
         mask = labels == lab
         if mask.sum() >= max(min_count, 1):
-            rows.append(summarize_motion(motion.select(mask), codes, scores.get(lab, float("nan")),
-                                         rand.get(lab, float("nan")), counts.get(lab, 0)))
+            rows.append(
+                summarize_motion(
+                    motion.select(mask),
+                    codes,
+                    scores.get(lab, float("nan")),
+                    rand.get(lab, float("nan")),
+                    counts.get(lab, 0),
+                )
+            )
     rows.sort(key=lambda r: (-r.count, r.codes))
     return LabelingMotion(name, rows, overall, rand_overall)

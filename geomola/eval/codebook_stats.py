@@ -180,8 +180,10 @@ def top_tuples(codes: np.ndarray, k: int = 10) -> tuple[int, list[TupleStats]]:
     uniq, _, counts = tuple_labels(codes)
     n = max(int(counts.sum()), 1)
     cum = np.cumsum(counts[:k]) / n
-    return len(uniq), [TupleStats([int(x) for x in uniq[i]], int(counts[i]), float(counts[i] / n), float(cum[i]))
-                       for i in range(min(k, len(uniq)))]
+    return len(uniq), [
+        TupleStats([int(x) for x in uniq[i]], int(counts[i]), float(counts[i] / n), float(cum[i]))
+        for i in range(min(k, len(uniq)))
+    ]
 
 
 def task_histograms(codes: np.ndarray, tasks: Sequence[str], num_codes: int) -> dict[str, np.ndarray]:
@@ -193,7 +195,9 @@ def task_histograms(codes: np.ndarray, tasks: Sequence[str], num_codes: int) -> 
     return {str(t): usage_counts(codes[ids == i], num_codes) for i, t in enumerate(names)}
 
 
-def task_information(codes: np.ndarray, tasks: Sequence[str], permutations: int = 5, seed: int = 0) -> list[TaskInformation]:
+def task_information(
+    codes: np.ndarray, tasks: Sequence[str], permutations: int = 5, seed: int = 0
+) -> list[TaskInformation]:
     """NMI (and chance level, MI) between the task and each position's code, and the whole tuple.
 
     With a single task the NMI is undefined and reported as NaN (null in the JSON report).
@@ -204,13 +208,20 @@ def task_information(codes: np.ndarray, tasks: Sequence[str], permutations: int 
     labelings = [(f"position {j}", codes[:, j]) for j in range(codes.shape[1])] + [("tuple", tuple_ids)]
     if task_ids.size and task_ids.max() == 0:  # one task: there is no task identity to carry
         return [TaskInformation(name, float("nan"), float("nan"), 0.0) for name, _ in labelings]
-    return [TaskInformation(name, normalized_mutual_information(lab, task_ids),
-                            chance_nmi(lab, task_ids, permutations, seed), mutual_information(lab, task_ids))
-            for name, lab in labelings]
+    return [
+        TaskInformation(
+            name,
+            normalized_mutual_information(lab, task_ids),
+            chance_nmi(lab, task_ids, permutations, seed),
+            mutual_information(lab, task_ids),
+        )
+        for name, lab in labelings
+    ]
 
 
-def codebook_stats(codes: np.ndarray, tasks: Sequence[str], num_codes: int, top_k: int = 10,
-                   permutations: int = 5, seed: int = 0) -> CodebookStats:
+def codebook_stats(
+    codes: np.ndarray, tasks: Sequence[str], num_codes: int, top_k: int = 10, permutations: int = 5, seed: int = 0
+) -> CodebookStats:
     """All codebook statistics of assignments `codes` (N, n_s) with one task label per frame."""
     codes = _check_codes(codes, num_codes)
     if len(codes) == 0:
@@ -218,8 +229,12 @@ def codebook_stats(codes: np.ndarray, tasks: Sequence[str], num_codes: int, top_
     distinct, top = top_tuples(codes, top_k)
     hists = task_histograms(codes, tasks, num_codes)
     return CodebookStats(
-        num_frames=len(codes), num_codes=num_codes, positions=position_stats(codes, num_codes),
-        distinct_tuples=distinct, top_tuples=top, tasks=list(hists),
+        num_frames=len(codes),
+        num_codes=num_codes,
+        positions=position_stats(codes, num_codes),
+        distinct_tuples=distinct,
+        top_tuples=top,
+        tasks=list(hists),
         task_counts={t: h.tolist() for t, h in hists.items()},
         task_information=task_information(codes, tasks, permutations, seed),
     )

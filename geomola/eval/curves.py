@@ -121,9 +121,14 @@ def curves_figure(records: Sequence[dict[str, Any]], title: str) -> Figure:
             if not panel.takes(key):
                 continue
             colour = f"C{keys.index(key) % 10}"  # a key keeps its colour across splits
-            ax.plot(xs, ys, color=colour, linestyle="-" if split == "train" else "--",
-                    marker="." if len(xs) < 30 or split != "train" else None,
-                    label=f"{key} ({split})" if split != "train" else key)
+            ax.plot(
+                xs,
+                ys,
+                color=colour,
+                linestyle="-" if split == "train" else "--",
+                marker="." if len(xs) < 30 or split != "train" else None,
+                label=f"{key} ({split})" if split != "train" else key,
+            )
         if panel.log and all(y > 0 for line in ax.get_lines() for y in line.get_ydata()):
             ax.set_yscale("log")
         ax.set_title(panel.title, fontsize=10)
@@ -131,7 +136,7 @@ def curves_figure(records: Sequence[dict[str, Any]], title: str) -> Figure:
         ax.set_ylabel(panel.ylabel)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6 if len(keys) > 4 else 7)
-    for ax in axes[len(used):]:
+    for ax in axes[len(used) :]:
         ax.set_visible(False)
     fig.suptitle(title)
     return fig
@@ -169,7 +174,9 @@ def write_tensorboard(run: str | Path) -> list[Path]:
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError as exc:
-        raise ConfigError(f"--log tensorboard needs the tensorboard package ({exc}): pip install 'geomola[viz]'") from None
+        raise ConfigError(
+            f"--log tensorboard needs the tensorboard package ({exc}): pip install 'geomola[viz]'"
+        ) from None
     import shutil
 
     folders = []

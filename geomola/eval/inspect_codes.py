@@ -28,9 +28,11 @@ from geomola.runs.latent_run import LoadedRun, load_run
 from geomola.schemas.inspect_report import InspectReport
 
 EpisodeSet = Literal["all", "train", "val"]
-CONSISTENCY_DEFINITION = ("mean cosine similarity over all distinct pairs of unit end-effector translation "
-                          "directions within a code, frames moving less than min_distance_m left out; "
-                          "random: the same after a seeded permutation of the codes over frames")
+CONSISTENCY_DEFINITION = (
+    "mean cosine similarity over all distinct pairs of unit end-effector translation "
+    "directions within a code, frames moving less than min_distance_m left out; "
+    "random: the same after a seeded permutation of the codes over frames"
+)
 
 
 def select_episodes(n_episodes: int, which: EpisodeSet, val: float, seed: int) -> list[int]:
@@ -80,9 +82,16 @@ class Inspection:
     plots: list[Path] = field(default_factory=list)
 
 
-def analyse(codes: np.ndarray, tasks: Sequence[str], motion: cm.FrameMotion, num_codes: int, top_k: int = 10,
-            permutations: int = 5, seed: int = 0, min_distance: float = cm.MIN_DISTANCE
-            ) -> tuple[cs.CodebookStats, list[cm.LabelingMotion], cm.LabelingMotion]:
+def analyse(
+    codes: np.ndarray,
+    tasks: Sequence[str],
+    motion: cm.FrameMotion,
+    num_codes: int,
+    top_k: int = 10,
+    permutations: int = 5,
+    seed: int = 0,
+    min_distance: float = cm.MIN_DISTANCE,
+) -> tuple[cs.CodebookStats, list[cm.LabelingMotion], cm.LabelingMotion]:
     """Codebook statistics and code-to-motion tables of assignments (no model involved).
 
     Usage and task statistics count every frame; the motion tables only frames whose horizon
@@ -96,8 +105,9 @@ def analyse(codes: np.ndarray, tasks: Sequence[str], motion: cm.FrameMotion, num
     positions = []
     for j in range(codes.shape[1]):
         used = {int(c): [int(c)] for c in np.unique(codes[:, j])}
-        positions.append(cm.labeling_motion(motion, codes[:, j], used, f"position {j}", 1, permutations, seed,
-                                            min_distance))
+        positions.append(
+            cm.labeling_motion(motion, codes[:, j], used, f"position {j}", 1, permutations, seed, min_distance)
+        )
     top = {i: [int(x) for x in uniq[i]] for i in range(min(top_k, len(uniq)))}
     tuples = cm.labeling_motion(motion, labels, top, "top tuples", 1, permutations, seed, min_distance)
     return stats, positions, tuples
@@ -105,29 +115,69 @@ def analyse(codes: np.ndarray, tasks: Sequence[str], motion: cm.FrameMotion, num
 
 def _labeling_dict(lab: cm.LabelingMotion) -> dict:
     """LabelingMotion as the report's dict."""
-    return {"labeling": lab.labeling, "consistency": lab.consistency, "consistency_random": lab.consistency_random,
-            "codes": [asdict(c) for c in lab.codes]}
+    return {
+        "labeling": lab.labeling,
+        "consistency": lab.consistency,
+        "consistency_random": lab.consistency_random,
+        "codes": [asdict(c) for c in lab.codes],
+    }
 
 
-def build_report(ds: Dataset, run: LoadedRun, which: EpisodeSet, episodes: Sequence[int], cache: Path,
-                 stats: cs.CodebookStats, positions: list[cm.LabelingMotion], tuples: cm.LabelingMotion,
-                 horizon: int, permutations: int, min_distance: float, transfer: dict | None = None,
-                 plots: Sequence[Path] = ()) -> InspectReport:
+def build_report(
+    ds: Dataset,
+    run: LoadedRun,
+    which: EpisodeSet,
+    episodes: Sequence[int],
+    cache: Path,
+    stats: cs.CodebookStats,
+    positions: list[cm.LabelingMotion],
+    tuples: cm.LabelingMotion,
+    horizon: int,
+    permutations: int,
+    min_distance: float,
+    transfer: dict | None = None,
+    plots: Sequence[Path] = (),
+) -> InspectReport:
     """The validated `InspectReport` of one inspection."""
     frames = {t: int(np.asarray(h)[0].sum()) for t, h in stats.task_counts.items()}
     data = {
-        "dataset": {"path": str(Path(ds.path).resolve()), "manifest_sha256": manifest_sha256(ds),
-                    "source": ds.manifest.source, "num_episodes": len(ds)},
-        "run": {"path": str(run.path.resolve()), "checkpoint_step": run.step, "num_codes": run.num_codes,
-                "positions": run.positions, "window": run.window, "assignments": str(cache)},
-        "episodes": which, "episode_indices": [int(e) for e in episodes],
-        "codebook": {"num_frames": stats.num_frames, "positions": [asdict(p) for p in stats.positions],
-                     "distinct_tuples": stats.distinct_tuples, "top_tuples": [asdict(t) for t in stats.top_tuples]},
-        "tasks": {"names": stats.tasks, "frames": frames, "histograms": stats.task_counts,
-                  "information": [asdict(t) for t in stats.task_information]},
-        "motion": {"horizon": horizon, "frames": sum(c.count for c in positions[0].codes), "min_distance_m": min_distance, "consistency_definition": CONSISTENCY_DEFINITION,
-                   "permutations": permutations, "positions": [_labeling_dict(p) for p in positions],
-                   "tuples": _labeling_dict(tuples)},
+        "dataset": {
+            "path": str(Path(ds.path).resolve()),
+            "manifest_sha256": manifest_sha256(ds),
+            "source": ds.manifest.source,
+            "num_episodes": len(ds),
+        },
+        "run": {
+            "path": str(run.path.resolve()),
+            "checkpoint_step": run.step,
+            "num_codes": run.num_codes,
+            "positions": run.positions,
+            "window": run.window,
+            "assignments": str(cache),
+        },
+        "episodes": which,
+        "episode_indices": [int(e) for e in episodes],
+        "codebook": {
+            "num_frames": stats.num_frames,
+            "positions": [asdict(p) for p in stats.positions],
+            "distinct_tuples": stats.distinct_tuples,
+            "top_tuples": [asdict(t) for t in stats.top_tuples],
+        },
+        "tasks": {
+            "names": stats.tasks,
+            "frames": frames,
+            "histograms": stats.task_counts,
+            "information": [asdict(t) for t in stats.task_information],
+        },
+        "motion": {
+            "horizon": horizon,
+            "frames": sum(c.count for c in positions[0].codes),
+            "min_distance_m": min_distance,
+            "consistency_definition": CONSISTENCY_DEFINITION,
+            "permutations": permutations,
+            "positions": [_labeling_dict(p) for p in positions],
+            "tuples": _labeling_dict(tuples),
+        },
         "transfer": transfer,
         "plots": [str(p) for p in plots],
     }
@@ -140,18 +190,31 @@ def parse_tuple(text: str, positions: int, num_codes: int) -> list[int]:
     try:
         codes = [int(p) for p in parts]
     except ValueError:
-        raise ConfigError(f"--transfer {text!r}: expected {positions} comma-separated code indices, e.g. 1,1,5,7") from None
+        raise ConfigError(
+            f"--transfer {text!r}: expected {positions} comma-separated code indices, e.g. 1,1,5,7"
+        ) from None
     if len(codes) != positions or any(not 0 <= c < num_codes for c in codes):
         raise ConfigError(f"--transfer {text!r}: expected {positions} codes each in 0..{num_codes - 1}")
     return codes
 
 
-def inspect_codes(data: str | Path, latents: str | Path | LoadedRun, which: EpisodeSet = "all",
-                  json_path: str | Path | None = None, plots_dir: str | Path | None = None,
-                  transfer: str | Sequence[int] | None = None, scenes: int = 4, batch_size: int = 32,
-                  num_workers: int = 0, top_k: int = 10, permutations: int = 5, seed: int = 0,
-                  min_distance: float = cm.MIN_DISTANCE, transfer_steps: int | None = None,
-                  show_progress: bool = True) -> Inspection:
+def inspect_codes(
+    data: str | Path,
+    latents: str | Path | LoadedRun,
+    which: EpisodeSet = "all",
+    json_path: str | Path | None = None,
+    plots_dir: str | Path | None = None,
+    transfer: str | Sequence[int] | None = None,
+    scenes: int = 4,
+    batch_size: int = 32,
+    num_workers: int = 0,
+    top_k: int = 10,
+    permutations: int = 5,
+    seed: int = 0,
+    min_distance: float = cm.MIN_DISTANCE,
+    transfer_steps: int | None = None,
+    show_progress: bool = True,
+) -> Inspection:
     """Encode (or read back) the codes of the chosen episodes and compute the whole report."""
     ds = open_dataset(data)
     run = latents if isinstance(latents, LoadedRun) else load_run(latents)
@@ -177,10 +240,26 @@ def inspect_codes(data: str | Path, latents: str | Path | LoadedRun, which: Epis
         plots.append(png)
     if plots_dir is not None:
         pdir = Path(plots_dir)
-        plots += [pl.plot_usage(stats, pdir / "code_usage.png"), pl.plot_task_heatmap(stats, pdir / "task_codes.png"),
-                  pl.plot_code_motion(positions + [tuples], pdir / "code_motion.png")]
-    report = build_report(ds, run, which, episodes, cache, stats, positions, tuples, horizon, permutations,
-                          min_distance, transfer_dict, plots)
+        plots += [
+            pl.plot_usage(stats, pdir / "code_usage.png"),
+            pl.plot_task_heatmap(stats, pdir / "task_codes.png"),
+            pl.plot_code_motion(positions + [tuples], pdir / "code_motion.png"),
+        ]
+    report = build_report(
+        ds,
+        run,
+        which,
+        episodes,
+        cache,
+        stats,
+        positions,
+        tuples,
+        horizon,
+        permutations,
+        min_distance,
+        transfer_dict,
+        plots,
+    )
     if json_path is not None:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

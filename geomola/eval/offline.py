@@ -61,9 +61,14 @@ class OfflineReport:
 
     def to_dict(self, with_rows: bool = False) -> dict[str, Any]:
         """JSON-ready dict (per-sample rows only when asked: they hold full trajectories)."""
-        out = {"overall": asdict(self.overall), "per_task": {k: asdict(v) for k, v in self.per_task.items()},
-               "per_keypose": {str(k): asdict(v) for k, v in self.per_keypose.items()},
-               "sampler": self.sampler, "steps": self.steps, "episodes": self.episodes}
+        out = {
+            "overall": asdict(self.overall),
+            "per_task": {k: asdict(v) for k, v in self.per_task.items()},
+            "per_keypose": {str(k): asdict(v) for k, v in self.per_keypose.items()},
+            "sampler": self.sampler,
+            "steps": self.steps,
+            "episodes": self.episodes,
+        }
         if with_rows:
             out["rows"] = self.rows
         return out
@@ -88,8 +93,12 @@ def pose_errors(pred: dict[str, torch.Tensor], batch: dict[str, Any]) -> dict[st
     r_true = quat_xyzw_to_matrix_torch(batch["target_rotation"][:, -1].to(pred["rotation"]))
     rot_err = torch.rad2deg(geodesic_angle_torch(r_pred, r_true))  # (B, A)
     grip_ok = (pred["gripper"][:, -1] > 0.5) == (batch["target_gripper"][:, -1].to(pred["gripper"]) > 0.5)
-    return {"position_cm": pos_err[:, -1], "rotation_deg": rot_err, "gripper_ok": grip_ok,
-            "trajectory_cm": pos_err.mean(dim=1)}
+    return {
+        "position_cm": pos_err[:, -1],
+        "rotation_deg": rot_err,
+        "gripper_ok": grip_ok,
+        "trajectory_cm": pos_err.mean(dim=1),
+    }
 
 
 def summarize(rows: Sequence[dict[str, Any]]) -> Metrics:
@@ -102,12 +111,21 @@ def summarize(rows: Sequence[dict[str, Any]]) -> Metrics:
     g = np.array([r_["gripper_ok"] for r_ in rows], dtype=float)
     t = np.array([r_["trajectory_cm"] for r_ in rows])
     within = (p <= WITHIN_CM) & (r <= WITHIN_DEG)
-    return Metrics(len(rows), float(p.mean()), float(np.median(p)), float(r.mean()), float(g.mean()),
-                   float(within.mean()), float(t.mean()), float(np.percentile(p, 90)))
+    return Metrics(
+        len(rows),
+        float(p.mean()),
+        float(np.median(p)),
+        float(r.mean()),
+        float(g.mean()),
+        float(within.mean()),
+        float(t.mean()),
+        float(np.percentile(p, 90)),
+    )
 
 
-def evaluation_samples(policy: Policy, ds: Dataset, which: str = "val",
-                       show_progress: bool = True) -> KeyposeSampleDataset | WithLatentCodes:
+def evaluation_samples(
+    policy: Policy, ds: Dataset, which: str = "val", show_progress: bool = True
+) -> KeyposeSampleDataset | WithLatentCodes:
     """Keypose samples (no augmentation) of the run's train/val split or all episodes, with codes if needed."""
     cfg = policy.cfg
     episodes = select_episodes(len(ds), which, cfg.data.val_episodes, cfg.data.val_seed)
@@ -117,8 +135,9 @@ def evaluation_samples(policy: Policy, ds: Dataset, which: str = "val",
     return WithLatentCodes(samples, latent_codes(policy.latent_run, ds, episodes, show_progress))
 
 
-def evaluate_offline(policy: Policy, dataset: TorchDataset, batch_size: int = 16,
-                     show_progress: bool = True) -> OfflineReport:
+def evaluate_offline(
+    policy: Policy, dataset: TorchDataset, batch_size: int = 16, show_progress: bool = True
+) -> OfflineReport:
     """Run `policy.predict` over a keypose-sample dataset (with latent codes when the policy needs them)."""
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     rows: list[dict[str, Any]] = []
@@ -128,15 +147,22 @@ def evaluate_offline(policy: Policy, dataset: TorchDataset, batch_size: int = 16
             err = {k: v.cpu().numpy() for k, v in pose_errors(pred, batch).items()}
             for i in range(len(batch["task"])):
                 for arm in range(err["position_cm"].shape[1]):
-                    rows.append({
-                        "task": batch["task"][i], "episode": int(batch["episode"][i]), "frame": int(batch["frame"][i]),
-                        "target_frame": int(batch["target_frame"][i]), "arm": arm,
-                        "keypose_index": int(batch["keypose_index"][i]) if "keypose_index" in batch else -1,
-                        "position_cm": float(err["position_cm"][i, arm]), "rotation_deg": float(err["rotation_deg"][i, arm]),
-                        "gripper_ok": bool(err["gripper_ok"][i, arm]), "trajectory_cm": float(err["trajectory_cm"][i, arm]),
-                        "pred_position": pred["position"][i, :, arm].cpu().tolist(),
-                        "true_position": batch["target_position"][i, :, arm].tolist(),
-                    })
+                    rows.append(
+                        {
+                            "task": batch["task"][i],
+                            "episode": int(batch["episode"][i]),
+                            "frame": int(batch["frame"][i]),
+                            "target_frame": int(batch["target_frame"][i]),
+                            "arm": arm,
+                            "keypose_index": int(batch["keypose_index"][i]) if "keypose_index" in batch else -1,
+                            "position_cm": float(err["position_cm"][i, arm]),
+                            "rotation_deg": float(err["rotation_deg"][i, arm]),
+                            "gripper_ok": bool(err["gripper_ok"][i, arm]),
+                            "trajectory_cm": float(err["trajectory_cm"][i, arm]),
+                            "pred_position": pred["position"][i, :, arm].cpu().tolist(),
+                            "true_position": batch["target_position"][i, :, arm].tolist(),
+                        }
+                    )
             bar.advance(len(batch["task"]))
     by_task: dict[str, list[dict[str, Any]]] = defaultdict(list)
     by_index: dict[int, list[dict[str, Any]]] = defaultdict(list)
@@ -144,9 +170,15 @@ def evaluate_offline(policy: Policy, dataset: TorchDataset, batch_size: int = 16
         by_task[row["task"]].append(row)
         by_index[row["keypose_index"]].append(row)
     episodes = sorted({r["episode"] for r in rows})
-    return OfflineReport(summarize(rows), {k: summarize(v) for k, v in sorted(by_task.items())},
-                         getattr(policy, "sampler", "?"), getattr(policy, "steps", None), episodes, rows,
-                         {k: summarize(v) for k, v in sorted(by_index.items())})
+    return OfflineReport(
+        summarize(rows),
+        {k: summarize(v) for k, v in sorted(by_task.items())},
+        getattr(policy, "sampler", "?"),
+        getattr(policy, "steps", None),
+        episodes,
+        rows,
+        {k: summarize(v) for k, v in sorted(by_index.items())},
+    )
 
 
 def plot_trajectories(report: OfflineReport, path: str | Path, max_episodes: int = 3) -> Path:
@@ -169,8 +201,11 @@ def plot_trajectories(report: OfflineReport, path: str | Path, max_episodes: int
             ax.set_ylabel(f"{'xyz'[b]} (m)")
             ax.set_aspect("equal", adjustable="datalim")
         row_axes[0].legend(fontsize=8)
-    fig.suptitle(f"next-keypose targets, {report.sampler} {report.steps or ''} steps: "
-                 f"mean error {report.overall.position_error_cm:.2f} cm", fontsize=10)
+    fig.suptitle(
+        f"next-keypose targets, {report.sampler} {report.steps or ''} steps: "
+        f"mean error {report.overall.position_error_cm:.2f} cm",
+        fontsize=10,
+    )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)

@@ -55,8 +55,9 @@ def inlier_mask(xyz: np.ndarray, neighbours: int = NEIGHBOURS, std_ratio: float 
     return mask
 
 
-def remove_outliers(xyz: np.ndarray, rgb: np.ndarray, neighbours: int = NEIGHBOURS,
-                    std_ratio: float = STD_RATIO) -> tuple[np.ndarray, np.ndarray]:
+def remove_outliers(
+    xyz: np.ndarray, rgb: np.ndarray, neighbours: int = NEIGHBOURS, std_ratio: float = STD_RATIO
+) -> tuple[np.ndarray, np.ndarray]:
     """The points (and their colours) that statistical outlier removal keeps."""
     keep = inlier_mask(xyz, neighbours, std_ratio)
     return xyz[keep], rgb[keep]
@@ -73,8 +74,9 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np
     return np.asarray(down.points, np.float32), out_rgb
 
 
-def make_point_filter(voxel: float | None = None, clean: bool = False, neighbours: int = NEIGHBOURS,
-                      std_ratio: float = STD_RATIO):
+def make_point_filter(
+    voxel: float | None = None, clean: bool = False, neighbours: int = NEIGHBOURS, std_ratio: float = STD_RATIO
+):
     """A (xyz, rgb) -> (xyz, rgb) filter: outlier removal first (on the full cloud), then voxel downsampling.
 
     None when neither is asked for, so callers that never need open3d never import it.

@@ -29,8 +29,11 @@ def plot_usage(stats: CodebookStats, path: str | Path) -> Path:
     axes = fig.subplots(n_s, 1, squeeze=False)[:, 0]
     for ax, pos in zip(axes, stats.positions):
         ax.bar(np.arange(stats.num_codes), pos.counts, color="tab:blue", width=0.85)
-        ax.set_title(f"position {pos.position}: perplexity {pos.perplexity:.1f} of {stats.num_codes}, "
-                     f"{len(pos.dead_codes)} dead", fontsize=9)
+        ax.set_title(
+            f"position {pos.position}: perplexity {pos.perplexity:.1f} of {stats.num_codes}, "
+            f"{len(pos.dead_codes)} dead",
+            fontsize=9,
+        )
         ax.set_ylabel("frames")
         ax.set_xlim(-0.6, stats.num_codes - 0.4)
     axes[-1].set_xlabel("code index")
@@ -43,8 +46,9 @@ def plot_task_heatmap(stats: CodebookStats, path: str | Path) -> Path:
     n_s = len(stats.positions)
     tasks = stats.tasks
     nmi = {t.labeling: t for t in stats.task_information}
-    fig = Figure(figsize=(max(6.0, 0.12 * stats.num_codes + 3), (0.25 * len(tasks) + 1.0) * n_s + 0.6),
-                 layout="constrained")
+    fig = Figure(
+        figsize=(max(6.0, 0.12 * stats.num_codes + 3), (0.25 * len(tasks) + 1.0) * n_s + 0.6), layout="constrained"
+    )
     axes = fig.subplots(n_s, 1, squeeze=False)[:, 0]
     image = None
     for j, ax in enumerate(axes):
@@ -63,8 +67,7 @@ def plot_task_heatmap(stats: CodebookStats, path: str | Path) -> Path:
     return _save(fig, path)
 
 
-def plot_code_motion(labelings: Sequence[LabelingMotion], path: str | Path, min_count: int = 1,
-                     arm: int = 0) -> Path:
+def plot_code_motion(labelings: Sequence[LabelingMotion], path: str | Path, min_count: int = 1, arm: int = 0) -> Path:
     """Mean end-effector translation of each code as arrows from the origin: top view (x, y) and side view (x, z)."""
     fig = Figure(figsize=(9.0, 3.6 * len(labelings) + 0.6), layout="constrained")
     axes = fig.subplots(len(labelings), 2, squeeze=False)
@@ -76,8 +79,19 @@ def plot_code_motion(labelings: Sequence[LabelingMotion], path: str | Path, min_
         span = max(float(np.abs(vecs).max()) if len(vecs) else 0.0, 0.5) * 1.15
         for ax, (i, k) in zip(row, ((0, 1), (0, 2))):
             if len(vecs):
-                q = ax.quiver(np.zeros(len(vecs)), np.zeros(len(vecs)), vecs[:, i], vecs[:, k], colours,
-                              angles="xy", scale_units="xy", scale=1, cmap="coolwarm", clim=(-1, 1), width=0.006)
+                q = ax.quiver(
+                    np.zeros(len(vecs)),
+                    np.zeros(len(vecs)),
+                    vecs[:, i],
+                    vecs[:, k],
+                    colours,
+                    angles="xy",
+                    scale_units="xy",
+                    scale=1,
+                    cmap="coolwarm",
+                    clim=(-1, 1),
+                    width=0.006,
+                )
                 for c, v in zip(codes, vecs):
                     label = "[" + ",".join(map(str, c.codes)) + "]" if len(c.codes) > 1 else str(c.codes[0])
                     ax.annotate(label, (v[i], v[k]), fontsize=6, xytext=(2, 2), textcoords="offset points")
@@ -90,8 +104,11 @@ def plot_code_motion(labelings: Sequence[LabelingMotion], path: str | Path, min_
             ax.set_ylabel(f"{'xyz'[k]} (cm)")
             view = "top view" if k == 1 else "side view (+z up)"
             score = "n/a" if lab.consistency is None or lab.consistency != lab.consistency else f"{lab.consistency:.2f}"
-            rand = ("n/a" if lab.consistency_random is None or lab.consistency_random != lab.consistency_random
-                    else f"{lab.consistency_random:.2f}")
+            rand = (
+                "n/a"
+                if lab.consistency_random is None or lab.consistency_random != lab.consistency_random
+                else f"{lab.consistency_random:.2f}"
+            )
             ax.set_title(f"{lab.labeling}, {view}: consistency {score} (random {rand})", fontsize=8)
         if len(vecs):
             fig.colorbar(q, ax=list(row), label="consistency")
@@ -99,14 +116,20 @@ def plot_code_motion(labelings: Sequence[LabelingMotion], path: str | Path, min_
     return _save(fig, path)
 
 
-def plot_transfer_grid(rows: Sequence[dict], codes: Sequence[int], path: str | Path, z_range: tuple[float, float]) -> Path:
+def plot_transfer_grid(
+    rows: Sequence[dict], codes: Sequence[int], path: str | Path, z_range: tuple[float, float]
+) -> Path:
     """Grid of scenes (rows) x panels (columns): current and predicted RGB, current and predicted pointmap height.
 
     Each row dict has "title" and any of "rgb", "rgb_pred" ((H, W, 3) in [0, 1]) and
     "pointmap", "pointmap_pred" ((H, W, 3) metres, NaN invalid); missing panels are left blank.
     """
-    columns = [("rgb", "current RGB"), ("rgb_pred", "predicted RGB"),
-               ("pointmap", "current pointmap (height)"), ("pointmap_pred", "predicted pointmap (height)")]
+    columns = [
+        ("rgb", "current RGB"),
+        ("rgb_pred", "predicted RGB"),
+        ("pointmap", "current pointmap (height)"),
+        ("pointmap_pred", "predicted pointmap (height)"),
+    ]
     columns = [c for c in columns if any(c[0] in r for r in rows)]
     fig = Figure(figsize=(2.4 * len(columns), 2.4 * len(rows) + 0.8), layout="constrained")
     axes = fig.subplots(len(rows), len(columns), squeeze=False)
@@ -121,6 +144,8 @@ def plot_transfer_grid(rows: Sequence[dict], codes: Sequence[int], path: str | P
                 ax.set_title(title, fontsize=8)
             if key == columns[0][0]:
                 ax.set_ylabel(row.get("title", f"scene {r}"), fontsize=7)
-    fig.suptitle(f"Code tuple [{', '.join(map(str, codes))}] applied to {len(rows)} scenes "
-                 f"(height {z_range[0]:.3f}..{z_range[1]:.3f} m)")
+    fig.suptitle(
+        f"Code tuple [{', '.join(map(str, codes))}] applied to {len(rows)} scenes "
+        f"(height {z_range[0]:.3f}..{z_range[1]:.3f} m)"
+    )
     return _save(fig, path)

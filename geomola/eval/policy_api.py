@@ -76,8 +76,15 @@ def latent_window_batch(obs: Mapping[str, Any], latent_cfg: LatentModelConfig) -
 class Policy:
     """A trained policy ready for closed-loop control (one episode at a time)."""
 
-    def __init__(self, model: Policy3D, cfg: PolicyRunConfig, latent_run: LoadedRun | None = None, sampler: str | None = None,
-                 steps: int | None = None, seed: int = 0):
+    def __init__(
+        self,
+        model: Policy3D,
+        cfg: PolicyRunConfig,
+        latent_run: LoadedRun | None = None,
+        sampler: str | None = None,
+        steps: int | None = None,
+        seed: int = 0,
+    ):
         self.model = model.eval()
         self.cfg = cfg
         self.latent_run = latent_run
@@ -88,8 +95,14 @@ class Policy:
         self.reset()
 
     @classmethod
-    def load(cls, run_dir: str | Path, device: str | torch.device | None = None, sampler: str | None = None,
-             steps: int | None = None, seed: int = 0) -> Policy:
+    def load(
+        cls,
+        run_dir: str | Path,
+        device: str | torch.device | None = None,
+        sampler: str | None = None,
+        steps: int | None = None,
+        seed: int = 0,
+    ) -> Policy:
         """Rebuild the policy of a `geomola train-policy` run folder at its latest checkpoint."""
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
@@ -97,7 +110,9 @@ class Policy:
         cfg = load_run_config(run_dir)
         if not isinstance(cfg, PolicyRunConfig):
             raise InputError(run_dir / "config.yaml", f"is a {cfg.kind!r} run, not a policy run")
-        dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        dev = (
+            torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        )
         model = Policy3D(cfg.model)
         load_checkpoint(run_dir, {"policy": model})
         model.to(dev)
@@ -149,10 +164,14 @@ class Policy:
         hist = np.repeat(state[None], k, axis=0)
         valid = np.zeros(k, dtype=bool)
         if past:
-            hist[k - len(past):] = np.stack(past)
-            valid[k - len(past):] = True
-        batch.update(ee_state=torch.from_numpy(state)[None], history=torch.from_numpy(hist)[None],
-                     history_valid=torch.from_numpy(valid)[None], instruction=[instruction])
+            hist[k - len(past) :] = np.stack(past)
+            valid[k - len(past) :] = True
+        batch.update(
+            ee_state=torch.from_numpy(state)[None],
+            history=torch.from_numpy(hist)[None],
+            history_valid=torch.from_numpy(valid)[None],
+            instruction=[instruction],
+        )
         if m.lang_dim:
             if observation.get("lang_embedding") is None:
                 raise InputError(None, f"this policy reads a {m.lang_dim}-d sentence embedding: give 'lang_embedding'")

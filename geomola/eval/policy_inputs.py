@@ -24,8 +24,9 @@ def camera_array(obs: Mapping[str, Any], cam: str, field: str) -> np.ndarray:
     elif f"{cam}/{field}" in obs:
         arr = obs[f"{cam}/{field}"]
     else:
-        raise InputError(None, f"observation has no {field} of camera {cam!r} (give obs[{field!r}][{cam!r}] "
-                         f"or obs['{cam}/{field}'])")
+        raise InputError(
+            None, f"observation has no {field} of camera {cam!r} (give obs[{field!r}][{cam!r}] or obs['{cam}/{field}'])"
+        )
     arr = np.asarray(arr)
     return arr[0] if arr.ndim == 4 else arr
 
@@ -42,8 +43,11 @@ def _state(obs: Mapping[str, Any], n_arms: int) -> np.ndarray:
     if given.dtype.kind not in "iuf":
         raise InputError(None, f"ee_state must hold numbers, got {given.dtype} ({type(raw).__name__})")
     if given.shape not in ((n_arms, STATE_DIM), (1, n_arms, STATE_DIM)) + (((STATE_DIM,),) if n_arms == 1 else ()):
-        raise InputError(None, f"ee_state has shape {given.shape}, the policy drives {n_arms} arm(s): give "
-                         f"({n_arms}, {STATE_DIM}) = xyz, quaternion xyzw, gripper per arm")
+        raise InputError(
+            None,
+            f"ee_state has shape {given.shape}, the policy drives {n_arms} arm(s): give "
+            f"({n_arms}, {STATE_DIM}) = xyz, quaternion xyzw, gripper per arm",
+        )
     state = given.astype(np.float32).reshape(n_arms, STATE_DIM)
     bad = np.flatnonzero(~np.isfinite(state).all(axis=1))
     if bad.size:
@@ -67,10 +71,14 @@ def check_observation(obs: Mapping[str, Any], n_arms: int, cameras: list[str]) -
     for cam in cameras:
         pm = camera_array(obs, cam, "pointmap")
         if pm.dtype.kind not in "iuf" or pm.ndim != 3 or pm.shape[-1] != 3:
-            raise InputError(None, f"camera {cam!r}: pointmap must be numbers of shape (H, W, 3), got {pm.dtype} "
-                             f"{pm.shape}")
+            raise InputError(
+                None, f"camera {cam!r}: pointmap must be numbers of shape (H, W, 3), got {pm.dtype} {pm.shape}"
+            )
         valid += int(np.isfinite(pm).all(axis=-1).sum())
     if cameras and valid == 0:
-        raise InputError(None, f"no valid scene point: every pointmap pixel of camera(s) {cameras} is NaN or Inf "
-                         "(is the depth sensor running?)")
+        raise InputError(
+            None,
+            f"no valid scene point: every pointmap pixel of camera(s) {cameras} is NaN or Inf "
+            "(is the depth sensor running?)",
+        )
     return state

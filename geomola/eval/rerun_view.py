@@ -71,8 +71,9 @@ def query_frames(episode: Episode) -> list[tuple[int, int]]:
 
 def dataset_observation(episode: Episode, frame: int, cameras: Sequence[str]) -> dict[str, Any]:
     """The observation `Policy.act` reads, taken from a stored frame: views, ee_state, instruction."""
-    obs: dict[str, Any] = {f"{cam}/{field}": episode.get(f"{cam}/{field}", frame)
-                           for cam in cameras for field in ("rgb", "pointmap")}
+    obs: dict[str, Any] = {
+        f"{cam}/{field}": episode.get(f"{cam}/{field}", frame) for cam in cameras for field in ("rgb", "pointmap")
+    }
     obs["ee_state"] = episode.get("ee_state", frame)
     obs["instruction"] = episode.instructions[0] if episode.instructions else ""
     if episode.lang_embedding is not None:
@@ -87,8 +88,15 @@ def predict_keyposes(policy: Any, episode: Episode) -> list[KeyposePrediction]:
     out = []
     for frame, target in query_frames(episode):
         act = policy.act(dataset_observation(episode, frame, policy.cameras))
-        out.append(KeyposePrediction(frame, target, np.asarray(act["position"], np.float64),
-                                     np.asarray(act["gripper"], np.float64), pose[target]))
+        out.append(
+            KeyposePrediction(
+                frame,
+                target,
+                np.asarray(act["position"], np.float64),
+                np.asarray(act["gripper"], np.float64),
+                pose[target],
+            )
+        )
     return out
 
 
@@ -106,22 +114,44 @@ def _log_static(rec: Any, rr: Any, episode: Episode) -> None:
     pose = ee_positions(episode)
     keys = [int(k) for k in episode.keyposes]
     for arm in range(pose.shape[1]):
-        rec.log(f"world/ee/arm{arm}/path", rr.LineStrips3D([pose[:, arm]], colors=[PATH_COLOUR], radii=0.002),
-                static=True)
+        rec.log(
+            f"world/ee/arm{arm}/path", rr.LineStrips3D([pose[:, arm]], colors=[PATH_COLOUR], radii=0.002), static=True
+        )
         if keys:
-            rec.log(f"world/ee/arm{arm}/keyposes",
-                    rr.Points3D(pose[keys, arm], colors=[KEYPOSE_COLOUR], radii=0.01,
-                                labels=[f"key {i}: t={k}" for i, k in enumerate(keys)]), static=True)
+            rec.log(
+                f"world/ee/arm{arm}/keyposes",
+                rr.Points3D(
+                    pose[keys, arm],
+                    colors=[KEYPOSE_COLOUR],
+                    radii=0.01,
+                    labels=[f"key {i}: t={k}" for i, k in enumerate(keys)],
+                ),
+                static=True,
+            )
 
 
-def _log_frame(rec: Any, rr: Any, episode: Episode, frame: int, cams: Sequence[str], max_points: int | None,
-               point_filter: PointFilter | None) -> None:
+def _log_frame(
+    rec: Any,
+    rr: Any,
+    episode: Episode,
+    frame: int,
+    cams: Sequence[str],
+    max_points: int | None,
+    point_filter: PointFilter | None,
+) -> None:
     """Points, posed pinholes and images, end-effector and gripper of one frame."""
     for view in camera_views(episode, frame):
         path = f"world/cameras/{view.name}"
         rec.log(path, rr.Transform3D(translation=view.c2w[:3, 3], mat3x3=view.c2w[:3, :3]))
-        rec.log(f"{path}/image", rr.Pinhole(image_from_camera=view.K, resolution=[view.width, view.height],
-                                            camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
+        rec.log(
+            f"{path}/image",
+            rr.Pinhole(
+                image_from_camera=view.K,
+                resolution=[view.width, view.height],
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=0.1,
+            ),
+        )
         rec.log(f"{path}/image", rr.Image(episode.rgb(view.name, frame)))
     for cam in cams:
         xyz, rgb = scene_points(episode, frame, [cam], max_points, point_filter)
@@ -130,7 +160,7 @@ def _log_frame(rec: Any, rr: Any, episode: Episode, frame: int, cams: Sequence[s
     grip = episode.get("gripper", frame).reshape(-1)
     for arm in range(pose.shape[0]):
         colour = OPEN_COLOUR if grip[arm] >= 0.5 else CLOSED_COLOUR
-        rec.log(f"world/ee/arm{arm}/current", rr.Points3D(pose[arm:arm + 1, :3], colors=[colour], radii=0.015))
+        rec.log(f"world/ee/arm{arm}/current", rr.Points3D(pose[arm : arm + 1, :3], colors=[colour], radii=0.015))
         rec.log(f"gripper/arm{arm}", rr.Scalars(float(grip[arm])))
 
 
@@ -138,13 +168,25 @@ def _log_prediction(rec: Any, rr: Any, p: KeyposePrediction) -> None:
     """A predicted trajectory, its final keypose and the true one, and the distance between them."""
     err = p.error_mm
     for arm in range(p.positions.shape[1]):
-        rec.log(f"world/ee/arm{arm}/predicted",
-                rr.LineStrips3D([p.positions[:, arm]], colors=[PREDICTED_COLOUR], radii=0.003,
-                                labels=[f"predicted at t={p.frame}"]))
-        rec.log(f"world/ee/arm{arm}/predicted_keypose",
-                rr.Points3D(p.positions[-1:, arm], colors=[PREDICTED_COLOUR], radii=0.012))
-        rec.log(f"world/ee/arm{arm}/target", rr.Points3D(p.true_positions[arm:arm + 1], colors=[TARGET_COLOUR],
-                                                         radii=0.012, labels=[f"true key t={p.target_frame}"]))
+        rec.log(
+            f"world/ee/arm{arm}/predicted",
+            rr.LineStrips3D(
+                [p.positions[:, arm]], colors=[PREDICTED_COLOUR], radii=0.003, labels=[f"predicted at t={p.frame}"]
+            ),
+        )
+        rec.log(
+            f"world/ee/arm{arm}/predicted_keypose",
+            rr.Points3D(p.positions[-1:, arm], colors=[PREDICTED_COLOUR], radii=0.012),
+        )
+        rec.log(
+            f"world/ee/arm{arm}/target",
+            rr.Points3D(
+                p.true_positions[arm : arm + 1],
+                colors=[TARGET_COLOUR],
+                radii=0.012,
+                labels=[f"true key t={p.target_frame}"],
+            ),
+        )
         rec.log(f"prediction_error_mm/arm{arm}", rr.Scalars(float(err[arm])))
 
 
@@ -157,14 +199,24 @@ def _log_codes(rec: Any, rr: Any, codes: np.ndarray) -> None:
 
 def recorded_frames(episode: Episode, every: int = 1, predictions: Sequence[KeyposePrediction] = ()) -> list[int]:
     """The frames a recording logs: every k-th one, plus every keypose and every prediction frame."""
-    return sorted(set(range(0, episode.length, every)) | {int(k) for k in episode.keyposes}
-                  | {p.frame for p in predictions})
+    return sorted(
+        set(range(0, episode.length, every)) | {int(k) for k in episode.keyposes} | {p.frame for p in predictions}
+    )
 
 
-def write_recording(ds: Dataset, episode: int, out: str | Path, *, cameras: Sequence[str] | None = None,
-                    max_points: int | None = None, every: int = 1, point_filter: PointFilter | None = None,
-                    predictions: Sequence[KeyposePrediction] = (), codes: np.ndarray | None = None,
-                    progress: Any = None) -> Path:
+def write_recording(
+    ds: Dataset,
+    episode: int,
+    out: str | Path,
+    *,
+    cameras: Sequence[str] | None = None,
+    max_points: int | None = None,
+    every: int = 1,
+    point_filter: PointFilter | None = None,
+    predictions: Sequence[KeyposePrediction] = (),
+    codes: np.ndarray | None = None,
+    progress: Any = None,
+) -> Path:
     """Write the recording of `episode` to `out` (.rrd), atomically; returns its path.
 
     max_points: at most this many points per camera and frame (uniform subsample); every: log every
@@ -210,8 +262,10 @@ def spawn_viewer(path: str | Path) -> subprocess.Popen:
     """Open the recording in the rerun viewer (installed with rerun-sdk as the `rerun` command)."""
     exe = shutil.which("rerun")
     if exe is None:
-        raise ConfigError("no rerun viewer found on PATH (it comes with rerun-sdk: pip install 'geomola[viz]'); "
-                          f"open {path} on a machine that has one")
+        raise ConfigError(
+            "no rerun viewer found on PATH (it comes with rerun-sdk: pip install 'geomola[viz]'); "
+            f"open {path} on a machine that has one"
+        )
     return subprocess.Popen([exe, str(path)])
 
 

@@ -20,8 +20,15 @@ import numpy as np
 
 from geomola.data.dataset import Dataset
 from geomola.errors import ConfigError, InputError
-from geomola.eval.scene_points import (PointFilter, camera_views, densify_segments, ee_positions, frustum_segments,
-                                       polyline_segments, scene_points)
+from geomola.eval.scene_points import (
+    PointFilter,
+    camera_views,
+    densify_segments,
+    ee_positions,
+    frustum_segments,
+    polyline_segments,
+    scene_points,
+)
 
 FRUSTUM_COLOUR, PATH_COLOUR = (60, 140, 255), (250, 200, 20)
 KEYPOSE_COLOUR, EE_COLOUR = (255, 120, 0), (220, 40, 40)
@@ -49,9 +56,15 @@ def _trimesh() -> Any:
     return trimesh
 
 
-def scene_frame(ds: Dataset, episode: int, frame: int, cameras: Sequence[str] | None = None,
-                max_points: int | None = None, point_filter: PointFilter | None = None,
-                frustum_depth: float = 0.1) -> SceneFrame:
+def scene_frame(
+    ds: Dataset,
+    episode: int,
+    frame: int,
+    cameras: Sequence[str] | None = None,
+    max_points: int | None = None,
+    point_filter: PointFilter | None = None,
+    frustum_depth: float = 0.1,
+) -> SceneFrame:
     """Gather the points, frusta, end-effector paths and keyposes of `frame` of `episode`."""
     ep = ds.episode(episode)
     if not 0 <= frame < ep.length:
@@ -66,7 +79,7 @@ def scene_frame(ds: Dataset, episode: int, frame: int, cameras: Sequence[str] | 
         out.lines[f"ee_path_arm{arm}"] = (polyline_segments(pose[:, arm]), PATH_COLOUR)
         if keys:
             out.markers[f"keyposes_arm{arm}"] = (pose[keys, arm], KEYPOSE_COLOUR)
-        out.markers[f"ee_arm{arm}"] = (pose[frame:frame + 1, arm], EE_COLOUR)
+        out.markers[f"ee_arm{arm}"] = (pose[frame : frame + 1, arm], EE_COLOUR)
     return out
 
 
@@ -92,8 +105,12 @@ def _glb_scene(scene: SceneFrame) -> Any:
     """A trimesh.Scene of named point clouds and line paths, each node rotated to glTF's Y-up."""
     trimesh = _trimesh()
     out = trimesh.Scene()
-    out.add_geometry(trimesh.PointCloud(scene.points, colors=_rgba(scene.colours)), node_name="scene_points",
-                     geom_name="scene_points", transform=Z_UP_TO_Y_UP)
+    out.add_geometry(
+        trimesh.PointCloud(scene.points, colors=_rgba(scene.colours)),
+        node_name="scene_points",
+        geom_name="scene_points",
+        transform=Z_UP_TO_Y_UP,
+    )
     for name, (segments, colour) in scene.lines.items():
         if not len(segments):
             continue
@@ -106,8 +123,9 @@ def _glb_scene(scene: SceneFrame) -> Any:
     return out
 
 
-def export_scene(ds: Dataset, episode: int, frame: int, out: str | Path, fmt: Format | None = None,
-                 **options: Any) -> Path:
+def export_scene(
+    ds: Dataset, episode: int, frame: int, out: str | Path, fmt: Format | None = None, **options: Any
+) -> Path:
     """Write the scene of `frame` of `episode` as PLY or GLB (from the suffix unless `fmt`), atomically.
 
     options go to `scene_frame` (cameras, max_points, point_filter, frustum_depth).

@@ -60,8 +60,14 @@ def camera_points(episode: Episode, camera: str, frame: int) -> tuple[np.ndarray
     return pm[valid].astype(np.float32), rgb[valid].astype(np.uint8)
 
 
-def scene_points(episode: Episode, frame: int, cameras: Sequence[str] | None = None, max_points: int | None = None,
-                 point_filter: PointFilter | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def scene_points(
+    episode: Episode,
+    frame: int,
+    cameras: Sequence[str] | None = None,
+    max_points: int | None = None,
+    point_filter: PointFilter | None = None,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
     """The fused coloured point cloud of every depth camera at `frame`, filtered, then subsampled to max_points."""
     parts = [camera_points(episode, cam, frame) for cam in depth_cameras(episode, cameras)]
     xyz = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3), np.float32)
@@ -78,8 +84,15 @@ def camera_views(episode: Episode, frame: int, cameras: Sequence[str] | None = N
     views = []
     for cam in names:
         spec = specs[cam]
-        views.append(CameraView(cam, episode.intrinsics(cam, frame).astype(np.float64),
-                                episode.extrinsics(cam, frame).astype(np.float64), int(spec.width), int(spec.height)))
+        views.append(
+            CameraView(
+                cam,
+                episode.intrinsics(cam, frame).astype(np.float64),
+                episode.extrinsics(cam, frame).astype(np.float64),
+                int(spec.width),
+                int(spec.height),
+            )
+        )
     return views
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -53,9 +54,14 @@ class TransferResult:
 
     def as_dict(self) -> dict:
         """The report's `transfer` section."""
-        return {"codes": self.codes, "move_threshold_m": self.move_threshold_m, "png": str(self.png),
-                "scenes": [vars(s) for s in self.scenes], "mean_displacement": self.mean_displacement,
-                "description": self.description}
+        return {
+            "codes": self.codes,
+            "move_threshold_m": self.move_threshold_m,
+            "png": str(self.png),
+            "scenes": [vars(s) for s in self.scenes],
+            "mean_displacement": self.mean_displacement,
+            "description": self.description,
+        }
 
 
 def pick_scenes(lengths: Sequence[int], k: int, first_frame: int) -> list[tuple[int, int]]:
@@ -83,7 +89,9 @@ def pick_scenes(lengths: Sequence[int], k: int, first_frame: int) -> list[tuple[
     return out
 
 
-def displacement(pred: np.ndarray, ref: np.ndarray, valid: np.ndarray, threshold: float) -> tuple[float | None, list[float] | None, np.ndarray]:
+def displacement(
+    pred: np.ndarray, ref: np.ndarray, valid: np.ndarray, threshold: float
+) -> tuple[float | None, list[float] | None, np.ndarray]:
     """Fraction of valid pixels moving more than `threshold`, their mean displacement (x, y, z), and the moving vectors."""
     d = (pred - ref)[valid]
     if len(d) == 0:
@@ -93,16 +101,26 @@ def displacement(pred: np.ndarray, ref: np.ndarray, valid: np.ndarray, threshold
     return float(len(moving) / len(d)), mean, moving
 
 
-def transfer_tuple(run: LoadedRun, ds: Dataset, episodes: Sequence[int], codes: Sequence[int], scenes: int, png: str | Path,
-                   steps: int | None = None, seed: int = 0, move_threshold: float = MOVE_THRESHOLD) -> TransferResult:
+def transfer_tuple(
+    run: LoadedRun,
+    ds: Dataset,
+    episodes: Sequence[int],
+    codes: Sequence[int],
+    scenes: int,
+    png: str | Path,
+    steps: int | None = None,
+    seed: int = 0,
+    move_threshold: float = MOVE_THRESHOLD,
+) -> TransferResult:
     """Predict the future of K scenes under one code tuple, draw the grid PNG, measure the displacement."""
     model, cfg = run.model, run.cfg
     w, stride = run.window, run.stride
     lengths = [ds.episodes[e].length for e in episodes]
     picks = pick_scenes(lengths, scenes, (w - 1) * stride)
     scene_eps = sorted({episodes[p] for p, _ in picks})
-    windows = FrameWindowDataset(ds, episodes=scene_eps, window=w, stride=stride, cameras=list(cfg.cameras),
-                                 image_size=tuple(cfg.image_size))
+    windows = FrameWindowDataset(
+        ds, episodes=scene_eps, window=w, stride=stride, cameras=list(cfg.cameras), image_size=tuple(cfg.image_size)
+    )
     starts = np.concatenate([[0], np.cumsum([ds.episodes[e].length for e in scene_eps])])
     items = [windows[int(starts[scene_eps.index(episodes[p])] + t)] for p, t in picks]
     batch = collate_windows(items)
@@ -122,7 +140,7 @@ def transfer_tuple(run: LoadedRun, ds: Dataset, episodes: Sequence[int], codes: 
     ref = None
     if "pointmap" in pred:
         wb = model.window_batch(batch)
-        lat = model.latents(wb, "pointmap")[:, :, w - 1: w]
+        lat = model.latents(wb, "pointmap")[:, :, w - 1 : w]
         ref = input_to_pointmap(model.vaes["pointmap"].decode_frames(lat), model.normalizer)[:, 0, 0].cpu().numpy()
     rows, results, all_moving = [], [], []
     for i, (p, t) in enumerate(picks):

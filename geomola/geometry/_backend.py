@@ -179,6 +179,6 @@ def like(value: Any, ref: Any) -> Any:
 def check_tail(x: Any, tail: tuple[int, ...], name: str) -> None:
     """Raise ValueError naming the argument when x's trailing shape is not tail."""
     shape = tuple(x.shape)
-    if len(shape) < len(tail) or shape[len(shape) - len(tail):] != tail:
+    if len(shape) < len(tail) or shape[len(shape) - len(tail) :] != tail:
         want = "(..., " + ", ".join(str(t) for t in tail) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {shape}")

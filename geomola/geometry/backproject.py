@@ -67,9 +67,7 @@ def backproject_np(depth: Any, K: Any, c2w: Any, valid: np.ndarray | None = None
     return _backproject(NP, depth, K, c2w, valid, grid).astype(np.float32)
 
 
-def backproject_torch(
-    depth: torch.Tensor, K: Any, c2w: Any, valid: torch.Tensor | None = None
-) -> torch.Tensor:
+def backproject_torch(depth: torch.Tensor, K: Any, c2w: Any, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Torch twin of backproject_np on depth's device, batched over leading dimensions.
 
     Computes and returns depth's dtype when it is float32 or float64, float32 otherwise
@@ -113,9 +111,7 @@ def decode_rlbench_depth_png(rgb_uint8: np.ndarray) -> np.ndarray:
     """RLBench depth PNG (H, W, 3) uint8 to depth in [0, 1]: (R 65536 + G 256 + B) / (2^24 - 1)."""
     rgb = np.asarray(rgb_uint8)
     if rgb.dtype != np.uint8 or rgb.ndim < 3 or rgb.shape[-1] != 3:
-        raise ValueError(
-            f"RLBench depth PNG: expected (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}"
-        )
+        raise ValueError(f"RLBench depth PNG: expected (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}")
     code = rgb.astype(np.uint32)
     value = (code[..., 0] << 16) | (code[..., 1] << 8) | code[..., 2]
     return (value.astype(np.float64) / _RLBENCH_DEPTH_SCALE).astype(np.float32)
@@ -172,7 +168,9 @@ class RayCache:
             self._cache[key] = rays
         return rays
 
-    def backproject(self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    def backproject(
+        self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, valid: np.ndarray | None = None
+    ) -> np.ndarray:
         """Pointmap (H, W, 3) float32 of one depth image; NaN where invalid (as backproject_np)."""
         depth = np.asarray(depth, np.float32)
         rays = self.rays(K, c2w, *depth.shape)

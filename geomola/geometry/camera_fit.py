@@ -39,13 +39,15 @@ def fit_pinhole(pointmap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     step = max(1, len(X) // MAX_FIT_POINTS)
     X, uv = X[::step], uv[::step]
     Tx, Tu = _normaliser(X), _normaliser(uv)
-    Xn = (np.c_[X, np.ones(len(X))] @ Tx.T)
+    Xn = np.c_[X, np.ones(len(X))] @ Tx.T
     un = (np.c_[uv, np.ones(len(uv))] @ Tu.T)[:, :2]
     zeros = np.zeros_like(Xn)
-    A = np.concatenate([
-        np.c_[Xn, zeros, -un[:, :1] * Xn],
-        np.c_[zeros, Xn, -un[:, 1:2] * Xn],
-    ])
+    A = np.concatenate(
+        [
+            np.c_[Xn, zeros, -un[:, :1] * Xn],
+            np.c_[zeros, Xn, -un[:, 1:2] * Xn],
+        ]
+    )
     _, sv, vt = np.linalg.svd(A, full_matrices=False)
     if sv[-2] < 1e-9 * sv[0]:
         raise ValueError("the points are degenerate (all on one plane or line)")

@@ -5,9 +5,7 @@ from __future__ import annotations
 import torch
 
 
-def _first_indices(
-    valid: torch.Tensor, seed: int | None, generator: torch.Generator | None
-) -> torch.Tensor:
+def _first_indices(valid: torch.Tensor, seed: int | None, generator: torch.Generator | None) -> torch.Tensor:
     """One uniformly random valid index per batch item, reproducible from seed or generator."""
     B, N = valid.shape
     if generator is None and seed is not None:

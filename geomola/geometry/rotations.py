@@ -271,8 +271,9 @@ def rpy_matrix(roll: Array | float, pitch: Array | float, yaw: Array | float) ->
     if any(isinstance(v, torch.Tensor) for v in (roll, pitch, yaw)):
         ref = next(v for v in (roll, pitch, yaw) if isinstance(v, torch.Tensor))
         ref = as_float(ref)
-        parts = torch.broadcast_tensors(*(torch.as_tensor(v, dtype=ref.dtype, device=ref.device)
-                                          for v in (roll, pitch, yaw)))
+        parts = torch.broadcast_tensors(
+            *(torch.as_tensor(v, dtype=ref.dtype, device=ref.device) for v in (roll, pitch, yaw))
+        )
         return euler_xyz_to_matrix(torch.stack(parts, dim=-1))
     parts = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (roll, pitch, yaw)))
     return euler_xyz_to_matrix(np.stack(parts, axis=-1))

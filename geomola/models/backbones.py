@@ -123,8 +123,14 @@ class CLIPResNet50(nn.Module):
     stage_strides = {"layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}
     stage_channels = {"layer1": 256, "layer2": 512, "layer3": 1024, "layer4": 2048}
 
-    def __init__(self, layers: tuple[int, ...] = (3, 4, 6, 3), width: int = 64, output_dim: int = 1024,
-                 input_resolution: int = 224, heads: int = 32):
+    def __init__(
+        self,
+        layers: tuple[int, ...] = (3, 4, 6, 3),
+        width: int = 64,
+        output_dim: int = 1024,
+        input_resolution: int = 224,
+        heads: int = 32,
+    ):
         super().__init__()
         self.conv1 = nn.Conv2d(3, width // 2, 3, stride=2, padding=1, bias=False)
         self.bn1 = nn.BatchNorm2d(width // 2)
@@ -227,7 +233,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 def visual_state_dict(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The image-tower part of a CLIP state dict: keys under `visual.` (prefix removed), or all keys."""
     if any(k.startswith("visual.") for k in state):
-        return {k[len("visual."):]: v for k, v in state.items() if k.startswith("visual.")}
+        return {k[len("visual.") :]: v for k, v in state.items() if k.startswith("visual.")}
     return state
 
 
@@ -253,8 +259,7 @@ def load_clip_rn50(path: str | Path) -> CLIPResNet50:
 class SceneBackbone(nn.Module):
     """Backbone wrapper: images (B, 3, H, W) in [0, 1] -> features (B, dim, h, w) and its stride."""
 
-    def __init__(self, kind: str, dim: int, stride: int = 8, weights: str | None = None,
-                 clip_stage: str = "layer2"):
+    def __init__(self, kind: str, dim: int, stride: int = 8, weights: str | None = None, clip_stage: str = "layer2"):
         super().__init__()
         self.kind = kind
         if kind == "cnn":

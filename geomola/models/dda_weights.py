@@ -29,5 +29,5 @@ def dda_backbone_state(path: str | Path) -> dict[str, torch.Tensor] | None:
     if not isinstance(weight, dict):
         return None
     state = {(k.removeprefix(DDP_PREFIX)): v for k, v in weight.items()}
-    backbone = {k[len(BACKBONE_PREFIX):]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)}
+    backbone = {k[len(BACKBONE_PREFIX) :]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)}
     return backbone or None

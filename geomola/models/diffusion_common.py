@@ -20,11 +20,24 @@ def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
     return F.pad(torch.cat([ang.cos(), ang.sin()], dim=1), (0, dim % 2))
 
 
-def make_scheduler(kind: str, train_steps: int, beta_schedule: str, beta_start: float, beta_end: float,
-                   prediction_type: str = "epsilon", clip_sample: bool = False) -> DDPMScheduler | DDIMScheduler:
+def make_scheduler(
+    kind: str,
+    train_steps: int,
+    beta_schedule: str,
+    beta_start: float,
+    beta_end: float,
+    prediction_type: str = "epsilon",
+    clip_sample: bool = False,
+) -> DDPMScheduler | DDIMScheduler:
     """A diffusers DDPM ("ddpm") or DDIM ("ddim") scheduler over the given betas and prediction type."""
-    common = dict(num_train_timesteps=train_steps, beta_schedule=beta_schedule, beta_start=beta_start,
-                  beta_end=beta_end, prediction_type=prediction_type, clip_sample=clip_sample)
+    common = dict(
+        num_train_timesteps=train_steps,
+        beta_schedule=beta_schedule,
+        beta_start=beta_start,
+        beta_end=beta_end,
+        prediction_type=prediction_type,
+        clip_sample=clip_sample,
+    )
     if kind == "ddpm":
         return DDPMScheduler(**common)
     if kind == "ddim":

@@ -48,8 +48,16 @@ class AdaLNBlock(nn.Module):
 class LatentDenoiser(nn.Module):
     """eps_phi over latent windows (B, V, w, C, h, w') given the past window and the code vectors."""
 
-    def __init__(self, cfg: DiffusionConfig, latent_channels: int, latent_size: tuple[int, int],
-                 window: int, n_views: int, code_dim: int, n_codes: int):
+    def __init__(
+        self,
+        cfg: DiffusionConfig,
+        latent_channels: int,
+        latent_size: tuple[int, int],
+        window: int,
+        n_views: int,
+        code_dim: int,
+        n_codes: int,
+    ):
         super().__init__()
         p = cfg.latent_patch
         lh, lw = latent_size
@@ -66,8 +74,7 @@ class LatentDenoiser(nn.Module):
         self.code_in = nn.Linear(code_dim, dim)
         self.code_pos = nn.Parameter(torch.randn(n_codes, dim) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        self.blocks = nn.ModuleList(AdaLNBlock(dim, cfg.heads, cfg.mlp_ratio, cfg.dropout)
-                                    for _ in range(cfg.depth))
+        self.blocks = nn.ModuleList(AdaLNBlock(dim, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth))
         self.final_norm = nn.LayerNorm(dim, elementwise_affine=False)
         self.final_mod = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, latent_channels * p * p)
@@ -81,7 +88,7 @@ class LatentDenoiser(nn.Module):
         p = self.p
         x = lat.reshape(b, v, t, c, h // p, p, w // p, p).permute(0, 1, 2, 4, 6, 3, 5, 7)
         x = self.inp(x.reshape(b, v, t, -1, c * p * p))  # (B, V, T, n_tok, dim)
-        x = x + self.pos + self.frame[frame_offset:frame_offset + t, None] + self.view[:v, None, None]
+        x = x + self.pos + self.frame[frame_offset : frame_offset + t, None] + self.view[:v, None, None]
         return x.flatten(1, 3)
 
     def _untokens(self, x: torch.Tensor, shape: torch.Size) -> torch.Tensor:
@@ -91,8 +98,7 @@ class LatentDenoiser(nn.Module):
         x = x.reshape(b, v, t, h // p, w // p, c, p, p).permute(0, 1, 2, 5, 3, 6, 4, 7)
         return x.reshape(shape)
 
-    def forward(self, noisy: torch.Tensor, k: torch.Tensor, past: torch.Tensor,
-                codes: torch.Tensor) -> torch.Tensor:
+    def forward(self, noisy: torch.Tensor, k: torch.Tensor, past: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
         """Predicted noise (or clean sample, per cfg.prediction), shaped like noisy (B, V, w, C, h, w')."""
         w = past.shape[2]
         ctok = self.code_in(codes) + self.code_pos[: codes.shape[1]]
@@ -113,8 +119,15 @@ def latent_scheduler(cfg: DiffusionConfig):
     """diffusers DDPMScheduler for VAE latents: the config's prediction type, no sample clipping."""
     if cfg.prediction not in PREDICTIONS:
         raise ValueError(f"diffusion prediction must be one of {PREDICTIONS}, got {cfg.prediction!r}")
-    return make_scheduler("ddpm", cfg.train_timesteps, cfg.beta_schedule, cfg.beta_start, cfg.beta_end,
-                          prediction_type=cfg.prediction, clip_sample=False)
+    return make_scheduler(
+        "ddpm",
+        cfg.train_timesteps,
+        cfg.beta_schedule,
+        cfg.beta_start,
+        cfg.beta_end,
+        prediction_type=cfg.prediction,
+        clip_sample=False,
+    )
 
 
 def make_sampler(cfg: DiffusionConfig, train_scheduler):
@@ -138,8 +151,16 @@ class FutureBranch(nn.Module):
     buffer saved with the weights), so "nothing moves" is the zero prediction.
     """
 
-    def __init__(self, cfg: DiffusionConfig, latent_channels: int, latent_size: tuple[int, int],
-                 window: int, n_views: int, code_dim: int, n_codes: int):
+    def __init__(
+        self,
+        cfg: DiffusionConfig,
+        latent_channels: int,
+        latent_size: tuple[int, int],
+        window: int,
+        n_views: int,
+        code_dim: int,
+        n_codes: int,
+    ):
         super().__init__()
         if cfg.timestep_power <= 0:
             raise ValueError(f"diffusion timestep_power must be > 0, got {cfg.timestep_power}")
@@ -173,8 +194,9 @@ class FutureBranch(nn.Module):
         u = torch.rand(n, device=device) ** (1.0 / power)
         return (u * T).long().clamp_max(T - 1)
 
-    def loss(self, past: torch.Tensor, future: torch.Tensor, codes: torch.Tensor,
-             frame_weight: torch.Tensor | None = None) -> torch.Tensor:
+    def loss(
+        self, past: torch.Tensor, future: torch.Tensor, codes: torch.Tensor, frame_weight: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """E_{k, eps} ||eps - eps_phi(h_k, k, past, codes)||^2, one random k per sample (with
         prediction "sample": ||x0 - x0_phi(...)||^2).
 
@@ -194,8 +216,13 @@ class FutureBranch(nn.Module):
         return (per_frame * wgt).sum() / wgt.sum().clamp_min(1.0)
 
     @torch.no_grad()
-    def sample(self, past: torch.Tensor, codes: torch.Tensor, steps: int | None = None,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        past: torch.Tensor,
+        codes: torch.Tensor,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Future latents (B, V, w, C, h, w') by DDPM sampling in `steps` steps (default: config)."""
         from diffusers.utils.torch_utils import randn_tensor
 

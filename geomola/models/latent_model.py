@@ -12,8 +12,9 @@ geomola/data/windows.py).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -24,8 +25,16 @@ from geomola.models.motion_encoder import MotionEncoder
 from geomola.models.nsvq import NSVQ
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.text import build_text_encoder
-from geomola.models.vae import (KLAutoencoder, PointmapNormalizer, build_vae, chamfer_mm,
-                                input_to_pointmap, input_to_rgb, pointmap_error_mm, psnr)
+from geomola.models.vae import (
+    KLAutoencoder,
+    PointmapNormalizer,
+    build_vae,
+    chamfer_mm,
+    input_to_pointmap,
+    input_to_rgb,
+    pointmap_error_mm,
+    psnr,
+)
 
 
 # ----------------------------------------------------------------------------- batch contract
@@ -49,8 +58,13 @@ class WindowBatch:
     lang: torch.Tensor | None
 
     @staticmethod
-    def from_batch(batch: Mapping[str, Any], window: int, image_size: tuple[int, int],
-                   norm: PointmapNormalizer, device: torch.device | None = None) -> "WindowBatch":
+    def from_batch(
+        batch: Mapping[str, Any],
+        window: int,
+        image_size: tuple[int, int],
+        norm: PointmapNormalizer,
+        device: torch.device | None = None,
+    ) -> WindowBatch:
         """Read a collated `geomola.data.windows.FrameWindowDataset` batch.
 
         Keys (w = window; a camera axis V after w when the dataset was given a camera list):
@@ -60,6 +74,7 @@ class WindowBatch:
         "instruction" (B strings), "lang_embedding" (B, D) (D = 0: none stored), and cached
         latents "latent_pointmap_past"/"_future", "latent_rgb_past"/"_future" (B, w, [V,] C, h, w).
         """
+
         def get(key: str, required: bool = True) -> torch.Tensor | None:
             """batch[key] as (B, V, w, C, H, W) (a missing camera axis becomes V = 1)."""
             if key not in batch:
@@ -81,8 +96,11 @@ class WindowBatch:
 
         rgb, pm, valid = pair("rgb").float(), pair("pointmap").float(), pair("valid").bool()
         if tuple(rgb.shape[-2:]) != tuple(image_size) or tuple(pm.shape[-2:]) != tuple(image_size):
-            raise InputError(None, f"frames are {tuple(rgb.shape[-2:])}, the model expects {tuple(image_size)}: "
-                             "build the FrameWindowDataset with image_size set to the model's")
+            raise InputError(
+                None,
+                f"frames are {tuple(rgb.shape[-2:])}, the model expects {tuple(image_size)}: "
+                "build the FrameWindowDataset with image_size set to the model's",
+            )
         metres = input_to_pointmap(pm, norm)
         metres = torch.where(valid.movedim(-3, -1), metres, torch.full_like(metres, float("nan")))
         latents = {b: lat.float() for b in ("pointmap", "rgb") if (lat := pair(f"latent_{b}", False)) is not None}
@@ -95,9 +113,16 @@ class WindowBatch:
         if lang is not None:
             lang = torch.as_tensor(lang).float().to(rgb.device)
             lang = lang if lang.ndim == 2 and lang.shape[1] > 0 else None
-        return WindowBatch(rgb=rgb, pointmap=pm * valid, valid=valid, metres=metres, latents=latents,
-                           frame_mask=fm, instructions=None if instr is None else [str(x) for x in instr],
-                           lang=lang)
+        return WindowBatch(
+            rgb=rgb,
+            pointmap=pm * valid,
+            valid=valid,
+            metres=metres,
+            latents=latents,
+            frame_mask=fm,
+            instructions=None if instr is None else [str(x) for x in instr],
+            lang=lang,
+        )
 
 
 # ----------------------------------------------------------------------------- the model
@@ -115,8 +140,9 @@ class LatentModel(nn.Module):
         self.text = build_text_encoder(cfg.text)
         cb = cfg.codebook
         self.n_views = len(cfg.cameras) or 1  # no cameras named: the dataset's first one
-        self.encoder = MotionEncoder(cfg.encoder, cfg.image_size, self.n_views, cb.code_dim,
-                                     cfg.text.dim if self.text is not None else None)
+        self.encoder = MotionEncoder(
+            cfg.encoder, cfg.image_size, self.n_views, cb.code_dim, cfg.text.dim if self.text is not None else None
+        )
         self.nsvq = NSVQ(cb.num_codes, cb.code_dim, cb.beta, cb.replace_schedule)
         self.vaes = nn.ModuleDict({b: vaes[b] for b in cfg.branches})
         self.vaes.requires_grad_(False)
@@ -124,18 +150,19 @@ class LatentModel(nn.Module):
         for b in cfg.branches:
             vae = self.vaes[b]
             lat = (cfg.image_size[0] // vae.downsample, cfg.image_size[1] // vae.downsample)
-            self.branches[b] = FutureBranch(cfg.diffusion, vae.latent_channels, lat, cfg.window,
-                                            self.n_views, cb.code_dim, cfg.encoder.n_queries)
+            self.branches[b] = FutureBranch(
+                cfg.diffusion, vae.latent_channels, lat, cfg.window, self.n_views, cb.code_dim, cfg.encoder.n_queries
+            )
         self.vaes.eval()
 
     @classmethod
-    def from_config(cls, cfg: LatentModelConfig, vaes: Mapping[str, KLAutoencoder] | None = None) -> "LatentModel":
+    def from_config(cls, cfg: LatentModelConfig, vaes: Mapping[str, KLAutoencoder] | None = None) -> LatentModel:
         """Build from a config; VAEs default to fresh ones of shape cfg.vae (load weights after)."""
         if vaes is None:
             vaes = {b: build_vae(cfg.vae, cfg.image_size[0]) for b in check_branches(cfg.branches)}
         return cls(cfg, vaes)
 
-    def train(self, mode: bool = True) -> "LatentModel":
+    def train(self, mode: bool = True) -> LatentModel:
         """Train mode for everything but the frozen VAEs."""
         super().train(mode)
         self.vaes.eval()
@@ -151,8 +178,11 @@ class LatentModel(nn.Module):
         dev = self.nsvq.codebook.device
         wb = WindowBatch.from_batch(batch, self.cfg.window, self.cfg.image_size, self.normalizer, dev)
         if wb.rgb.shape[1] != self.n_views:
-            raise InputError(None, f"batch has {wb.rgb.shape[1]} camera view(s), the model was built for "
-                             f"{self.n_views} ({list(self.cfg.cameras)})")
+            raise InputError(
+                None,
+                f"batch has {wb.rgb.shape[1]} camera view(s), the model was built for "
+                f"{self.n_views} ({list(self.cfg.cameras)})",
+            )
         return wb
 
     def _text(self, wb: WindowBatch) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -221,8 +251,13 @@ class LatentModel(nn.Module):
         return self.nsvq.codebook[indices.to(self.nsvq.codebook.device).long()]
 
     @torch.no_grad()
-    def predict_future(self, batch: Mapping[str, Any], codes: torch.Tensor | None = None,
-                       steps: int | None = None, generator: torch.Generator | None = None) -> dict:
+    def predict_future(
+        self,
+        batch: Mapping[str, Any],
+        codes: torch.Tensor | None = None,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict:
         """Sample the next w frames per branch given the past w (and codes, default: encoded).
 
         Returns "codes" (B, n_s), and per enabled branch "<branch>/latents" (B, V, w, C, h, w);
@@ -242,8 +277,13 @@ class LatentModel(nn.Module):
         return out
 
     @torch.no_grad()
-    def evaluate_future(self, batch: Mapping[str, Any], steps: int | None = None,
-                        generator: torch.Generator | None = None, chamfer_points: int = 2048) -> dict:
+    def evaluate_future(
+        self,
+        batch: Mapping[str, Any],
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        chamfer_points: int = 2048,
+    ) -> dict:
         """Future-prediction quality against copying the last past frame (raw and through the VAE).
 
         Pointmaps: Chamfer distance (mm; predicted points taken at target-valid pixels) and
@@ -255,24 +295,27 @@ class LatentModel(nn.Module):
         res: dict[str, float] = {}
         if "pointmap" in self.branches:
             tgt, tv = wb.metres[:, :, w:], wb.valid[:, :, w:, 0]
-            last = wb.metres[:, :, w - 1: w].expand_as(tgt)
-            last_v = wb.valid[:, :, w - 1: w, 0].expand_as(tv)
-            vae_last = input_to_pointmap(self.vaes["pointmap"].decode_frames(
-                self.latents(wb, "pointmap")[:, :, w - 1: w]), self.normalizer).expand_as(tgt)
-            for tag, p, pv in (("", pred["pointmap"], tv), ("copy_last_", last, last_v),
-                               ("copy_last_vae_", vae_last, tv)):
+            last = wb.metres[:, :, w - 1 : w].expand_as(tgt)
+            last_v = wb.valid[:, :, w - 1 : w, 0].expand_as(tv)
+            vae_last = input_to_pointmap(
+                self.vaes["pointmap"].decode_frames(self.latents(wb, "pointmap")[:, :, w - 1 : w]), self.normalizer
+            ).expand_as(tgt)
+            for tag, p, pv in (
+                ("", pred["pointmap"], tv),
+                ("copy_last_", last, last_v),
+                ("copy_last_vae_", vae_last, tv),
+            ):
                 err = pointmap_error_mm(p, tgt, tv & pv)
                 res[f"{tag}pm_l1_mm"], res[f"{tag}pm_median_mm"] = err["l1_mm"], err["median_mm"]
                 res[f"{tag}chamfer_mm"] = _mean_chamfer(p, pv, tgt, tv, chamfer_points)
         if "rgb" in self.branches:
             tgt = input_to_rgb(wb.rgb[:, :, w:])
             res["rgb_psnr"] = psnr(pred["rgb"], tgt)
-            res["copy_last_rgb_psnr"] = psnr(input_to_rgb(wb.rgb[:, :, w - 1: w]).expand_as(tgt), tgt)
+            res["copy_last_rgb_psnr"] = psnr(input_to_rgb(wb.rgb[:, :, w - 1 : w]).expand_as(tgt), tgt)
         return res
 
 
-def _mean_chamfer(pred: torch.Tensor, pv: torch.Tensor, tgt: torch.Tensor, tv: torch.Tensor,
-                  max_points: int) -> float:
+def _mean_chamfer(pred: torch.Tensor, pv: torch.Tensor, tgt: torch.Tensor, tv: torch.Tensor, max_points: int) -> float:
     """Chamfer (mm) averaged over all (sample, view, frame) pointmaps of shape (..., H, W, 3)."""
     p, pvf = pred.reshape(-1, *pred.shape[-3:]), pv.reshape(-1, *pv.shape[-2:])
     t, tvf = tgt.reshape(-1, *tgt.shape[-3:]), tv.reshape(-1, *tv.shape[-2:])

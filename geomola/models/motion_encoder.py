@@ -22,8 +22,9 @@ IN_CHANNELS = 7  # rgb (3) + normalised pointmap xyz (3) + valid mask (1)
 class MotionEncoder(nn.Module):
     """phi: (rgb, pointmap, valid) of the current frame per view + text tokens -> (B, n_s, code_dim)."""
 
-    def __init__(self, cfg: EncoderConfig, image_size: tuple[int, int], n_views: int,
-                 code_dim: int, text_dim: int | None):
+    def __init__(
+        self, cfg: EncoderConfig, image_size: tuple[int, int], n_views: int, code_dim: int, text_dim: int | None
+    ):
         super().__init__()
         h, w = image_size
         p = cfg.patch_size
@@ -36,9 +37,15 @@ class MotionEncoder(nn.Module):
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, cfg.hidden) * 0.02)
         self.text_proj = nn.Linear(text_dim, cfg.hidden) if text_dim else None
         self.text_type = nn.Parameter(torch.zeros(cfg.hidden)) if text_dim else None
-        layer = nn.TransformerEncoderLayer(cfg.hidden, cfg.heads, int(cfg.hidden * cfg.mlp_ratio),
-                                           dropout=cfg.dropout, batch_first=True, norm_first=True,
-                                           activation="gelu")
+        layer = nn.TransformerEncoderLayer(
+            cfg.hidden,
+            cfg.heads,
+            int(cfg.hidden * cfg.mlp_ratio),
+            dropout=cfg.dropout,
+            batch_first=True,
+            norm_first=True,
+            activation="gelu",
+        )
         self.blocks = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(cfg.hidden)
         self.out = nn.Linear(cfg.hidden, code_dim)
@@ -52,8 +59,14 @@ class MotionEncoder(nn.Module):
         t = t.reshape(b, v, *t.shape[1:]) + self.view[None, :v, None]
         return t.flatten(1, 2)
 
-    def forward(self, rgb: torch.Tensor, pointmap: torch.Tensor, valid: torch.Tensor,
-                text: torch.Tensor | None = None, text_pad: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        rgb: torch.Tensor,
+        pointmap: torch.Tensor,
+        valid: torch.Tensor,
+        text: torch.Tensor | None = None,
+        text_pad: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """f^t (B, n_s, code_dim) from the current frame of each view and the instruction tokens."""
         b = rgb.shape[0]
         parts = [self.queries[None].expand(b, -1, -1), self.patch_tokens(rgb, pointmap, valid)]
@@ -62,7 +75,8 @@ class MotionEncoder(nn.Module):
             if text is None:
                 raise ValueError("this motion encoder was built with instruction tokens; pass text")
             parts.append(self.text_proj(text) + self.text_type)
-            pad.append(text_pad if text_pad is not None
-                       else torch.zeros(text.shape[:2], dtype=torch.bool, device=rgb.device))
+            pad.append(
+                text_pad if text_pad is not None else torch.zeros(text.shape[:2], dtype=torch.bool, device=rgb.device)
+            )
         h = self.blocks(torch.cat(parts, 1), src_key_padding_mask=torch.cat(pad, 1))
         return self.out(self.norm(h[:, : self.n_queries]))

@@ -14,8 +14,8 @@ the same codebook and counts.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -53,8 +53,7 @@ class NSVQOutput:
     def metrics(self) -> dict:
         """Perplexity and utilisation (fraction of codes used) of this batch."""
         k = self.counts.numel()
-        return {"perplexity": perplexity(self.counts),
-                "utilisation": float((self.counts > 0).sum()) / k}
+        return {"perplexity": perplexity(self.counts), "utilisation": float((self.counts > 0).sum()) / k}
 
 
 class ReplacementSchedule:
@@ -76,12 +75,17 @@ class ReplacementSchedule:
 class NSVQ(nn.Module):
     """Codebook (K, D) with noise-substitution quantisation, usage tracking and dead-code re-seeding."""
 
-    def __init__(self, num_codes: int = 64, dim: int = 32, beta: float = 0.25,
-                 schedule: Sequence[Sequence[int]] = ((1000, 10), (10000, 100), (50000, 500)),
-                 jitter: float = 0.1):
+    def __init__(
+        self,
+        num_codes: int = 64,
+        dim: int = 32,
+        beta: float = 0.25,
+        schedule: Sequence[Sequence[int]] = ((1000, 10), (10000, 100), (50000, 500)),
+        jitter: float = 0.1,
+    ):
         super().__init__()
         self.num_codes, self.dim, self.beta, self.jitter = num_codes, dim, float(beta), float(jitter)
-        self.codebook = nn.Parameter(torch.randn(num_codes, dim) / dim ** 0.5)
+        self.codebook = nn.Parameter(torch.randn(num_codes, dim) / dim**0.5)
         self.schedule = ReplacementSchedule(schedule)
         self.register_buffer("usage", torch.zeros(num_codes))  # counts since the last replacement
         self.register_buffer("total_usage", torch.zeros(num_codes))  # counts over the whole run
@@ -130,8 +134,11 @@ class NSVQ(nn.Module):
 
     def metrics(self) -> dict:
         """Window statistics: dead codes, and the run's code perplexity and utilisation."""
-        return {"dead_codes": self.dead_codes(), "run_perplexity": perplexity(self.total_usage),
-                "run_utilisation": float((self.total_usage > 0).sum()) / self.num_codes}
+        return {
+            "dead_codes": self.dead_codes(),
+            "run_perplexity": perplexity(self.total_usage),
+            "run_utilisation": float((self.total_usage > 0).sum()) / self.num_codes,
+        }
 
     @torch.no_grad()
     def maybe_replace(self, step: int) -> int:
@@ -156,8 +163,9 @@ class NSVQ(nn.Module):
         self.usage.zero_()
         return n_dead
 
-    def _reseeded(self, cb: torch.Tensor, dead: torch.Tensor, cand: torch.Tensor,
-                  generator: torch.Generator | None) -> torch.Tensor:
+    def _reseeded(
+        self, cb: torch.Tensor, dead: torch.Tensor, cand: torch.Tensor, generator: torch.Generator | None
+    ) -> torch.Tensor:
         """Codebook with dead rows set to random candidates plus jitter, none equal to a live row."""
         cb = cb.clone()
         live = cb[~dead]
@@ -179,8 +187,7 @@ class NSVQ(nn.Module):
             bad = d.min(dim=1).values <= 1e-6 * scale
             if not bool(bad.any()):
                 break
-            new[bad] = new[bad] + sigma * torch.randn(int(bad.sum()), self.dim, generator=generator,
-                                                      device=cand.device)
+            new[bad] = new[bad] + sigma * torch.randn(int(bad.sum()), self.dim, generator=generator, device=cand.device)
             others = torch.cat([live, new])
         cb[dead] = new
         return cb

@@ -26,12 +26,13 @@ from geomola.errors import ConfigError, InputError
 from geomola.geometry import farthest_point_sampling
 from geomola.geometry import quat_xyzw_to_6d_torch as quat_to_6d
 from geomola.geometry import rotation_6d_to_quat_xyzw_torch as sixd_to_quat
+from geomola.geometry.trajectory import PositionNormalizer
 from geomola.models.backbones import SceneBackbone
 from geomola.models.diffusion_common import make_scheduler, timestep_embedding
 from geomola.models.policy_presets import PolicyConfig
 from geomola.models.rotary3d import MultiHeadAttention, Rotary3D
 from geomola.models.text import hash_tokens
-from geomola.geometry.trajectory import PositionNormalizer
+
 
 def mlp(d_in: int, d_out: int, hidden: int) -> nn.Sequential:
     """Two-layer perceptron with a GELU."""
@@ -69,8 +70,15 @@ class DenoisingBlock(nn.Module):
 def policy_scheduler(kind: str, config: PolicyConfig, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
     """A diffusers DDPM or DDIM scheduler of the config: epsilon prediction, its betas and sample clipping."""
     beta_start, beta_end = config.betas()
-    return make_scheduler(kind, config.diffusion_steps, beta_schedule, beta_start, beta_end,
-                          prediction_type="epsilon", clip_sample=config.clip_sample)
+    return make_scheduler(
+        kind,
+        config.diffusion_steps,
+        beta_schedule,
+        beta_start,
+        beta_end,
+        prediction_type="epsilon",
+        clip_sample=config.clip_sample,
+    )
 
 
 class Policy3D(nn.Module):
@@ -125,8 +133,10 @@ class Policy3D(nn.Module):
         if self.config.no_latents:
             raise ConfigError("a no_latents policy has no codebook")
         if tuple(codebook.shape) != tuple(self.latent_codebook.shape):
-            raise ConfigError(f"codebook of shape {tuple(codebook.shape)}, policy expects "
-                              f"{tuple(self.latent_codebook.shape)} (codebook_size, latent_dim)")
+            raise ConfigError(
+                f"codebook of shape {tuple(codebook.shape)}, policy expects "
+                f"{tuple(self.latent_codebook.shape)} (codebook_size, latent_dim)"
+            )
         self.latent_codebook.copy_(codebook.detach().to(self.latent_codebook))
 
     def latent_embeddings(self, batch: dict[str, Any]) -> torch.Tensor:
@@ -138,8 +148,10 @@ class Policy3D(nn.Module):
                 raise InputError(None, f"latent codes outside 0..{self.config.codebook_size - 1}")
             lat = self.latent_codebook[codes]
         if lat is None:
-            raise InputError(None, "latent-conditioned policy needs batch['latents'] (B, n_s, code_dim) "
-                             "or batch['latent_codes'] (B, n_s)")
+            raise InputError(
+                None,
+                "latent-conditioned policy needs batch['latents'] (B, n_s, code_dim) or batch['latent_codes'] (B, n_s)",
+            )
         return lat
 
     def _device(self) -> torch.device:
@@ -185,8 +197,7 @@ class Policy3D(nn.Module):
         pos = self.normalizer.normalize(state[..., :3].float())
         return torch.cat([pos, quat_to_6d(state[..., 3:7].float()), state[..., 7:8].float()], dim=-1), pos
 
-    def proprio_tokens(self, ee_state: torch.Tensor, history: torch.Tensor | None,
-                       history_valid: torch.Tensor | None):
+    def proprio_tokens(self, ee_state: torch.Tensor, history: torch.Tensor | None, history_valid: torch.Tensor | None):
         """Tokens, positions and validity of the current pose (B, A, 8) and previous keyposes (B, K, A, 8),
         and their summary vector for the adaptive norm."""
         b, arms = ee_state.shape[:2]
@@ -216,7 +227,9 @@ class Policy3D(nn.Module):
         if self.lang_proj is not None:
             emb = batch.get("lang_embedding")
             if emb is None:
-                raise InputError(None, f"policy built with lang_dim={self.config.lang_dim} needs batch['lang_embedding']")
+                raise InputError(
+                    None, f"policy built with lang_dim={self.config.lang_dim} needs batch['lang_embedding']"
+                )
             parts.append(self.lang_proj(emb.float().to(dev))[:, None])
             valids.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
         if not self.config.no_latents:
@@ -239,14 +252,19 @@ class Policy3D(nn.Module):
         p_tok, p_pos, p_val, p_sum = self.proprio_tokens(get("ee_state").float(), get("history"), get("history_valid"))
         cond, cond_valid = self.condition_tokens(batch)
         return dict(
-            ctx_tok=torch.cat([p_tok, s_tok], 1), ctx_pos=torch.cat([p_pos, s_pos], 1),
-            ctx_valid=torch.cat([p_val, s_val], 1), cond=cond, cond_valid=cond_valid, proprio=p_sum,
+            ctx_tok=torch.cat([p_tok, s_tok], 1),
+            ctx_pos=torch.cat([p_pos, s_pos], 1),
+            ctx_valid=torch.cat([p_val, s_val], 1),
+            cond=cond,
+            cond_valid=cond_valid,
+            proprio=p_sum,
         )
 
     # ------------------------------------------------------------------ denoiser
 
-    def heads(self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor,
-              t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def heads(
+        self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Raw head outputs (the noise or the clean sample, per `head_output`) for position (B, h, A, 3)
         and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
         b, h, arms = noisy_pos.shape[:3]
@@ -264,8 +282,9 @@ class Policy3D(nn.Module):
         y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale).unflatten(1, (h, arms))
         return self.position_head(y), self.rotation_head(y), self.gripper_head(y)[..., 0]
 
-    def denoise(self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor,
-                t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def denoise(
+        self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Noise predictions for position (B, h, A, 3) and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
         out_p, out_r, logits = self.heads(ctx, noisy_pos, noisy_rot, t)
         if self.config.head_output == "sample":  # heads give the clean sample; turn it into noise
@@ -274,8 +293,9 @@ class Policy3D(nn.Module):
         return out_p, out_r, logits
 
     @staticmethod
-    def _epsilon_from_sample(scheduler: DDPMScheduler, noisy: torch.Tensor, clean: torch.Tensor,
-                             t: torch.Tensor) -> torch.Tensor:
+    def _epsilon_from_sample(
+        scheduler: DDPMScheduler, noisy: torch.Tensor, clean: torch.Tensor, t: torch.Tensor
+    ) -> torch.Tensor:
         """The noise that takes `clean` to `noisy` at step t: (x_t - sqrt(a_t) x_0) / sqrt(1 - a_t)."""
         a = scheduler.alphas_cumprod.to(noisy.device)[t].view(-1, *([1] * (noisy.ndim - 1)))
         return (noisy - a.sqrt() * clean) / (1 - a).sqrt()
@@ -307,8 +327,13 @@ class Policy3D(nn.Module):
         return loss, metrics
 
     @torch.no_grad()
-    def sample(self, batch: dict[str, Any], sampler: str = "ddpm", steps: int | None = None,
-               generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def sample(
+        self,
+        batch: dict[str, Any],
+        sampler: str = "ddpm",
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Denoise a trajectory: position (B, h, A, 3) metres, rotation xyzw (B, h, A, 4), gripper prob (B, h, A)."""
         cfg, dev = self.config, self._device()
         if steps is None:

@@ -104,7 +104,9 @@ class PolicyConfig:
         if not 0.0 < self.fps_ratio <= 1.0:
             raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
         if self.image_size % self.feature_stride:
-            raise ConfigError(f"image_size {self.image_size} must be a multiple of feature_stride {self.feature_stride}")
+            raise ConfigError(
+                f"image_size {self.image_size} must be a multiple of feature_stride {self.feature_stride}"
+            )
 
     def betas(self) -> tuple[float, float]:
         """(beta_start, beta_end) of the linear schedules, derived from the step count when unset."""
@@ -135,21 +137,54 @@ PRESETS: dict[str, dict[str, Any]] = {
     # tiny: issue 14's fit on 10 ALOHA demos (benchmarks/RESULTS.md) needed the clean-sample loss,
     # positions in the scene tokens' values, the workspace crop and rotary frequencies x10
     "tiny": dict(
-        n_cameras=1, image_size=32, embedding_dim=48, num_heads=4, num_layers=2, feature_stride=4,
-        fps_ratio=0.5, diffusion_steps=20, attn_dropout=0.0, loss_target="sample",
-        scene_position_embedding=True, crop_to_workspace=True, rotary_scale=10.0,
+        n_cameras=1,
+        image_size=32,
+        embedding_dim=48,
+        num_heads=4,
+        num_layers=2,
+        feature_stride=4,
+        fps_ratio=0.5,
+        diffusion_steps=20,
+        attn_dropout=0.0,
+        loss_target="sample",
+        scene_position_embedding=True,
+        crop_to_workspace=True,
+        rotary_scale=10.0,
     ),
     "rlbench": dict(
-        n_cameras=1, image_size=256, embedding_dim=120, num_heads=6, num_layers=4, fps_ratio=0.2,
-        diffusion_steps=100, mode="keypose", horizon=1,
+        n_cameras=1,
+        image_size=256,
+        embedding_dim=120,
+        num_heads=6,
+        num_layers=4,
+        fps_ratio=0.2,
+        diffusion_steps=100,
+        mode="keypose",
+        horizon=1,
     ),
     "calvin": dict(
-        n_cameras=2, image_size=200, embedding_dim=192, num_heads=8, num_layers=4, fps_ratio=0.33,
-        diffusion_steps=25, mode="trajectory", horizon=20, lang_dim=384,
+        n_cameras=2,
+        image_size=200,
+        embedding_dim=192,
+        num_heads=8,
+        num_layers=4,
+        fps_ratio=0.33,
+        diffusion_steps=25,
+        mode="trajectory",
+        horizon=20,
+        lang_dim=384,
     ),
     "aloha": dict(
-        n_cameras=2, image_size=256, n_arms=2, embedding_dim=120, num_heads=6, num_layers=4,
-        fps_ratio=0.2, diffusion_steps=100, mode="keypose", horizon=1,
+        n_cameras=2,
+        image_size=256,
+        n_arms=2,
+        embedding_dim=120,
+        num_heads=6,
+        num_layers=4,
+        fps_ratio=0.2,
+        diffusion_steps=100,
+        mode="keypose",
+        horizon=1,
     ),
 }
 

@@ -139,15 +139,27 @@ def _tiny() -> LatentModelConfig:
     did not (worse than copying the last frame after 1500 steps).
     """
     return LatentModelConfig(
-        image_size=(64, 64), window=2,
-        vae=VAEConfig(block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4,
-                      norm_num_groups=8, kl_weight=1e-4),
+        image_size=(64, 64),
+        window=2,
+        vae=VAEConfig(
+            block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4, norm_num_groups=8, kl_weight=1e-4
+        ),
         encoder=EncoderConfig(patch_size=8, hidden=128, depth=2, heads=4, mlp_ratio=2.0),
         codebook=CodebookConfig(replace_schedule=((200, 10), (1000, 50), (3000, 200))),
-        diffusion=DiffusionConfig(hidden=128, depth=3, heads=4, mlp_ratio=2.0, latent_patch=4,
-                                  train_timesteps=100, inference_steps=2, sampler="ddim",
-                                  beta_schedule="squaredcos_cap_v2", residual=True,
-                                  prediction="sample", timestep_power=3.0),
+        diffusion=DiffusionConfig(
+            hidden=128,
+            depth=3,
+            heads=4,
+            mlp_ratio=2.0,
+            latent_patch=4,
+            train_timesteps=100,
+            inference_steps=2,
+            sampler="ddim",
+            beta_schedule="squaredcos_cap_v2",
+            residual=True,
+            prediction="sample",
+            timestep_power=3.0,
+        ),
         text=TextConfig(dim=64, depth=1, heads=4, max_len=24),
     )
 
@@ -164,8 +176,9 @@ def _calvin() -> LatentModelConfig:
     denoisers cut it into 2x2 patches), so frames are resized to 192x192: the nearest size below
     that keeps the paper's patch 16 and an even 24x24 latent grid.
     """
-    return LatentModelConfig(image_size=(192, 192), window=4, cameras=("static",),
-                             text=TextConfig(kind="auto", stored_dim=384))
+    return LatentModelConfig(
+        image_size=(192, 192), window=4, cameras=("static",), text=TextConfig(kind="auto", stored_dim=384)
+    )
 
 
 def _aloha() -> LatentModelConfig:
@@ -205,12 +218,16 @@ def check_latent_config(cfg: LatentModelConfig) -> None:
     if h % f or w % f:
         raise ConfigError(f"model.image_size {h}x{w} is not a multiple of the VAE's downsampling {f}")
     if (h // f) % lp or (w // f) % lp:
-        raise ConfigError(f"the {h // f}x{w // f} latent grid of model.image_size {h}x{w} is not a multiple of "
-                          f"model.diffusion.latent_patch {lp}")
+        raise ConfigError(
+            f"the {h // f}x{w // f} latent grid of model.image_size {h}x{w} is not a multiple of "
+            f"model.diffusion.latent_patch {lp}"
+        )
     if cfg.encoder.hidden % cfg.encoder.heads:
         raise ConfigError(f"model.encoder.hidden {cfg.encoder.hidden} is not divisible by heads {cfg.encoder.heads}")
     if cfg.diffusion.hidden % cfg.diffusion.heads:
-        raise ConfigError(f"model.diffusion.hidden {cfg.diffusion.hidden} is not divisible by heads {cfg.diffusion.heads}")
+        raise ConfigError(
+            f"model.diffusion.hidden {cfg.diffusion.hidden} is not divisible by heads {cfg.diffusion.heads}"
+        )
     if cfg.window < 1:
         raise ConfigError(f"model.window must be >= 1, got {cfg.window}")
 

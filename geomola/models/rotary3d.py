@@ -62,9 +62,7 @@ class MultiHeadAttention(nn.Module):
     def __init__(self, dim: int, num_heads: int, dropout: float = 0.0, kv_dim: int | None = None):
         super().__init__()
         if dim % num_heads != 0 or (dim // num_heads) % 2 != 0:
-            raise ValueError(
-                f"MultiHeadAttention: dim {dim} must split into {num_heads} heads of even size"
-            )
+            raise ValueError(f"MultiHeadAttention: dim {dim} must split into {num_heads} heads of even size")
         self.dim, self.num_heads, self.dropout = dim, num_heads, float(dropout)
         kv_dim = dim if kv_dim is None else kv_dim
         self.q_proj = nn.Linear(dim, dim)

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import re
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 import torch.nn as nn
@@ -48,7 +48,7 @@ class WordTokenizer:
         self.index = {w: i for i, w in enumerate(self.words)}
 
     @classmethod
-    def from_texts(cls, texts: Sequence[str]) -> "WordTokenizer":
+    def from_texts(cls, texts: Sequence[str]) -> WordTokenizer:
         """Vocabulary of every word in texts, sorted (deterministic across runs and ranks)."""
         return cls(sorted({w for t in texts for w in split_words(t)}))
 
@@ -79,8 +79,7 @@ class BuiltinTextEncoder(nn.Module):
         self.embed = nn.Embedding(len(tokenizer), dim, padding_idx=0)
         self.pos = nn.Parameter(torch.zeros(max_len, dim))
         nn.init.normal_(self.pos, std=0.02)
-        layer = nn.TransformerEncoderLayer(dim, heads, dim * 2, dropout=0.0, batch_first=True,
-                                           norm_first=True)
+        layer = nn.TransformerEncoderLayer(dim, heads, dim * 2, dropout=0.0, batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
 
     def forward(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -115,8 +114,9 @@ class CLIPTextEncoder(nn.Module):
         try:
             from transformers import CLIPTextModel, CLIPTokenizer
         except ImportError as exc:
-            raise ConfigError("text encoder 'clip' needs the `transformers` package "
-                              "(pip install transformers), or use --text builtin") from exc
+            raise ConfigError(
+                "text encoder 'clip' needs the `transformers` package (pip install transformers), or use --text builtin"
+            ) from exc
         folder = Path(path)
         if not folder.is_dir():
             raise InputError(folder, "CLIP text model folder does not exist")
@@ -129,7 +129,7 @@ class CLIPTextEncoder(nn.Module):
         self.max_len = max_len
         self.proj = nn.Linear(self.model.config.hidden_size, dim)
 
-    def train(self, mode: bool = True) -> "CLIPTextEncoder":
+    def train(self, mode: bool = True) -> CLIPTextEncoder:
         """Keep the CLIP model in eval mode; only the projection trains."""
         super().train(mode)
         self.model.eval()
@@ -137,12 +137,10 @@ class CLIPTextEncoder(nn.Module):
 
     def forward(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected CLIP token features (B, L, dim) and padding mask."""
-        enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=self.max_len,
-                             return_tensors="pt")
+        enc = self.tokenizer(list(texts), padding=True, truncation=True, max_length=self.max_len, return_tensors="pt")
         dev = self.proj.weight.device
         with torch.no_grad():
-            h = self.model(input_ids=enc.input_ids.to(dev),
-                           attention_mask=enc.attention_mask.to(dev)).last_hidden_state
+            h = self.model(input_ids=enc.input_ids.to(dev), attention_mask=enc.attention_mask.to(dev)).last_hidden_state
         return self.proj(h), enc.attention_mask.to(dev) == 0
 
 

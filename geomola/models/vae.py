@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import copy
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 import torch
 import torch.nn as nn
@@ -113,8 +113,13 @@ class KLAutoencoder(nn.Module):
             x = x * valid.to(x.dtype)
         return self.vae.encode(x).latent_dist
 
-    def encode(self, x: torch.Tensor, valid: torch.Tensor | None = None, sample: bool = False,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def encode(
+        self,
+        x: torch.Tensor,
+        valid: torch.Tensor | None = None,
+        sample: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Standardised latents (B, C, h, w): posterior mode (or a sample), shifted and scaled."""
         post = self.posterior(x, valid)
         z = post.sample(generator) if sample else post.mode()
@@ -144,8 +149,9 @@ class KLAutoencoder(nn.Module):
         x = self.decode(z.reshape(-1, *z.shape[-3:]))
         return x.reshape(*lead, *x.shape[-3:])
 
-    def reconstruction_loss(self, x: torch.Tensor, valid: torch.Tensor | None = None,
-                            generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    def reconstruction_loss(
+        self, x: torch.Tensor, valid: torch.Tensor | None = None, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, dict]:
         """Masked L1/MSE over valid pixels + kl_weight * KL per latent element; (loss, metrics)."""
         post = self.posterior(x, valid)
         recon = self._decode_raw(post.sample(generator))
@@ -180,11 +186,16 @@ def build_vae(cfg: VAEConfig, sample_size: int = 64) -> KLAutoencoder:
 
     n = len(cfg.block_out_channels)
     vae = AutoencoderKL(
-        in_channels=3, out_channels=3,
-        down_block_types=("DownEncoderBlock2D",) * n, up_block_types=("UpDecoderBlock2D",) * n,
-        block_out_channels=tuple(cfg.block_out_channels), layers_per_block=cfg.layers_per_block,
-        latent_channels=cfg.latent_channels, norm_num_groups=cfg.norm_num_groups,
-        sample_size=sample_size, mid_block_add_attention=cfg.mid_block_attention,
+        in_channels=3,
+        out_channels=3,
+        down_block_types=("DownEncoderBlock2D",) * n,
+        up_block_types=("UpDecoderBlock2D",) * n,
+        block_out_channels=tuple(cfg.block_out_channels),
+        layers_per_block=cfg.layers_per_block,
+        latent_channels=cfg.latent_channels,
+        norm_num_groups=cfg.norm_num_groups,
+        sample_size=sample_size,
+        mid_block_add_attention=cfg.mid_block_attention,
     )
     return KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight)
 
@@ -208,8 +219,10 @@ def load_diffusers_vae(path: str | Path, cfg: VAEConfig | None = None) -> KLAuto
         raise InputError(folder / "config.json", f"unreadable VAE config: {exc}") from exc
     name = meta.get("_class_name", "AutoencoderKL")
     if name not in ("AutoencoderKL", "AutoencoderKLTemporalDecoder"):
-        raise InputError(folder / "config.json", f"unsupported VAE class {name!r} "
-                         "(expected AutoencoderKL or AutoencoderKLTemporalDecoder)")
+        raise InputError(
+            folder / "config.json",
+            f"unsupported VAE class {name!r} (expected AutoencoderKL or AutoencoderKLTemporalDecoder)",
+        )
     try:
         vae = getattr(diffusers, name).from_pretrained(folder, local_files_only=True, low_cpu_mem_usage=False)
     except (OSError, ValueError, RuntimeError) as exc:
@@ -243,7 +256,9 @@ def init_pointmap_vae_from_rgb(rgb_vae: KLAutoencoder) -> KLAutoencoder:
 
 
 @torch.no_grad()
-def calibrate_latent_stats(model: KLAutoencoder, batches: Iterable[tuple[torch.Tensor, torch.Tensor | None]]) -> tuple[float, float]:
+def calibrate_latent_stats(
+    model: KLAutoencoder, batches: Iterable[tuple[torch.Tensor, torch.Tensor | None]]
+) -> tuple[float, float]:
     """Set shift = mean and scale = 1/std of the raw latents (posterior mode) over `batches`."""
     total, s1, s2 = 0, 0.0, 0.0
     for x, valid in batches:
@@ -265,16 +280,25 @@ def pointmap_error_mm(pred_m: torch.Tensor, target_m: torch.Tensor, valid: torch
     """Euclidean error in mm over valid pixels: median, p90, mean, and per-pixel L1 (mean |d|)."""
     valid = valid.reshape(pred_m.shape[:-1]).bool() & torch.isfinite(target_m).all(-1)
     if not bool(valid.any()):
-        return {"median_mm": float("nan"), "p90_mm": float("nan"), "mean_mm": float("nan"),
-                "l1_mm": float("nan")}
+        return {"median_mm": float("nan"), "p90_mm": float("nan"), "mean_mm": float("nan"), "l1_mm": float("nan")}
     d = (pred_m.float() - target_m.float())[valid] * 1000.0
     e = d.norm(dim=-1)
-    return {"median_mm": float(e.median()), "p90_mm": float(torch.quantile(e, 0.9)),
-            "mean_mm": float(e.mean()), "l1_mm": float(d.abs().mean())}
+    return {
+        "median_mm": float(e.median()),
+        "p90_mm": float(torch.quantile(e, 0.9)),
+        "mean_mm": float(e.mean()),
+        "l1_mm": float(d.abs().mean()),
+    }
 
 
-def chamfer_mm(pred_m: torch.Tensor, pred_valid: torch.Tensor, target_m: torch.Tensor,
-               target_valid: torch.Tensor, max_points: int = 4096, seed: int = 0) -> float:
+def chamfer_mm(
+    pred_m: torch.Tensor,
+    pred_valid: torch.Tensor,
+    target_m: torch.Tensor,
+    target_valid: torch.Tensor,
+    max_points: int = 4096,
+    seed: int = 0,
+) -> float:
     """Symmetric Chamfer distance in mm ((mean nn-dist a->b + b->a) / 2) of two (H, W, 3) pointmaps.
 
     Above max_points pixels, one random pixel subset is drawn for both maps, so two equal maps
@@ -302,8 +326,19 @@ def psnr(pred01: torch.Tensor, target01: torch.Tensor) -> float:
 
 
 __all__ = [
-    "PointmapNormalizer", "KLAutoencoder", "build_vae", "load_diffusers_vae", "save_vae",
-    "init_pointmap_vae_from_rgb", "calibrate_latent_stats", "rgb_to_input", "input_to_rgb",
-    "pointmap_to_input", "input_to_pointmap", "masked_mean", "pointmap_error_mm", "chamfer_mm",
+    "PointmapNormalizer",
+    "KLAutoencoder",
+    "build_vae",
+    "load_diffusers_vae",
+    "save_vae",
+    "init_pointmap_vae_from_rgb",
+    "calibrate_latent_stats",
+    "rgb_to_input",
+    "input_to_rgb",
+    "pointmap_to_input",
+    "input_to_pointmap",
+    "masked_mean",
+    "pointmap_error_mm",
+    "chamfer_mm",
     "psnr",
 ]

@@ -70,11 +70,16 @@ def _read_cache(path: Path, ds: Dataset, run: LoadedRun) -> np.ndarray | None:
 
 def _write_cache(path: Path, codes: np.ndarray, ds: Dataset, run: LoadedRun) -> None:
     """Write the assignments atomically, with what they were computed from."""
-    meta = {"dataset": str(Path(ds.path).resolve()), "manifest_sha256": manifest_sha256(ds), "step": run.step,
-            "num_codes": run.num_codes, "positions": run.positions}
+    meta = {
+        "dataset": str(Path(ds.path).resolve()),
+        "manifest_sha256": manifest_sha256(ds),
+        "step": run.step,
+        "num_codes": run.num_codes,
+        "positions": run.positions,
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.npz")
-    dtype = np.int16 if run.num_codes < 2 ** 15 else np.int32
+    dtype = np.int16 if run.num_codes < 2**15 else np.int32
     np.savez(tmp, codes=codes.astype(dtype), meta=np.array(json.dumps(meta)))
     tmp.replace(path)
 
@@ -99,14 +104,23 @@ def current_frame_batch(batch: dict, window: int, instructions: Sequence[str]) -
     return out
 
 
-def encode_frames(run: LoadedRun, ds: Dataset, episodes: Sequence[int], batch_size: int = 32, num_workers: int = 0,
-                  show_progress: bool = True, on_batch: Callable[[int], None] | None = None) -> dict[int, np.ndarray]:
+def encode_frames(
+    run: LoadedRun,
+    ds: Dataset,
+    episodes: Sequence[int],
+    batch_size: int = 32,
+    num_workers: int = 0,
+    show_progress: bool = True,
+    on_batch: Callable[[int], None] | None = None,
+) -> dict[int, np.ndarray]:
     """Hard codes (length, n_s) of every frame of `episodes`, encoded in batches with a progress bar."""
     cfg = run.cfg
-    windows = FrameWindowDataset(ds, episodes=list(episodes), window=1, cameras=list(cfg.cameras),
-                                 image_size=tuple(cfg.image_size))
-    loader = DataLoader(windows, batch_size=batch_size, shuffle=False, num_workers=num_workers,
-                        collate_fn=collate_windows)
+    windows = FrameWindowDataset(
+        ds, episodes=list(episodes), window=1, cameras=list(cfg.cameras), image_size=tuple(cfg.image_size)
+    )
+    loader = DataLoader(
+        windows, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_windows
+    )
     first = {e: first_instruction(ds, e) for e in episodes}
     out = {e: np.full((ds.episodes[e].length, run.positions), -1, np.int64) for e in episodes}
     with Progress(len(windows), "encoding frames", enabled=show_progress) as bar:
@@ -123,8 +137,14 @@ def encode_frames(run: LoadedRun, ds: Dataset, episodes: Sequence[int], batch_si
     return out
 
 
-def assignments(run: LoadedRun, ds: Dataset, episodes: Sequence[int], batch_size: int = 32, num_workers: int = 0,
-                show_progress: bool = True) -> tuple[dict[int, np.ndarray], Path, int]:
+def assignments(
+    run: LoadedRun,
+    ds: Dataset,
+    episodes: Sequence[int],
+    batch_size: int = 32,
+    num_workers: int = 0,
+    show_progress: bool = True,
+) -> tuple[dict[int, np.ndarray], Path, int]:
     """Codes of every frame of `episodes`: read from the run's cache, encoding (and caching) what is missing.
 
     Returns per-episode codes, the cache file and the number of frames encoded now (0: all from cache).
@@ -134,12 +154,12 @@ def assignments(run: LoadedRun, ds: Dataset, episodes: Sequence[int], batch_size
     flat = _read_cache(path, ds, run)
     if flat is None:
         flat = np.full((int(offsets[-1]), run.positions), -1, np.int64)
-    missing = [e for e in episodes if (flat[offsets[e]:offsets[e + 1]] < 0).any()]
+    missing = [e for e in episodes if (flat[offsets[e] : offsets[e + 1]] < 0).any()]
     encoded = 0
     if missing:
         new = encode_frames(run, ds, missing, batch_size, num_workers, show_progress)
         for e, codes in new.items():
-            flat[offsets[e]:offsets[e + 1]] = codes
+            flat[offsets[e] : offsets[e + 1]] = codes
             encoded += len(codes)
         _write_cache(path, flat, ds, run)
-    return {e: flat[offsets[e]:offsets[e + 1]] for e in episodes}, path, encoded
+    return {e: flat[offsets[e] : offsets[e + 1]] for e in episodes}, path, encoded

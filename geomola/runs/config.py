@@ -291,8 +291,14 @@ def load_run_config(run_dir: str | Path) -> RunConfig:
     return load_config(None, path)
 
 
-def command_config(kind: str, preset: str, config_file: str | Path | None, overrides: Mapping[str, Any],
-                   run_dir: str | Path, resume: bool) -> RunConfig:
+def command_config(
+    kind: str,
+    preset: str,
+    config_file: str | Path | None,
+    overrides: Mapping[str, Any],
+    run_dir: str | Path,
+    resume: bool,
+) -> RunConfig:
     """The config a training command starts from: with `resume` and a saved `RUN/config.yaml`, that
     config (plus `overrides`); else preset `kind/preset`, then `config_file`, then `overrides`."""
     saved = Path(run_dir) / CONFIG_NAME

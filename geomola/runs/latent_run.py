@@ -14,8 +14,15 @@ from geomola.errors import InputError
 from geomola.models.latent_model import LatentModel
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.vae import KLAutoencoder, load_diffusers_vae
-from geomola.runs.checkpoint import (CKPT_DIR, FORMAT_VERSION, LATEST_NAME, STATE_NAME, WEIGHTS_NAME, load_checkpoint,
-                                     resolve_checkpoint)
+from geomola.runs.checkpoint import (
+    CKPT_DIR,
+    FORMAT_VERSION,
+    LATEST_NAME,
+    STATE_NAME,
+    WEIGHTS_NAME,
+    load_checkpoint,
+    resolve_checkpoint,
+)
 from geomola.runs.config import load_run_config
 from geomola.runs.layout import CONFIG_NAME, LATENT_DIR, POLICY_LATENT_DIR, VAE_DIR, resolve_saved_path
 from geomola.runs.pretrain_config import PretrainConfig
@@ -109,8 +116,14 @@ def load_run(run_dir: str | Path, device: str | torch.device | None = None) -> L
         raise InputError(ckpt, "checkpoint folder name is not step-N")
     model = load_latent_model(run_dir, device=str(dev))
     model.requires_grad_(False)
-    return LoadedRun(path=run_dir, step=int(match.group(1)), model=model, val_episodes=float(cfg.data.val_episodes),
-                     val_seed=int(cfg.data.val_seed), stride=int(cfg.options.stride))
+    return LoadedRun(
+        path=run_dir,
+        step=int(match.group(1)),
+        model=model,
+        val_episodes=float(cfg.data.val_episodes),
+        val_seed=int(cfg.data.val_seed),
+        stride=int(cfg.options.stride),
+    )
 
 
 def copy_latent_run(run: LoadedRun, dest: str | Path) -> Path:

@@ -18,7 +18,9 @@ class PolicyOptions(Section):
     latents: str | None = Field(None, description="pretraining run folder (motion latents); None with model.no_latents")
     augment: bool = Field(True, description="random rescale-and-crop of RGB and pointmap together")
     scale_range: tuple[float, float] = (0.75, 1.25)
-    dense_stride: int = Field(0, ge=0, description="also observe every N-th frame between keyposes (0: keyframes only, as 3D Diffuser Actor)")
+    dense_stride: int = Field(
+        0, ge=0, description="also observe every N-th frame between keyposes (0: keyframes only, as 3D Diffuser Actor)"
+    )
     eval_sampler: str = Field("ddim", description="default sampler of `geomola evaluate`: ddpm or ddim")
     eval_steps: int | None = Field(10, description="default sampling steps of `geomola evaluate` (None: all)")
 

@@ -18,17 +18,25 @@ from geomola.runs.pretrain_config import PRETRAIN_KIND, PretrainConfig, Pretrain
 
 _COMMON: dict[str, dict[str, Any]] = {
     # Tab. hyper_param: batch 240, lr 1e-4, wd 5e-4, Adam (RLBench); batch 5400, lr 3e-4, wd 5e-3 (CALVIN).
-    "rlbench": {"optim": {"name": "adam", "lr": 1e-4, "weight_decay": 5e-4},
-                "train": {"batch_size": 240, "epochs": 16000, "ckpt_every": 5000, "log_every": 100}},
-    "calvin": {"optim": {"name": "adam", "lr": 3e-4, "weight_decay": 5e-3},
-               "train": {"batch_size": 5400, "epochs": 90, "ckpt_every": 2000, "log_every": 50}},
+    "rlbench": {
+        "optim": {"name": "adam", "lr": 1e-4, "weight_decay": 5e-4},
+        "train": {"batch_size": 240, "epochs": 16000, "ckpt_every": 5000, "log_every": 100},
+    },
+    "calvin": {
+        "optim": {"name": "adam", "lr": 3e-4, "weight_decay": 5e-3},
+        "train": {"batch_size": 5400, "epochs": 90, "ckpt_every": 2000, "log_every": 50},
+    },
     # not in the paper's table: our choice for the 2-arm ALOHA tasks
-    "aloha": {"optim": {"name": "adamw", "lr": 1e-4, "weight_decay": 1e-4},
-              "train": {"batch_size": 64, "steps": 100_000, "ckpt_every": 5000, "log_every": 100}},
+    "aloha": {
+        "optim": {"name": "adamw", "lr": 1e-4, "weight_decay": 1e-4},
+        "train": {"batch_size": 64, "steps": 100_000, "ckpt_every": 5000, "log_every": 100},
+    },
     # toy scale for CPUs, CI and `geomola demo`
-    "tiny": {"optim": {"name": "adam", "lr": 1e-3, "weight_decay": 0.0},
-             "train": {"batch_size": 4, "steps": 20, "ckpt_every": 10, "log_every": 5, "keep_last": 2},
-             "data": {"val_episodes": 1}},
+    "tiny": {
+        "optim": {"name": "adam", "lr": 1e-3, "weight_decay": 0.0},
+        "train": {"batch_size": 4, "steps": 20, "ckpt_every": 10, "log_every": 5, "keep_last": 2},
+        "data": {"val_episodes": 1},
+    },
 }
 
 
@@ -45,16 +53,19 @@ def common_sections(name: str) -> dict[str, Any]:
 
 
 _VAE_TRAIN = {  # VAE stage loop settings per preset (the paper fine-tunes "for a few epochs")
-    "tiny": dict(optim=dict(lr=2e-3, schedule="cosine", warmup_steps=50),
-                 train=dict(batch_size=8, steps=1500, log_every=50, ckpt_every=1500, keep_last=1)),
+    "tiny": dict(
+        optim=dict(lr=2e-3, schedule="cosine", warmup_steps=50),
+        train=dict(batch_size=8, steps=1500, log_every=50, ckpt_every=1500, keep_last=1),
+    ),
     "rlbench": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
     "calvin": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
     "aloha": dict(optim=dict(lr=1e-4), train=dict(batch_size=32, steps=20000, log_every=100, ckpt_every=2000)),
 }
 _LATENT_TRAIN = {  # stage latents loop overrides of the shared per-benchmark settings
-    "tiny": dict(optim=dict(lr=1e-3, schedule="cosine", warmup_steps=20),
-                 train=dict(batch_size=8, steps=2000, epochs=None, log_every=100, ckpt_every=2000, val_every=0,
-                            keep_last=1)),
+    "tiny": dict(
+        optim=dict(lr=1e-3, schedule="cosine", warmup_steps=20),
+        train=dict(batch_size=8, steps=2000, epochs=None, log_every=100, ckpt_every=2000, val_every=0, keep_last=1),
+    ),
 }
 _OPTIONS = {  # tiny: a short RGB VAE (it only seeds the pointmap VAE), 4-frame stride, cached latents
     "tiny": dict(rgb_vae_steps=200, stride=4, cache_latents=True),
@@ -70,10 +81,16 @@ def _preset_factory(name: str) -> Callable[[], PretrainConfig]:
         optim = OptimConfig(**{**common["optim"].model_dump(), **over.get("optim", {})})
         train = TrainConfig(**{**common["train"].model_dump(), **over.get("train", {})})
         vt = _VAE_TRAIN[name]
-        return PretrainConfig(kind="pretrain", optim=optim, train=train, data=common["data"],
-                              model=pretrain_presets.get_preset(name),
-                              vae_optim=OptimConfig(**vt["optim"]), vae_train=TrainConfig(**vt["train"]),
-                              options=PretrainOptions(**_OPTIONS.get(name, {})))
+        return PretrainConfig(
+            kind="pretrain",
+            optim=optim,
+            train=train,
+            data=common["data"],
+            model=pretrain_presets.get_preset(name),
+            vae_optim=OptimConfig(**vt["optim"]),
+            vae_train=TrainConfig(**vt["train"]),
+            options=PretrainOptions(**_OPTIONS.get(name, {})),
+        )
 
     return make
 

@@ -16,8 +16,12 @@ PRETRAIN_KIND = "pretrain"
 class PretrainOptions(Section):
     """Pretraining choices outside the model shapes."""
 
-    init_vae: str | None = Field(None, description="diffusers VAE folder (e.g. Stable Video Diffusion's) to start the RGB VAE from")
-    rgb_vae_steps: int | None = Field(None, ge=0, description="RGB VAE steps (default: vae_train.steps, or 0 = as loaded with init_vae)")
+    init_vae: str | None = Field(
+        None, description="diffusers VAE folder (e.g. Stable Video Diffusion's) to start the RGB VAE from"
+    )
+    rgb_vae_steps: int | None = Field(
+        None, ge=0, description="RGB VAE steps (default: vae_train.steps, or 0 = as loaded with init_vae)"
+    )
     cache_latents: bool = Field(False, description="encode every frame once with the frozen VAEs for stage latents")
     vae_run: str | None = Field(None, description="run folder whose vae/ to use in stage latents (default: this run's)")
     stride: int = Field(1, ge=1, description="frames between consecutive window frames")

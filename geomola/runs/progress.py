@@ -30,8 +30,14 @@ class Progress:
     ranks) it prints nothing.
     """
 
-    def __init__(self, total: int | None, description: str = "", enabled: bool = True,
-                 stream: TextIO | None = None, start: int = 0):
+    def __init__(
+        self,
+        total: int | None,
+        description: str = "",
+        enabled: bool = True,
+        stream: TextIO | None = None,
+        start: int = 0,
+    ):
         self.total, self.description, self.enabled = total, description, enabled
         self.stream = stream or sys.stdout
         self.tty = enabled and bool(getattr(self.stream, "isatty", lambda: False)())
@@ -47,8 +53,13 @@ class Progress:
             from rich.progress import Progress as RichProgress
 
             self._bar = RichProgress(
-                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=Console(file=self.stream),
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                TextColumn("{task.fields[info]}"),
+                console=Console(file=self.stream),
             )
             self._bar.__enter__()
             self._task = self._bar.add_task(self.description, total=self.total, completed=self.completed, info="")
@@ -75,12 +86,19 @@ class Progress:
         else:
             of = f"/{self.total}" if self.total else ""
             elapsed = time.monotonic() - self._t0
-            print(f"{self.description} {self.completed}{of} [{elapsed:.0f}s] {text}".strip(),
-                  file=self.stream, flush=True)
+            print(
+                f"{self.description} {self.completed}{of} [{elapsed:.0f}s] {text}".strip(), file=self.stream, flush=True
+            )
 
 
-def track(iterable: Iterable[T], total: int | None = None, description: str = "", enabled: bool = True,
-          log_every: int = 0, stream: TextIO | None = None) -> Iterator[T]:
+def track(
+    iterable: Iterable[T],
+    total: int | None = None,
+    description: str = "",
+    enabled: bool = True,
+    log_every: int = 0,
+    stream: TextIO | None = None,
+) -> Iterator[T]:
     """Iterate with progress: a bar on a terminal; elsewhere a plain line every `log_every` items (0: at the end)."""
     if total is None and hasattr(iterable, "__len__"):
         total = len(iterable)  # type: ignore[arg-type]

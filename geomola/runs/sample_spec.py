@@ -31,8 +31,14 @@ Sets = tuple[TorchDataset, TorchDataset | None, dict[str, Any]]
 def pretrain_spec(cfg: PretrainConfig) -> dict[str, Any]:
     """The pretrain config values that decide the exported windows (after `fill_pretrain_from_dataset`)."""
     m = cfg.latent_config()
-    return {"cameras": list(m.cameras), "image_size": list(m.image_size), "window": int(m.window),
-            "stride": int(cfg.options.stride), "val_episodes": cfg.data.val_episodes, "val_seed": cfg.data.val_seed}
+    return {
+        "cameras": list(m.cameras),
+        "image_size": list(m.image_size),
+        "window": int(m.window),
+        "stride": int(cfg.options.stride),
+        "val_episodes": cfg.data.val_episodes,
+        "val_seed": cfg.data.val_seed,
+    }
 
 
 def codebook_id(run: LoadedRun | None) -> str | None:
@@ -45,10 +51,17 @@ def codebook_id(run: LoadedRun | None) -> str | None:
 def policy_spec(cfg: PolicyRunConfig, run: LoadedRun | None) -> dict[str, Any]:
     """The policy config values (after `fill_policy_from_dataset`) and latent run that decide the exported samples."""
     m = cfg.model
-    return {"cameras": list(m.cameras or []), "image_size": int(m.image_size), "mode": m.mode,
-            "horizon": int(m.horizon), "history": int(m.history), "dense_stride": int(cfg.options.dense_stride),
-            "val_episodes": cfg.data.val_episodes,
-            "val_seed": cfg.data.val_seed, "latents": codebook_id(run)}
+    return {
+        "cameras": list(m.cameras or []),
+        "image_size": int(m.image_size),
+        "mode": m.mode,
+        "horizon": int(m.horizon),
+        "history": int(m.history),
+        "dense_stride": int(cfg.options.dense_stride),
+        "val_episodes": cfg.data.val_episodes,
+        "val_seed": cfg.data.val_seed,
+        "latents": codebook_id(run),
+    }
 
 
 def check_spec(index: Mapping[str, Any], spec: Mapping[str, Any], where: str) -> None:

@@ -53,19 +53,26 @@ def fill_pretrain_from_dataset(cfg: PretrainConfig, ds: Dataset | ExportedDatase
             raise ConfigError(f"{ds.path}: text encoder 'stored' but the dataset stores no sentence embeddings")
         text.stored_dim = int(np.asarray(lang).shape[-1])
     if text.kind == "builtin" and not text.vocab:
-        text.vocab = WordTokenizer.from_texts([s for e in ds.episodes for s in (list(e.instructions) or [e.task])]).vocab()
+        text.vocab = WordTokenizer.from_texts(
+            [s for e in ds.episodes for s in (list(e.instructions) or [e.task])]
+        ).vocab()
     m.cameras = cams
     m.bounds_lo, m.bounds_hi = tuple(float(v) for v in b.lo), tuple(float(v) for v in b.hi)
     return cfg.model_copy(update={"model": m})
 
 
-def frame_windows(ds: Dataset, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int) -> FrameWindowDataset:
+def frame_windows(
+    ds: Dataset, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int
+) -> FrameWindowDataset:
     """Frame windows of `episodes` at the model's image size, with a camera axis."""
-    return FrameWindowDataset(ds, episodes, window=window, cameras=list(m.cameras), image_size=tuple(m.image_size),
-                              stride=stride)
+    return FrameWindowDataset(
+        ds, episodes, window=window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=stride
+    )
 
 
-def pretrain_sets(cfg: PretrainConfig, ds: Dataset, split: Split | None = None) -> tuple[FrameWindowDataset, FrameWindowDataset | None]:
+def pretrain_sets(
+    cfg: PretrainConfig, ds: Dataset, split: Split | None = None
+) -> tuple[FrameWindowDataset, FrameWindowDataset | None]:
     """Stage-latents frame windows (w frames, options.stride apart) of the train and held-out episodes
     of a config filled from `ds` (`split` defaults to the run's own)."""
     m = cfg.latent_config()
@@ -102,44 +109,61 @@ def policy_cameras(cfg: PolicyRunConfig, ds: Dataset | ExportedDataset) -> list[
     return cams
 
 
-def sample_dataset(cfg: PolicyRunConfig, ds: Dataset, episodes: Sequence[int], augment: bool,
-                   keyframes_only: bool = False) -> KeyposeSampleDataset:
+def sample_dataset(
+    cfg: PolicyRunConfig, ds: Dataset, episodes: Sequence[int], augment: bool, keyframes_only: bool = False
+) -> KeyposeSampleDataset:
     """Keypose samples of `episodes` as the run's model and options describe them (keyframes_only:
     without the dense in-between observations, so that held-out figures compare across runs)."""
     m = cfg.model
     dense = 0 if keyframes_only else cfg.options.dense_stride
     return KeyposeSampleDataset(
-        ds, episodes, mode=m.mode, horizon=m.horizon, history=m.history, dense_stride=dense,
+        ds,
+        episodes,
+        mode=m.mode,
+        horizon=m.horizon,
+        history=m.history,
+        dense_stride=dense,
         cameras=policy_cameras(cfg, ds),
-        image_size=m.image_size, augment=augment, scale_range=tuple(cfg.options.scale_range),
+        image_size=m.image_size,
+        augment=augment,
+        scale_range=tuple(cfg.options.scale_range),
     )
 
 
-def latent_codes(run: LoadedRun, ds: Dataset, episodes: Sequence[int], show_progress: bool = True) -> dict[int, np.ndarray]:
+def latent_codes(
+    run: LoadedRun, ds: Dataset, episodes: Sequence[int], show_progress: bool = True
+) -> dict[int, np.ndarray]:
     """Hard codes (length, n_s) of every frame of `episodes`, cached in the pretraining run folder."""
     codes, _, _ = assignments(run, ds, list(episodes), show_progress=show_progress)
     return codes
 
 
-def fill_policy_from_dataset(cfg: PolicyRunConfig, ds: Dataset | ExportedDataset, run: LoadedRun | None) -> PolicyRunConfig:
+def fill_policy_from_dataset(
+    cfg: PolicyRunConfig, ds: Dataset | ExportedDataset, run: LoadedRun | None
+) -> PolicyRunConfig:
     """Model fields that come from the data (cameras, arms, bounds, sentence embeddings) and the latent run."""
     cams = policy_cameras(cfg, ds)
     b = ds.statistics.workspace_bounds
     lang = ds.episode(0).lang_embedding
     changes: dict[str, Any] = dict(
-        n_cameras=len(cams), cameras=cams, n_arms=int(ds.manifest.n_arms),
-        workspace_lo=[float(v) for v in b.lo], workspace_hi=[float(v) for v in b.hi],
+        n_cameras=len(cams),
+        cameras=cams,
+        n_arms=int(ds.manifest.n_arms),
+        workspace_lo=[float(v) for v in b.lo],
+        workspace_hi=[float(v) for v in b.hi],
         lang_dim=int(np.asarray(lang).shape[-1]) if (lang is not None and cfg.model.lang_dim) else 0,
     )
     if run is not None:
         codebook = run.model.nsvq.codebook
-        changes.update(n_latents=int(run.positions), latent_dim=int(codebook.shape[1]),
-                       codebook_size=int(codebook.shape[0]))
+        changes.update(
+            n_latents=int(run.positions), latent_dim=int(codebook.shape[1]), codebook_size=int(codebook.shape[0])
+        )
     return cfg.model_copy(update={"model": cfg.model.replace(**changes)})
 
 
-def policy_sets(cfg: PolicyRunConfig, ds: Dataset, run: LoadedRun | None, augment: bool,
-                split: Split | None = None) -> tuple[TorchDataset, TorchDataset | None]:
+def policy_sets(
+    cfg: PolicyRunConfig, ds: Dataset, run: LoadedRun | None, augment: bool, split: Split | None = None
+) -> tuple[TorchDataset, TorchDataset | None]:
     """Keypose samples of the train and held-out episodes of a config filled from `ds` (the held-out
     ones keyframes-only and never augmented), with their motion-latent codes when `run` is given."""
     train_eps, val_eps = split if split is not None else run_split(cfg, len(ds))

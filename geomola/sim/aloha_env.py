@@ -26,8 +26,8 @@ from __future__ import annotations
 import atexit
 import os
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -104,9 +104,7 @@ _DROP_Z = 0.05
 def require_sim() -> None:
     """Raise a clear error when the `sim` extra (mujoco, gym-aloha) is not installed."""
     if _IMPORT_ERROR is not None:
-        raise ConfigError(
-            f"ALOHA simulation needs the `sim` extra (pip install 'geomola[sim]'): {_IMPORT_ERROR}"
-        )
+        raise ConfigError(f"ALOHA simulation needs the `sim` extra (pip install 'geomola[sim]'): {_IMPORT_ERROR}")
 
 
 def task_spec(task: str) -> TaskSpec:
@@ -191,9 +189,7 @@ class AlohaSimEnv:
         # Weld relative pose: gripper_link expressed in the mocap frame (eq_data[3:6], [6:10] wxyz).
         self._weld_rel = []
         for a in ARMS:
-            eq = next(
-                i for i in range(m.neq) if m.eq_obj2id[i] == m.body(f"vx300s_{a}/gripper_link").id
-            )
+            eq = next(i for i in range(m.neq) if m.eq_obj2id[i] == m.body(f"vx300s_{a}/gripper_link").id)
             rel_p = m.eq_data[eq, 3:6].copy()
             rel_q = quat_wxyz_to_xyzw(m.eq_data[eq, 6:10].copy())
             self._weld_rel.append(pose_inverse(rel_p, rel_q))  # tool (mocap) frame in gripper_link
@@ -317,7 +313,10 @@ class AlohaSimEnv:
         """Whether the camera's pose is the same in every frame (fixed in the world, aiming at a static body)."""
         m, c = self.model, self._cam_id
         on_world = m.body_weldid[m.cam_bodyid[c]] == 0
-        targeting = m.cam_mode[c] in (mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY, mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODYCOM)
+        targeting = m.cam_mode[c] in (
+            mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY,
+            mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODYCOM,
+        )
         return bool(on_world and (not targeting or m.body_weldid[m.cam_targetbodyid[c]] == 0))
 
     def geom_half_size(self, geom: str) -> np.ndarray:
@@ -336,7 +335,7 @@ class AlohaSimEnv:
         except Exception:  # interpreter shutdown: GL may already be gone
             pass
 
-    def __enter__(self) -> "AlohaSimEnv":
+    def __enter__(self) -> AlohaSimEnv:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -351,7 +350,7 @@ class OffscreenCamera:
     a real surface sample rather than a resolve across an edge.
     """
 
-    def __init__(self, model: "mujoco.MjModel", cam_id: int, height: int, width: int) -> None:
+    def __init__(self, model: mujoco.MjModel, cam_id: int, height: int, width: int) -> None:
         model.vis.quality.offsamples = 0
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
@@ -377,7 +376,7 @@ class OffscreenCamera:
         ref = weakref.ref(self)
         atexit.register(lambda: (c := ref()) is not None and c.close())
 
-    def render(self, data: "mujoco.MjData") -> tuple[np.ndarray, np.ndarray]:
+    def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """RGB (H, W, 3) uint8 and depth (H, W) float32 metres along the optical axis, 0 = nothing hit."""
         self._gl.make_current()
         mujoco.mjv_updateScene(

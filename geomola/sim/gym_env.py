@@ -46,8 +46,15 @@ class AlohaGymEnv(gymnasium.Env):
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 50}
 
-    def __init__(self, task: str = "transfer-cube", camera: str = "top", height: int = 240, width: int = 320,
-                 render_mode: str | None = None, instruction: str | None = None):
+    def __init__(
+        self,
+        task: str = "transfer-cube",
+        camera: str = "top",
+        height: int = 240,
+        width: int = 320,
+        render_mode: str | None = None,
+        instruction: str | None = None,
+    ):
         self.spec_task = task_spec(task)
         self.render_mode = render_mode
         self.instruction = instruction or self.spec_task.instruction
@@ -55,16 +62,21 @@ class AlohaGymEnv(gymnasium.Env):
         self.camera = camera
         self._rays = RayCache()
         img = (height, width, 3)
-        per_cam = lambda space: spaces.Dict({camera: space})
+
+        def per_cam(space: spaces.Space) -> spaces.Dict:
+            return spaces.Dict({camera: space})
+
         inf = np.float32(np.inf)
-        self.observation_space = spaces.Dict({
-            "rgb": per_cam(spaces.Box(0, 255, img, np.uint8)),
-            "pointmap": per_cam(PointmapBox(-inf, inf, img, np.float32)),
-            "intrinsics": per_cam(spaces.Box(-inf, inf, (3, 3), np.float32)),
-            "extrinsics": per_cam(spaces.Box(-inf, inf, (4, 4), np.float32)),
-            "ee_state": spaces.Box(-inf, inf, (2, 8), np.float32),
-            "joints": spaces.Box(-inf, inf, (14,), np.float32),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "rgb": per_cam(spaces.Box(0, 255, img, np.uint8)),
+                "pointmap": per_cam(PointmapBox(-inf, inf, img, np.float32)),
+                "intrinsics": per_cam(spaces.Box(-inf, inf, (3, 3), np.float32)),
+                "extrinsics": per_cam(spaces.Box(-inf, inf, (4, 4), np.float32)),
+                "ee_state": spaces.Box(-inf, inf, (2, 8), np.float32),
+                "joints": spaces.Box(-inf, inf, (14,), np.float32),
+            }
+        )
         self.action_space = spaces.Box(np.tile(ACTION_LOW, (2, 1)), np.tile(ACTION_HIGH, (2, 1)), (2, 8), np.float32)
 
     def _observation(self) -> dict[str, Any]:
@@ -72,8 +84,12 @@ class AlohaGymEnv(gymnasium.Env):
         return {k: full[k] for k in self.observation_space.spaces}
 
     def _info(self, reward: int) -> dict[str, Any]:
-        return {"instruction": self.instruction, "stage": int(reward), "is_success": reward >= SUCCESS_REWARD,
-                "step": int(self.sim.steps)}
+        return {
+            "instruction": self.instruction,
+            "stage": int(reward),
+            "is_success": reward >= SUCCESS_REWARD,
+            "step": int(self.sim.steps),
+        }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Objects at the poses of `seed` (the recorder's and rollout's seeding); a drawn seed when None."""
@@ -99,8 +115,12 @@ def register_envs() -> None:
     """Register the geomola/* ids with gymnasium (idempotent)."""
     for env_id, task in ENV_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=f"{__name__}:AlohaGymEnv", kwargs={"task": task},
-                               max_episode_steps=DEFAULT_MAX_STEPS)
+            gymnasium.register(
+                id=env_id,
+                entry_point=f"{__name__}:AlohaGymEnv",
+                kwargs={"task": task},
+                max_episode_steps=DEFAULT_MAX_STEPS,
+            )
 
 
 register_envs()

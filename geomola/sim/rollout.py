@@ -36,9 +36,9 @@ import numpy as np
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache
 from geomola.geometry.rotations import quat_angle_xyzw, quat_normalize, quat_slerp_xyzw
+from geomola.pipelines.aloha import GRIPPER_OPEN_COMMAND
 from geomola.sim.aloha_env import AlohaSimEnv, task_spec
 from geomola.sim.stages import STAGES, SUCCESS_REWARD, stage_counts, success_rate, wilson_interval
-from geomola.pipelines.aloha import GRIPPER_OPEN_COMMAND
 
 DEFAULT_SEED = 100_000  # far from the recorder's seeds 0, 1, ... so rollouts see unseen object poses
 DEFAULT_MAX_STEPS = 600  # 12 s of 50 Hz control; the scripted demos take 400 steps
@@ -152,8 +152,11 @@ def as_targets(prediction: Any, n_arms: int = 2) -> np.ndarray:
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1:] != (n_arms, 8):
-        raise InputError(None, f"policy output of shape {arr.shape}: expected ({n_arms}, 8) or (H, {n_arms}, 8) "
-                               "= arm x (xyz, quaternion xyzw, gripper)")
+        raise InputError(
+            None,
+            f"policy output of shape {arr.shape}: expected ({n_arms}, 8) or (H, {n_arms}, 8) "
+            "= arm x (xyz, quaternion xyzw, gripper)",
+        )
     if not np.isfinite(arr).all():
         raise InputError(None, "policy output holds NaN or infinite values")
     arr = arr.copy()
@@ -178,8 +181,9 @@ def interpolate(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
     out[..., :3] = (1 - s)[:, None, None] * a[None, :, :3] + s[:, None, None] * b[None, :, :3]
     out[..., 7] = (1 - s)[:, None] * a[None, :, 7] + s[:, None] * b[None, :, 7]
     for arm in range(a.shape[0]):
-        out[:, arm, 3:7] = np.asarray(quat_slerp_xyzw(np.broadcast_to(a[arm, 3:7], (n, 4)),
-                                                      np.broadcast_to(b[arm, 3:7], (n, 4)), s))
+        out[:, arm, 3:7] = np.asarray(
+            quat_slerp_xyzw(np.broadcast_to(a[arm, 3:7], (n, 4)), np.broadcast_to(b[arm, 3:7], (n, 4)), s)
+        )
     return out
 
 
@@ -210,8 +214,13 @@ def settled(goal: np.ndarray, measured: np.ndarray, execution: Execution = Execu
     return float(np.linalg.norm(error, axis=-1).max()) < execution.settle_tolerance_m
 
 
-def execute(env: AlohaSimEnv, current: np.ndarray, predicted: np.ndarray, execution: Execution,
-            after_step: Callable[[int], bool]) -> np.ndarray:
+def execute(
+    env: AlohaSimEnv,
+    current: np.ndarray,
+    predicted: np.ndarray,
+    execution: Execution,
+    after_step: Callable[[int], bool],
+) -> np.ndarray:
     """Step the physics through `plan_targets(current, predicted)`, then hold the last target until
     the arms have arrived (see Execution); `after_step(reward)` is called after every control step
     and returns True to stop. Returns the command in effect at the end (the start of the next plan)."""
@@ -226,8 +235,9 @@ def execute(env: AlohaSimEnv, current: np.ndarray, predicted: np.ndarray, execut
 
 
 # ---------------------------------------------------------------------- trained policies
-def load_policy(path: str | Path, device: str | None = "cpu", sampler: str | None = None,
-                steps: int | None = None, seed: int = 0) -> Any:
+def load_policy(
+    path: str | Path, device: str | None = "cpu", sampler: str | None = None, steps: int | None = None, seed: int = 0
+) -> Any:
     """`geomola.Policy.load` of a `geomola train-policy` run folder (on the CPU by default)."""
     from geomola.eval.policy_api import Policy
 
@@ -339,8 +349,9 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
-            raise ConfigError(f"{path}: MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
-                              "or use --video-format gif") from None
+            raise ConfigError(
+                f"{path}: MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); or use --video-format gif"
+            ) from None
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{path.name}")
     if fmt == "gif":
@@ -351,9 +362,16 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
     return path
 
 
-def run_episode(env: AlohaSimEnv, policy: ClosedLoopPolicy, seed: int, instruction: str | None = None,
-                max_steps: int = DEFAULT_MAX_STEPS, execution: Execution = Execution(),
-                video: Path | None = None, video_fps: int = 25) -> EpisodeOutcome:
+def run_episode(
+    env: AlohaSimEnv,
+    policy: ClosedLoopPolicy,
+    seed: int,
+    instruction: str | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    execution: Execution = Execution(),
+    video: Path | None = None,
+    video_fps: int = 25,
+) -> EpisodeOutcome:
     """One closed-loop episode from `seed` until reward 4 or `max_steps` control steps (module doc)."""
     t0 = time.perf_counter()
     instruction = env.spec.instruction if instruction is None else instruction
@@ -382,16 +400,34 @@ def run_episode(env: AlohaSimEnv, policy: ClosedLoopPolicy, seed: int, instructi
     path = None
     if video is not None:
         path = str(write_video(video, frames, video_fps))
-    return EpisodeOutcome(seed=seed, max_reward=int(best), final_reward=int(final), steps=int(env.steps),
-                          policy_calls=calls, seconds=time.perf_counter() - t0, video=path)
+    return EpisodeOutcome(
+        seed=seed,
+        max_reward=int(best),
+        final_reward=int(final),
+        steps=int(env.steps),
+        policy_calls=calls,
+        seconds=time.perf_counter() - t0,
+        video=path,
+    )
 
 
-def rollout(policy: ClosedLoopPolicy, task: str = "transfer-cube", episodes: int = 10, seed: int = DEFAULT_SEED,
-            camera: str = "top", height: int = 240, width: int = 320, max_steps: int = DEFAULT_MAX_STEPS,
-            execution: Execution = Execution(), video_dir: str | Path | None = None, video_format: str = "mp4",
-            instruction: str | None = None, policy_name: str = "policy",
-            on_episode: Callable[[EpisodeOutcome], None] | None = None,
-            env: AlohaSimEnv | None = None) -> RolloutSummary:
+def rollout(
+    policy: ClosedLoopPolicy,
+    task: str = "transfer-cube",
+    episodes: int = 10,
+    seed: int = DEFAULT_SEED,
+    camera: str = "top",
+    height: int = 240,
+    width: int = 320,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    execution: Execution = Execution(),
+    video_dir: str | Path | None = None,
+    video_format: str = "mp4",
+    instruction: str | None = None,
+    policy_name: str = "policy",
+    on_episode: Callable[[EpisodeOutcome], None] | None = None,
+    env: AlohaSimEnv | None = None,
+) -> RolloutSummary:
     """Roll `policy` out on `episodes` episodes with seeds seed, seed+1, ...; optional video per episode.
 
     `env`: an open AlohaSimEnv of `task` to reuse (its camera and size win); default: one made here.

@@ -76,13 +76,13 @@ class WaypointTrajectory:
         grip = (1 - s) * a.gripper + s * b.gripper
         return np.concatenate([xyz, quat, [grip]])
 
-    def truncated(self, t: int) -> "WaypointTrajectory":
+    def truncated(self, t: int) -> WaypointTrajectory:
         """The trajectory up to step t, ending in a waypoint at t (for re-planning from there)."""
         kept = [w for w in self.waypoints if w.t < t]
         x = self(t)
         return WaypointTrajectory(kept + [Waypoint(t, x[:3], x[3:7], float(x[7]))])
 
-    def extended(self, more: list[Waypoint]) -> "WaypointTrajectory":
+    def extended(self, more: list[Waypoint]) -> WaypointTrajectory:
         """A new trajectory with waypoints appended after the last one."""
         return WaypointTrajectory(self.waypoints + list(more))
 
@@ -132,31 +132,35 @@ class TransferCubePolicy(ScriptedPolicy):
         m = self.meet
         q_r = axis_angle_quat((0, 1, 0), -60.0)
         q_l = axis_angle_quat((1, 0, 0), 90.0)
-        right = WaypointTrajectory([
-            _wp(0, start[1, :3], start[1, 3:], CLOSED),
-            _wp(self.open_steps, start[1, :3], start[1, 3:], OPEN),
-            _wp(70, above, q_r, OPEN),
-            _wp(70 + self.pause_steps, above, q_r, OPEN),  # long enough for the arm to come to rest
-            _wp(140, grasp, q_r, OPEN),
-            _wp(175, grasp, q_r, CLOSED),
-            _wp(200, m + [0.05, 0, 0], q_r, CLOSED),
-            _wp(220, m, q_r, CLOSED),
-            _wp(290, m, q_r, CLOSED),
-            _wp(310, m, q_r, OPEN),
-            _wp(360, m + [0.1, 0, 0], q_r, OPEN),
-            _wp(400, m + [0.1, 0, 0], q_r, OPEN),
-        ])
+        right = WaypointTrajectory(
+            [
+                _wp(0, start[1, :3], start[1, 3:], CLOSED),
+                _wp(self.open_steps, start[1, :3], start[1, 3:], OPEN),
+                _wp(70, above, q_r, OPEN),
+                _wp(70 + self.pause_steps, above, q_r, OPEN),  # long enough for the arm to come to rest
+                _wp(140, grasp, q_r, OPEN),
+                _wp(175, grasp, q_r, CLOSED),
+                _wp(200, m + [0.05, 0, 0], q_r, CLOSED),
+                _wp(220, m, q_r, CLOSED),
+                _wp(290, m, q_r, CLOSED),
+                _wp(310, m, q_r, OPEN),
+                _wp(360, m + [0.1, 0, 0], q_r, OPEN),
+                _wp(400, m + [0.1, 0, 0], q_r, OPEN),
+            ]
+        )
         left_at = m + [0.02, 0, -0.02]
-        left = WaypointTrajectory([
-            _wp(0, start[0, :3], start[0, 3:], CLOSED),
-            _wp(self.open_steps, start[0, :3], start[0, 3:], OPEN),
-            _wp(100, m + [-0.1, 0, -0.02], q_l, OPEN),
-            _wp(260, left_at, q_l, OPEN),
-            _wp(290, left_at, q_l, CLOSED),
-            _wp(310, left_at, q_l, CLOSED),
-            _wp(360, m + [-0.1, 0, -0.02], q_l, CLOSED),
-            _wp(400, m + [-0.1, 0, -0.02], q_l, CLOSED),
-        ])
+        left = WaypointTrajectory(
+            [
+                _wp(0, start[0, :3], start[0, 3:], CLOSED),
+                _wp(self.open_steps, start[0, :3], start[0, 3:], OPEN),
+                _wp(100, m + [-0.1, 0, -0.02], q_l, OPEN),
+                _wp(260, left_at, q_l, OPEN),
+                _wp(290, left_at, q_l, CLOSED),
+                _wp(310, left_at, q_l, CLOSED),
+                _wp(360, m + [-0.1, 0, -0.02], q_l, CLOSED),
+                _wp(400, m + [-0.1, 0, -0.02], q_l, CLOSED),
+            ]
+        )
         return left, right
 
 
@@ -186,20 +190,24 @@ class InsertionPolicy(ScriptedPolicy):
         sock[2] = 0.022  # the socket body rests on its bottom plate (centre 2 cm up, 2 mm thick)
         self.q_l, self.q_r = axis_angle_quat((0, 1, 0), 60.0), axis_angle_quat((0, 1, 0), -60.0)
         g_l, g_r = sock + [0, 0, 0.0], peg + [0, 0, 0.01]
-        left = WaypointTrajectory([
-            _wp(0, start[0, :3], start[0, 3:], CLOSED),
-            _wp(100, g_l + [0, 0, 0.08], self.q_l, OPEN),
-            _wp(140, g_l, self.q_l, OPEN),
-            _wp(170, g_l, self.q_l, CLOSED),
-            _wp(200, g_l + [0, 0, 0.1], self.q_l, CLOSED),
-        ])
-        right = WaypointTrajectory([
-            _wp(0, start[1, :3], start[1, 3:], CLOSED),
-            _wp(100, g_r + [0, 0, 0.08], self.q_r, OPEN),
-            _wp(140, g_r, self.q_r, OPEN),
-            _wp(170, g_r, self.q_r, CLOSED),
-            _wp(200, g_r + [0, 0, 0.1], self.q_r, CLOSED),
-        ])
+        left = WaypointTrajectory(
+            [
+                _wp(0, start[0, :3], start[0, 3:], CLOSED),
+                _wp(100, g_l + [0, 0, 0.08], self.q_l, OPEN),
+                _wp(140, g_l, self.q_l, OPEN),
+                _wp(170, g_l, self.q_l, CLOSED),
+                _wp(200, g_l + [0, 0, 0.1], self.q_l, CLOSED),
+            ]
+        )
+        right = WaypointTrajectory(
+            [
+                _wp(0, start[1, :3], start[1, 3:], CLOSED),
+                _wp(100, g_r + [0, 0, 0.08], self.q_r, OPEN),
+                _wp(140, g_r, self.q_r, OPEN),
+                _wp(170, g_r, self.q_r, CLOSED),
+                _wp(200, g_r + [0, 0, 0.1], self.q_r, CLOSED),
+            ]
+        )
         return left, right
 
     def _held(self, arm: int, joint: str) -> tuple[np.ndarray, np.ndarray]:

@@ -74,6 +74,8 @@ from geomola.runs.config import (
     parse_override,
     register_preset,
 )
+from geomola.runs.presets import common_sections
+from geomola.runs.progress import Progress, track
 from geomola.train.distributed import (
     all_reduce_mean,
     all_reduce_sum,
@@ -85,15 +87,43 @@ from geomola.train.distributed import (
     rank,
     world_size,
 )
-from geomola.train.loop import Trainer, TrainResult, TrainingDiverged
+from geomola.train.loop import Trainer, TrainingDiverged, TrainResult
 from geomola.train.metrics import MetricsWriter, read_metrics
-from geomola.runs.presets import common_sections
-from geomola.runs.progress import Progress, track
 
 __all__ = [
-    "DataConfig", "MetricsWriter", "OptimConfig", "Progress", "RunConfig", "Section", "TrainConfig", "TrainResult",
-    "Trainer", "TrainingDiverged", "all_reduce_mean", "all_reduce_sum", "barrier", "broadcast_", "cleanup",
-    "common_sections", "init_distributed", "is_main", "latest_checkpoint", "list_checkpoints", "load_checkpoint",
-    "load_config", "load_run_config", "load_weights_into", "parse_override", "rank", "read_metrics", "read_weights", "resolve_checkpoint",
-    "register_preset", "save_checkpoint", "save_weights", "seed_everything", "track", "world_size",
+    "DataConfig",
+    "MetricsWriter",
+    "OptimConfig",
+    "Progress",
+    "RunConfig",
+    "Section",
+    "TrainConfig",
+    "TrainResult",
+    "Trainer",
+    "TrainingDiverged",
+    "all_reduce_mean",
+    "all_reduce_sum",
+    "barrier",
+    "broadcast_",
+    "cleanup",
+    "common_sections",
+    "init_distributed",
+    "is_main",
+    "latest_checkpoint",
+    "list_checkpoints",
+    "load_checkpoint",
+    "load_config",
+    "load_run_config",
+    "load_weights_into",
+    "parse_override",
+    "rank",
+    "read_metrics",
+    "read_weights",
+    "resolve_checkpoint",
+    "register_preset",
+    "save_checkpoint",
+    "save_weights",
+    "seed_everything",
+    "track",
+    "world_size",
 ]

@@ -38,8 +38,9 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800) -> torch.dev
         torch.cuda.set_device(dev)
     if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not is_distributed():
         backend = "nccl" if dev.type == "cuda" else "gloo"
-        dist.init_process_group(backend=backend, timeout=timedelta(seconds=timeout_s),
-                                device_id=dev if dev.type == "cuda" else None)
+        dist.init_process_group(
+            backend=backend, timeout=timedelta(seconds=timeout_s), device_id=dev if dev.type == "cuda" else None
+        )
     return dev
 
 

@@ -31,8 +31,9 @@ def pick_windows(n_windows: int, k: int) -> list[int]:
     return [int(round(i)) for i in np.linspace(0, n_windows - 1, k)]
 
 
-def future_figure(frames: dict[str, np.ndarray], cameras: Sequence[str], z_range: tuple[float, float],
-                  title: str) -> Figure:
+def future_figure(
+    frames: dict[str, np.ndarray], cameras: Sequence[str], z_range: tuple[float, float], title: str
+) -> Figure:
     """The figure of one window.
 
     frames: "rgb_past|rgb_predicted|rgb_true" (V, w, H, W, 3) in [0, 1] and/or
@@ -76,16 +77,24 @@ def window_panels(model: LatentModel, sample: dict, steps: int | None, seed: int
         out.update(rgb_past=rgb[:, :w], rgb_true=rgb[:, w:], rgb_predicted=pred["rgb"][0].cpu().numpy())
     if "pointmap" in model.branches:
         pm = wb.metres[0].cpu().numpy()
-        out.update(pointmap_past=pm[:, :w], pointmap_true=pm[:, w:],
-                   pointmap_predicted=pred["pointmap"][0].cpu().numpy())
+        out.update(
+            pointmap_past=pm[:, :w], pointmap_true=pm[:, w:], pointmap_predicted=pred["pointmap"][0].cpu().numpy()
+        )
     if not out:
         raise ValueError("model has neither an rgb nor a pointmap branch")
     return out
 
 
-def write_future_figures(model: LatentModel, windows: torch.utils.data.Dataset, out: str | Path, k: int = 4,
-                         steps: int | None = None, seed: int = 0, split: str = "val",
-                         log: Callable[[str], None] | None = None) -> list[Path]:
+def write_future_figures(
+    model: LatentModel,
+    windows: torch.utils.data.Dataset,
+    out: str | Path,
+    k: int = 4,
+    steps: int | None = None,
+    seed: int = 0,
+    split: str = "val",
+    log: Callable[[str], None] | None = None,
+) -> list[Path]:
     """One PNG per window for k windows spread over `windows`, into out/; returns the paths."""
     model.eval()
     cams = list(model.cfg.cameras)
@@ -95,8 +104,13 @@ def write_future_figures(model: LatentModel, windows: torch.utils.data.Dataset, 
         sample = windows[i]
         frames = window_panels(model, sample, steps, seed + i)
         ep, t = int(sample["episode"]), int(sample["frame"])
-        fig = future_figure(frames, cams, z_range, f"{split} window {i}: episode {ep}, t = {t} "
-                            f"(past {model.cfg.window} | predicted | true; height {z_range[0]:.3f}..{z_range[1]:.3f} m)")
+        fig = future_figure(
+            frames,
+            cams,
+            z_range,
+            f"{split} window {i}: episode {ep}, t = {t} "
+            f"(past {model.cfg.window} | predicted | true; height {z_range[0]:.3f}..{z_range[1]:.3f} m)",
+        )
         paths.append(save_figure(fig, Path(out) / f"{split}_episode{ep}_t{t}.png", dpi=100))
     if log is not None and paths:
         log(f"predicted futures: {len(paths)} PNGs in {Path(out)}")

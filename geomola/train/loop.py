@@ -22,11 +22,18 @@ from torch.utils.data import DataLoader, Dataset
 
 from geomola.data.sampling import ResumableSampler
 from geomola.errors import ConfigError, GeomolaError
-from geomola.train import distributed as dist
-from geomola.runs.checkpoint import capture_rng, latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint, seed_everything
+from geomola.runs.checkpoint import (
+    capture_rng,
+    latest_checkpoint,
+    load_checkpoint,
+    restore_rng,
+    save_checkpoint,
+    seed_everything,
+)
 from geomola.runs.config import CONFIG_NAME, OptimConfig, RunConfig
-from geomola.train.metrics import MetricsWriter, truncate_metrics
 from geomola.runs.progress import Progress
+from geomola.train import distributed as dist
+from geomola.train.metrics import MetricsWriter, truncate_metrics
 
 LossFn = Callable[[Any, int], tuple[torch.Tensor, Mapping[str, Any]]]
 """loss_fn(batch, step) -> (scalar loss, {name: float or 0-d tensor}); step is 1-based."""
@@ -65,7 +72,9 @@ class LrFactor:
         return 0.5 * (1 + math.cos(math.pi * frac)) if self.schedule == "cosine" else 1.0 - frac
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+def build_scheduler(
+    optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int
+) -> torch.optim.lr_scheduler.LambdaLR:
     """The lr schedule of the `optim` section, stepped once per optimiser step."""
     return torch.optim.lr_scheduler.LambdaLR(optimizer, LrFactor(cfg.schedule, cfg.warmup_steps, total_steps))
 
@@ -235,9 +244,15 @@ class Trainer:
         """A DataLoader over `dataset` in `sampler` order with its own generator (global RNG untouched)."""
         workers = self.cfg.train.num_workers
         return DataLoader(
-            dataset, batch_size=self.batch_per_rank, sampler=sampler, num_workers=workers,
-            persistent_workers=workers > 0, pin_memory=self.device.type == "cuda", collate_fn=collate_fn,
-            drop_last=False, generator=torch.Generator().manual_seed(self.cfg.train.seed),
+            dataset,
+            batch_size=self.batch_per_rank,
+            sampler=sampler,
+            num_workers=workers,
+            persistent_workers=workers > 0,
+            pin_memory=self.device.type == "cuda",
+            collate_fn=collate_fn,
+            drop_last=False,
+            generator=torch.Generator().manual_seed(self.cfg.train.seed),
         )
 
     def _start(self) -> None:
@@ -309,9 +324,14 @@ class Trainer:
         gathered = dist.all_gather_object(means)
         merged = {k: float(np.mean([g[k] for g in gathered if k in g])) for k in means}
         elapsed = time.monotonic() - window.t0
-        record = {"split": "train", "step": self.step, "epoch": self.epoch, **merged,
-                  "lr": self._last_lr,
-                  "samples_per_s": window.steps * self.batch_per_rank * self.world / max(elapsed, 1e-9)}
+        record = {
+            "split": "train",
+            "step": self.step,
+            "epoch": self.epoch,
+            **merged,
+            "lr": self._last_lr,
+            "samples_per_s": window.steps * self.batch_per_rank * self.world / max(elapsed, 1e-9),
+        }
         if not math.isfinite(merged.get("loss", 0.0)):
             raise TrainingDiverged(f"{self.run_dir}: loss is {merged['loss']} at step {self.step}")
         if self._metrics is not None:
@@ -339,10 +359,13 @@ class Trainer:
         path = None
         if dist.is_main():
             state = {
-                "epoch": self.epoch, "optimizer": self.optimizer.state_dict(),
+                "epoch": self.epoch,
+                "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),
                 "scaler": self.scaler.state_dict() if self.scaler else None,
-                "rng": rng, "sampler": self.sampler.state_dict(consumed=self._consumed), "world_size": self.world,
+                "rng": rng,
+                "sampler": self.sampler.state_dict(consumed=self._consumed),
+                "world_size": self.world,
             }
             path = save_checkpoint(self.run_dir, self.step, self.modules, state, self.cfg.train.keep_last)
         dist.barrier()
@@ -358,9 +381,11 @@ class Trainer:
         has_val = self.val_fn is not None or self.val_loader is not None
         if dist.is_main():
             where = f"resumed at step {self.step}" if self.step else "fresh start"
-            print(f"train: {len(self.loader.dataset)} samples, batch {t.batch_size} ({self.batch_per_rank} x "
-                  f"{self.world} processes), {self.total_steps} steps on {self.device}, {where} -> {self.run_dir}",
-                  flush=True)
+            print(
+                f"train: {len(self.loader.dataset)} samples, batch {t.batch_size} ({self.batch_per_rank} x "
+                f"{self.world} processes), {self.total_steps} steps on {self.device}, {where} -> {self.run_dir}",
+                flush=True,
+            )
             if t.amp and not self.amp:
                 print("train.amp is set but the device is the CPU: training in float32", flush=True)
         try:
@@ -380,7 +405,12 @@ class Trainer:
                             result.last_train = self._log(window, bar)
                             window = _Window()
                         if has_val and ((t.val_every and self.step % t.val_every == 0) or last):
-                            result.last_val = {"split": "val", "step": self.step, "epoch": self.epoch, **self.validate()}
+                            result.last_val = {
+                                "split": "val",
+                                "step": self.step,
+                                "epoch": self.epoch,
+                                **self.validate(),
+                            }
                             if self._metrics is not None:
                                 self._metrics.write(result.last_val)
                                 bar.log({k: v for k, v in result.last_val.items() if k != "split"})
@@ -395,4 +425,3 @@ class Trainer:
                 self._metrics.close()
         result.step, result.epoch = self.step, self.epoch
         return result
-

@@ -11,7 +11,6 @@ from typing import Any
 from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file
 
 
-
 def _clean(value: Any) -> Any:
     """JSON-safe value: tensors/numpy scalars to Python numbers, non-finite floats to None."""
     if hasattr(value, "item") and getattr(value, "ndim", 0) == 0:

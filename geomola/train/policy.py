@@ -39,9 +39,14 @@ def build_policy(cfg: PolicyRunConfig) -> Policy3D:
 # ----------------------------------------------------------------------------- entry point
 
 
-def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Path,
-                     latents: str | Path | None = None, resume: bool = False,
-                     log: Callable[[str], None] = print) -> dict[str, Any]:
+def run_train_policy(
+    cfg: PolicyRunConfig,
+    data_path: str | Path,
+    out: str | Path,
+    latents: str | Path | None = None,
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """Train the policy on the dataset at data_path into the run folder out; returns the last metrics.
 
     The pretraining run is `latents`, else the run folder's own copy (out/latent_run/, on resume),
@@ -79,9 +84,11 @@ def run_train_policy(cfg: PolicyRunConfig, data_path: str | Path, out: str | Pat
             copy_latent_run(run, out / POLICY_LATENT_DIR)
         dist.barrier()
         del run
-    log(f"policy: {len(train_set)} training samples from {len(train_eps)} episodes, "
+    log(
+        f"policy: {len(train_set)} training samples from {len(train_eps)} episodes, "
         f"{0 if val_set is None else len(val_set)} validation samples; "
-        f"{'no latents' if cfg.model.no_latents else 'latents from ' + str(cfg.options.latents)}")
+        f"{'no latents' if cfg.model.no_latents else 'latents from ' + str(cfg.options.latents)}"
+    )
 
     def loss_fn(batch: dict, step: int):
         return policy.loss(batch)

@@ -22,9 +22,18 @@ from geomola.data.wds_shards import is_webdataset_path
 from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
-from geomola.models.vae import (KLAutoencoder, PointmapNormalizer, build_vae, calibrate_latent_stats,
-                                init_pointmap_vae_from_rgb, input_to_pointmap, input_to_rgb,
-                                load_diffusers_vae, psnr, save_vae)
+from geomola.models.vae import (
+    KLAutoencoder,
+    PointmapNormalizer,
+    build_vae,
+    calibrate_latent_stats,
+    init_pointmap_vae_from_rgb,
+    input_to_pointmap,
+    input_to_rgb,
+    load_diffusers_vae,
+    psnr,
+    save_vae,
+)
 from geomola.runs.config import CONFIG_NAME, OptimConfig, TrainConfig, load_run_config
 from geomola.runs.latent_run import load_latent_model, load_vaes, vae_folder
 from geomola.runs.layout import CACHE_DIR, LATENT_DIR, VAE_DIR, resolve_saved_path, stored_path
@@ -54,7 +63,7 @@ def _subset(n: int, k: int) -> list[int]:
 def _batches(dataset: Dataset, indices: Sequence[int], size: int):
     """Collated batches of dataset items at `indices`."""
     for i in range(0, len(indices), size):
-        yield collate_windows([dataset[j] for j in indices[i:i + size]])
+        yield collate_windows([dataset[j] for j in indices[i : i + size]])
 
 
 # ----------------------------------------------------------------------------- stage vae
@@ -63,8 +72,16 @@ def _stage_cfg(cfg: PretrainConfig, optim: OptimConfig, train: TrainConfig) -> P
     return cfg.model_copy(update={"optim": optim, "train": train})
 
 
-def _train_vae(vae: KLAutoencoder, kind: str, frames: Dataset, val: Dataset | None, cfg: PretrainConfig,
-               run_dir: Path, resume: bool, steps: int | None = None) -> None:
+def _train_vae(
+    vae: KLAutoencoder,
+    kind: str,
+    frames: Dataset,
+    val: Dataset | None,
+    cfg: PretrainConfig,
+    run_dir: Path,
+    resume: bool,
+    steps: int | None = None,
+) -> None:
     """Fit one VAE on the current frames of `frames` with the masked reconstruction loss."""
     train = cfg.vae_train if steps is None else cfg.vae_train.model_copy(update={"steps": steps, "epochs": None})
 
@@ -72,13 +89,22 @@ def _train_vae(vae: KLAutoencoder, kind: str, frames: Dataset, val: Dataset | No
         x, valid = _frames(batch, kind)
         return vae.reconstruction_loss(x, valid)
 
-    Trainer({"vae": vae}, loss_fn, frames, _stage_cfg(cfg, cfg.vae_optim, train), run_dir,
-            val_set=val, collate_fn=collate_windows, resume=resume).fit()
+    Trainer(
+        {"vae": vae},
+        loss_fn,
+        frames,
+        _stage_cfg(cfg, cfg.vae_optim, train),
+        run_dir,
+        val_set=val,
+        collate_fn=collate_windows,
+        resume=resume,
+    ).fit()
 
 
 @torch.no_grad()
-def vae_metrics(vae: KLAutoencoder, kind: str, frames: Dataset, norm: PointmapNormalizer, n: int = 256,
-                batch: int = 16) -> dict[str, float]:
+def vae_metrics(
+    vae: KLAutoencoder, kind: str, frames: Dataset, norm: PointmapNormalizer, n: int = 256, batch: int = 16
+) -> dict[str, float]:
     """Reconstruction quality on up to n frames: pointmap error in mm over valid pixels, or RGB PSNR."""
     vae.eval()
     dev = next(vae.parameters()).device
@@ -95,21 +121,33 @@ def vae_metrics(vae: KLAutoencoder, kind: str, frames: Dataset, norm: PointmapNo
             scores.append((psnr(input_to_rgb(rec), input_to_rgb(x)), x.shape[0]))
     if kind == "pointmap":
         e = torch.cat(errs)
-        return {"median_mm": float(e.median()), "p90_mm": float(torch.quantile(e[:2_000_000], 0.9)),
-                "mean_mm": float(e.mean())}
+        return {
+            "median_mm": float(e.median()),
+            "p90_mm": float(torch.quantile(e[:2_000_000], 0.9)),
+            "mean_mm": float(e.mean()),
+        }
     return {"psnr": sum(s * k for s, k in scores) / sum(k for _, k in scores)}
 
 
 def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, n: int, dev: torch.device) -> None:
     """Measure the latent shift/scale of a trained VAE on up to n frames."""
     vae.eval()
-    data = ((x.to(dev), None if v is None else v.to(dev))
-            for x, v in (_frames(b, kind) for b in _batches(frames, _subset(len(frames), n), 16)))
+    data = (
+        (x.to(dev), None if v is None else v.to(dev))
+        for x, v in (_frames(b, kind) for b in _batches(frames, _subset(len(frames), n), 16))
+    )
     calibrate_latent_stats(vae, data)
 
 
-def run_vae_stage(cfg: PretrainConfig, ds: ConvertedDataset | ExportedDataset, out: Path, train_eps: list[int], val_eps: list[int],
-                  resume: bool = False, log: Callable[[str], None] = print) -> dict:
+def run_vae_stage(
+    cfg: PretrainConfig,
+    ds: ConvertedDataset | ExportedDataset,
+    out: Path,
+    train_eps: list[int],
+    val_eps: list[int],
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Train (or load) the RGB VAE, initialise the pointmap VAE from it and fine-tune it; report errors."""
     m = cfg.latent_config()
     if isinstance(ds, ExportedDataset):  # webdataset export: stream its windows, evaluate on a few in memory
@@ -154,8 +192,10 @@ def run_vae_stage(cfg: PretrainConfig, ds: ConvertedDataset | ExportedDataset, o
         dist.barrier()
 
     rgb.to(dev), pm.to(dev)
-    report = {"pointmap": {"train": vae_metrics(pm, "pointmap", frames, norm)},
-              "rgb": {"train": vae_metrics(rgb, "rgb", frames, norm)}}
+    report = {
+        "pointmap": {"train": vae_metrics(pm, "pointmap", frames, norm)},
+        "rgb": {"train": vae_metrics(rgb, "rgb", frames, norm)},
+    }
     if val is not None:
         report["pointmap"]["val"] = vae_metrics(pm, "pointmap", val, norm)
         report["rgb"]["val"] = vae_metrics(rgb, "rgb", val, norm)
@@ -181,8 +221,9 @@ class CachedLatentWindows(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         item = self.windows[index]
         ep = int(item["episode"])
-        past, future, _, _ = window_frames(int(item["frame"]), self.windows.ds.episodes[ep].length,
-                                           self.windows.window, self.windows.stride)
+        past, future, _, _ = window_frames(
+            int(item["frame"]), self.windows.ds.episodes[ep].length, self.windows.window, self.windows.stride
+        )
         base = self.starts[ep]
         for branch, arr in self.cache.items():
             item[f"latent_{branch}_past"] = torch.from_numpy(np.asarray(arr[base + past], np.float32))
@@ -191,7 +232,9 @@ class CachedLatentWindows(Dataset):
 
 
 @torch.no_grad()
-def build_latent_cache(model: LatentModel, ds: ConvertedDataset, out: Path, log: Callable[[str], None] = print) -> tuple[dict, dict]:
+def build_latent_cache(
+    model: LatentModel, ds: ConvertedDataset, out: Path, log: Callable[[str], None] = print
+) -> tuple[dict, dict]:
     """Encode every frame of every episode once per branch into RUN/latent_cache/<branch>.npy (float16)."""
     folder = out / CACHE_DIR
     m = model.cfg
@@ -215,7 +258,7 @@ def build_latent_cache(model: LatentModel, ds: ConvertedDataset, out: Path, log:
                 x, valid = _frames(b, branch)  # (B*V, 3, H, W)
                 dev = next(model.vaes[branch].parameters()).device
                 z = model.vaes[branch].encode(x.to(dev), None if valid is None else valid.to(dev))
-                arr[pos:pos + z.shape[0] // model.n_views] = z.reshape(-1, model.n_views, *z.shape[1:]).cpu().numpy()
+                arr[pos : pos + z.shape[0] // model.n_views] = z.reshape(-1, model.n_views, *z.shape[1:]).cpu().numpy()
             pos += b["rgb_past"].shape[0]
         for branch, arr in arrays.items():
             arr.flush()
@@ -230,8 +273,9 @@ def build_latent_cache(model: LatentModel, ds: ConvertedDataset, out: Path, log:
 
 # ----------------------------------------------------------------------------- stage latents
 @torch.no_grad()
-def future_metrics(model: LatentModel, windows: Dataset, n: int, batch: int, steps: int | None,
-                   seed: int = 0) -> dict[str, float]:
+def future_metrics(
+    model: LatentModel, windows: Dataset, n: int, batch: int, steps: int | None, seed: int = 0
+) -> dict[str, float]:
     """evaluate_future averaged over up to n windows (weighted by batch size)."""
     model.eval()
     dev = model.nsvq.codebook.device
@@ -247,8 +291,15 @@ def future_metrics(model: LatentModel, windows: Dataset, n: int, batch: int, ste
     return {key: v / count for key, v in sums.items()}
 
 
-def run_latent_stage(cfg: PretrainConfig, ds: ConvertedDataset | ExportedDataset, out: Path, train_eps: list[int], val_eps: list[int],
-                     resume: bool = False, log: Callable[[str], None] = print) -> dict:
+def run_latent_stage(
+    cfg: PretrainConfig,
+    ds: ConvertedDataset | ExportedDataset,
+    out: Path,
+    train_eps: list[int],
+    val_eps: list[int],
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Train the motion-latent model over the frozen VAEs; evaluate future prediction afterwards."""
     m = cfg.latent_config()
     torch.manual_seed(cfg.train.seed)
@@ -275,12 +326,23 @@ def run_latent_stage(cfg: PretrainConfig, ds: ConvertedDataset | ExportedDataset
 
     def val_fn(step: int) -> dict[str, float]:
         res = future_metrics(model, val_set, opts.eval_windows, opts.eval_batch, opts.eval_steps)
-        losses = [model.loss(b)[1] for b in _batches(val_set, _subset(len(val_set), opts.eval_windows), opts.eval_batch)]
+        losses = [
+            model.loss(b)[1] for b in _batches(val_set, _subset(len(val_set), opts.eval_windows), opts.eval_batch)
+        ]
         res.update({k: float(np.mean([x[k] for x in losses])) for k in losses[0] if k.startswith("loss")})
         return res
 
-    result = Trainer({"latent_model": model}, loss_fn, train_set, cfg, out / LATENT_DIR, collate_fn=collate_windows,
-                     val_fn=val_fn if val_set is not None else None, hooks=[on_step_end], resume=resume).fit()
+    result = Trainer(
+        {"latent_model": model},
+        loss_fn,
+        train_set,
+        cfg,
+        out / LATENT_DIR,
+        collate_fn=collate_windows,
+        val_fn=val_fn if val_set is not None else None,
+        hooks=[on_step_end],
+        resume=resume,
+    ).fit()
     report = {"train": future_metrics(model, train_eval, opts.eval_windows, opts.eval_batch, opts.eval_steps)}
     if val_set is not None:  # the Trainer validated at the last step already
         report["val"] = {k: v for k, v in result.last_val.items() if k not in ("split", "step", "epoch")}
@@ -296,8 +358,10 @@ def _log_future(report: dict, model: LatentModel, log: Callable[[str], None]) ->
     for split in ("train", "val"):
         r = report.get(split)
         if r and "pm_l1_mm" in r:
-            log(f"future pointmaps ({split}): L1 {r['pm_l1_mm']:.1f} mm vs copy-last {r['copy_last_pm_l1_mm']:.1f}; "
-                f"Chamfer {r['chamfer_mm']:.1f} mm vs {r['copy_last_chamfer_mm']:.1f}")
+            log(
+                f"future pointmaps ({split}): L1 {r['pm_l1_mm']:.1f} mm vs copy-last {r['copy_last_pm_l1_mm']:.1f}; "
+                f"Chamfer {r['chamfer_mm']:.1f} mm vs {r['copy_last_chamfer_mm']:.1f}"
+            )
         if r and "rgb_psnr" in r:
             log(f"future RGB ({split}): PSNR {r['rgb_psnr']:.2f} dB vs copy-last {r['copy_last_rgb_psnr']:.2f}")
     cb = report["codebook"]
@@ -315,17 +379,36 @@ def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> di
     ds = open_dataset(resolve_saved_path(cfg.data.path, run))
     train_eps, val_eps = run_split(cfg, len(ds))
     m, opts = cfg.latent_config(), cfg.options
-    report = {"train": future_metrics(model, frame_windows(ds, train_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)}
+    report = {
+        "train": future_metrics(
+            model,
+            frame_windows(ds, train_eps, m, m.window, opts.stride),
+            opts.eval_windows,
+            opts.eval_batch,
+            opts.eval_steps,
+        )
+    }
     if val_eps:
-        report["val"] = future_metrics(model, frame_windows(ds, val_eps, m, m.window, opts.stride), opts.eval_windows, opts.eval_batch, opts.eval_steps)
+        report["val"] = future_metrics(
+            model,
+            frame_windows(ds, val_eps, m, m.window, opts.stride),
+            opts.eval_windows,
+            opts.eval_batch,
+            opts.eval_steps,
+        )
     report["codebook"] = model.nsvq.metrics()
     (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
     _log_future(report, model, log)
     from geomola.train import future_figures
 
-    future_figures.write_future_figures(model, frame_windows(ds, val_eps or train_eps, m, m.window, opts.stride),
-                                        run / LATENT_DIR / future_figures.FUTURES_DIR, steps=opts.eval_steps,
-                                        split="val" if val_eps else "train", log=log)
+    future_figures.write_future_figures(
+        model,
+        frame_windows(ds, val_eps or train_eps, m, m.window, opts.stride),
+        run / LATENT_DIR / future_figures.FUTURES_DIR,
+        steps=opts.eval_steps,
+        split="val" if val_eps else "train",
+        log=log,
+    )
     return report
 
 
@@ -335,9 +418,14 @@ def _stored_options(opts: PretrainOptions) -> PretrainOptions:
     return opts.model_copy(update={"init_vae": stored_path(opts.init_vae), "vae_run": stored_path(opts.vae_run)})
 
 
-def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
-                 stage: Literal["all", "vae", "latents"] = "all", resume: bool = False,
-                 log: Callable[[str], None] = print) -> dict:
+def run_pretrain(
+    cfg: PretrainConfig,
+    data_path: str | Path,
+    out: str | Path,
+    stage: Literal["all", "vae", "latents"] = "all",
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Run the pretraining stage(s) on the dataset at data_path into the run folder out."""
     if stage not in STAGES:
         raise ConfigError(f"stage must be one of {STAGES}, got {stage!r}")
@@ -347,8 +435,15 @@ def run_pretrain(cfg: PretrainConfig, data_path: str | Path, out: str | Path,
     saved = out / CONFIG_NAME
     if saved.is_file() and stage != "latents" and not resume and (out / VAE_DIR).exists():
         raise ConfigError(f"{out}: already holds a pretraining run; pass --resume or choose a new folder")
-    cfg = fill_pretrain_from_dataset(cfg.model_copy(update={"data": cfg.data.model_copy(update={"path": stored_path(data_path)}),
-                                                   "options": _stored_options(cfg.options)}), ds)
+    cfg = fill_pretrain_from_dataset(
+        cfg.model_copy(
+            update={
+                "data": cfg.data.model_copy(update={"path": stored_path(data_path)}),
+                "options": _stored_options(cfg.options),
+            }
+        ),
+        ds,
+    )
     if dist.is_main():
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(saved)

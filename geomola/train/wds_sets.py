@@ -17,12 +17,12 @@ from geomola.runs.config import TrainConfig
 from geomola.runs.policy_config import PolicyRunConfig
 from geomola.train import distributed as dist
 
-
 # --- the streams a trainer reads from an export ------------------------------------------------------
 
 
-def shard_streams(ds: ExportedDataset, batch_size: int, seed: int = 0,
-                  transform: Callable[..., dict] | None = None) -> tuple[ShardSamples, ShardSamples | None]:
+def shard_streams(
+    ds: ExportedDataset, batch_size: int, seed: int = 0, transform: Callable[..., dict] | None = None
+) -> tuple[ShardSamples, ShardSamples | None]:
     """The export's train stream (global `batch_size` split over the DDP ranks, resampled to equal
     steps) and its val split read once (None when the export has none)."""
     world = dist.world_size()
@@ -43,7 +43,9 @@ def policy_streams(cfg: PolicyRunConfig, ds: ExportedDataset) -> tuple[ShardSamp
     return shard_streams(ds, cfg.train.batch_size, cfg.train.seed, augment)
 
 
-def pretrain_streams(ds: ExportedDataset, train: TrainConfig, n_eval: int) -> tuple[ShardSamples, TorchDataset, TorchDataset | None]:
+def pretrain_streams(
+    ds: ExportedDataset, train: TrainConfig, n_eval: int
+) -> tuple[ShardSamples, TorchDataset, TorchDataset | None]:
     """For one pretraining stage with loop settings `train`: the export's train stream, and the first
     `n_eval` train and val windows in memory (for calibration and metrics that index samples)."""
     stream, val = shard_streams(ds, train.batch_size, train.seed)

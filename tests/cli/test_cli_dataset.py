@@ -38,9 +38,15 @@ def test_convert_info_validate_preview(tmp_path):
 
 def test_errors_exit_nonzero_with_a_clear_line(tmp_path):
     (tmp_path / "empty").mkdir()
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "rlbench", str(tmp_path / "empty"), str(tmp_path / "o")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "geomola.cli.app", "convert", "rlbench", str(tmp_path / "empty"), str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 1
     assert "error:" in proc.stderr and "empty" in proc.stderr and "no RLBench task found" in proc.stderr
     assert not (tmp_path / "o").exists()
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "validate", str(tmp_path / "empty")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "geomola.cli.app", "validate", str(tmp_path / "empty")], capture_output=True, text=True
+    )
     assert proc.returncode == 1 and "manifest.json is missing" in proc.stdout

@@ -28,7 +28,7 @@ EXPECTED = {  # stage -> files its output folder must hold
 
 @pytest.mark.slow
 @pytest.mark.sim
-def test_demo_quick_runs_every_stage(tmp_path, gl_ok):
+def test_demo_quick_runs_every_stage(tmp_path, gl_ok):  # noqa: F811 - the fixture imported above
     out = tmp_path / "demo"
     r = runner.invoke(app, ["demo", str(out), "--quick"])
     assert r.exit_code == 0, r.output
@@ -48,9 +48,25 @@ def test_demo_quick_runs_every_stage(tmp_path, gl_ok):
     assert rollout["episodes"] == 1 and sum(rollout["stages"].values()) == 1
     # the trained policy through the rollout command: table, JSON and a GIF
     report = tmp_path / "r.json"
-    r = runner.invoke(app, ["rollout", "aloha-sim", "--policy", str(out / "policy"), "--episodes", "1",
-                            "--max-steps", "30", "--json", str(report), "--video", str(tmp_path / "v"),
-                            "--video-format", "gif"])
+    r = runner.invoke(
+        app,
+        [
+            "rollout",
+            "aloha-sim",
+            "--policy",
+            str(out / "policy"),
+            "--episodes",
+            "1",
+            "--max-steps",
+            "30",
+            "--json",
+            str(report),
+            "--video",
+            str(tmp_path / "v"),
+            "--video-format",
+            "gif",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert f"report: {report}" in r.output
     d = json.loads(report.read_text())

@@ -7,10 +7,10 @@ import sys
 
 import numpy as np
 import pytest
-from geomola.cli.app import app
 from typer.testing import CliRunner
 
 import geomola
+from geomola.cli.app import app
 from tests.fixtures.synthetic import write_synthetic_dataset
 
 runner = CliRunner()
@@ -18,7 +18,9 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
-    return write_synthetic_dataset(tmp_path_factory.mktemp("eco") / "ds", n_episodes=2, length=8, cameras=("front",), n_arms=1)
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("eco") / "ds", n_episodes=2, length=8, cameras=("front",), n_arms=1
+    )
 
 
 def test_lerobot_export_and_convert_back(ds, tmp_path):
@@ -46,11 +48,19 @@ def test_3dda_export_and_convert_back(ds, tmp_path):
 def test_mistakes_and_bad_input(ds, tmp_path):
     r = runner.invoke(app, ["export", "lerobot", str(ds), str(tmp_path / "x"), "--video", "mpeg2"])
     assert r.exit_code == 2
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "lerobot", str(ds), str(tmp_path / "o")],
-                          capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "geomola.cli.app", "convert", "lerobot", str(ds), str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert proc.returncode == 1 and "not a LeRobot dataset: meta/info.json is missing" in proc.stderr
     assert not (tmp_path / "o").exists()
     (tmp_path / "empty").mkdir()
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "3dda", str(tmp_path / "empty"), str(tmp_path / "o")],
-                          capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "geomola.cli.app", "convert", "3dda", str(tmp_path / "empty"), str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert proc.returncode == 1 and "holds no 3dda episodes" in proc.stderr

@@ -22,8 +22,10 @@ def captured(monkeypatch):
 
 @pytest.mark.parametrize("preset", ["tiny", "rlbench"])
 def test_vae_steps_apply_to_the_rgb_vae_too(captured, tmp_path, preset):
-    r = runner.invoke(app, ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", preset,
-                            "--vae-steps", "7"])
+    r = runner.invoke(
+        app,
+        ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", preset, "--vae-steps", "7"],
+    )
     assert r.exit_code == 0, r.output
     cfg = captured["cfg"]
     assert (cfg.vae_train.steps, cfg.options.rgb_vae_steps) == (7, 7)  # tiny's preset says 200 for the RGB VAE

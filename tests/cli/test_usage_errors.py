@@ -110,7 +110,9 @@ def test_bad_value(name, tmp_path):
     assert not any(tmp_path.iterdir()), "a refused command wrote nothing"
 
 
-@pytest.mark.parametrize("name", sorted(name for name, command in COMMANDS.items() if any(p.required for p in command.params)))
+@pytest.mark.parametrize(
+    "name", sorted(name for name, command in COMMANDS.items() if any(p.required for p in command.params))
+)
 def test_missing_required_parameter(name, tmp_path):
     args = name.split()
     result = run(ENTRY_POINTS[0], args, tmp_path)

@@ -79,7 +79,11 @@ TRAINER_JOB = textwrap.dedent(
 
 
 def _env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+    }
     repo = str(Path(__file__).resolve().parents[2])
     env.update(OMP_NUM_THREADS="1", GOPEN_VERBOSE="1", PYTHONPATH=repo + os.pathsep + env.get("PYTHONPATH", ""))
     return env
@@ -108,8 +112,9 @@ def pretrain_export(tmp_path_factory):
     root = tmp_path_factory.mktemp("wdsddp")
     ds = geomola.open_dataset(write_synthetic_dataset(root / "ds", n_episodes=3, length=10))
     windows = FrameWindowDataset(ds, window=2, cameras=["front"])
-    export_training_samples(ds, root / "wds", "pretrain", {"train": windows},
-                            7 * entry_bytes(encode_sample(windows[0])) + 2 * 10240)
+    export_training_samples(
+        ds, root / "wds", "pretrain", {"train": windows}, 7 * entry_bytes(encode_sample(windows[0])) + 2 * 10240
+    )
     return root / "wds"
 
 
@@ -153,16 +158,47 @@ def test_torchrun_train_policy_from_an_export(tmp_path):
     cfg = load_config("policy/tiny", None, {"model.no_latents": True})
     train, _, _ = export_policy_sets(cfg, geomola.open_dataset(ds))
     per_shard = 4 * entry_bytes(encode_sample(train[0])) + 2 * 10240
-    r = runner.invoke(app, ["export", "webdataset", str(ds), str(wds), "--for", "policy", "--preset", "tiny",
-                            "--no-latents", "--shard-size", str(per_shard)])
+    r = runner.invoke(
+        app,
+        [
+            "export",
+            "webdataset",
+            str(ds),
+            str(wds),
+            "--for",
+            "policy",
+            "--preset",
+            "tiny",
+            "--no-latents",
+            "--shard-size",
+            str(per_shard),
+        ],
+    )
     assert r.exit_code == 0, r.output
     index = json.loads((wds / "index.json").read_text())
     counts = [s["samples"] for s in index["splits"]["train"]["shards"]]
     assert counts == [4, 4, 4, 4, 2]  # 6 training episodes x 3; uneven: the ranks get 3 and 2 shards
     run = tmp_path / "run"
     # tiny: global batch 4 = 2 a rank; ceil(18 / 4) = 5 steps an epoch; 5 steps = exactly epoch 0
-    err = torchrun(["-m", "geomola.cli.app", "train-policy", "--data", str(wds), "--out", str(run), "--no-latents",
-                    "--preset", "tiny", "--steps", "5", "--set", "train.log_every=1"], tmp_path / "logs")
+    err = torchrun(
+        [
+            "-m",
+            "geomola.cli.app",
+            "train-policy",
+            "--data",
+            str(wds),
+            "--out",
+            str(run),
+            "--no-latents",
+            "--preset",
+            "tiny",
+            "--steps",
+            "5",
+            "--set",
+            "train.log_every=1",
+        ],
+        tmp_path / "logs",
+    )
     train_opened = [{p for p in opened(err[rank]) if "/train-" in p} for rank in (0, 1)]
     assert train_opened[0] and train_opened[1] and not train_opened[0] & train_opened[1]
     assert train_opened[0] | train_opened[1] == {str(p) for p in wds.glob("train-*.tar")}

@@ -8,8 +8,8 @@ import torch
 from torch.utils.data import DataLoader
 
 import geomola
-from geomola.errors import ConfigError
 from geomola.data.keypose_samples import KeyposeSampleDataset, keypose_pairs, rescale_crop
+from geomola.errors import ConfigError
 
 
 def test_keypose_pairs_start_frame_then_each_keypose():
@@ -47,7 +47,7 @@ def test_keypose_mode_targets_are_the_next_keypose(ds, dense_stride):
         keys = [k for k in ds.episodes[s["episode"]].keyposes if k < s["frame"]][-3:]
         assert int(s["history_valid"].sum()) == len(keys)
         if keys:  # most recent keypose last, padding first
-            np.testing.assert_allclose(s["history"][-len(keys):].numpy(), states[keys])
+            np.testing.assert_allclose(s["history"][-len(keys) :].numpy(), states[keys])
         assert s["instruction"] == ds.episodes[s["episode"]].instructions[0]
         assert s["keypose_index"] == sorted(ds.episodes[s["episode"]].keyposes).index(s["target_frame"])
 

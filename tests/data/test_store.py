@@ -22,7 +22,14 @@ def _frame(t: int) -> Frame:
         "front": CameraFrame(rgb=rgb, intrinsics=np.eye(3), extrinsics=np.eye(4), pointmap=pm),
         "rgbonly": CameraFrame(rgb=np.full((3, 3, 3), 200 - t, np.uint8), intrinsics=np.eye(3), extrinsics=np.eye(4)),
     }
-    return Frame(cameras=cams, ee_pose=np.array([[t, 0, 0, 0, 0, 0, 1.0]]), gripper=np.array([1.0]), gripper_raw=np.array([0.04]), joints=np.arange(7.0) + t, extras={"flag": np.array([t % 2])})
+    return Frame(
+        cameras=cams,
+        ee_pose=np.array([[t, 0, 0, 0, 0, 0, 1.0]]),
+        gripper=np.array([1.0]),
+        gripper_raw=np.array([0.04]),
+        joints=np.arange(7.0) + t,
+        extras={"flag": np.array([t % 2])},
+    )
 
 
 def _writer(path, block=4):

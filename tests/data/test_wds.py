@@ -13,12 +13,12 @@ from torch.utils.data import DataLoader
 
 import geomola
 from geomola.data.keypose_samples import KeyposeSampleDataset
-from geomola.data.windows import FrameWindowDataset
 from geomola.data.wds_codec import compact, decode_sample, encode_sample
 from geomola.data.wds_export import entry_bytes, export_split, export_training_samples, parse_bytes, read_index
 from geomola.data.wds_input import ShardSamples, Unit, deal
 from geomola.data.wds_meta import ExportedDataset, open_training_data
 from geomola.data.wds_shards import is_webdataset_path
+from geomola.data.windows import FrameWindowDataset
 from geomola.errors import ConfigError, InputError
 
 pytest.importorskip("webdataset")  # the optional `wds` extra
@@ -45,8 +45,9 @@ def fingerprint(item: dict) -> str:
 def ds(tmp_path_factory):
     from tests.fixtures.synthetic import write_synthetic_dataset
 
-    root = write_synthetic_dataset(tmp_path_factory.mktemp("wds") / "ds", n_episodes=4, length=10,
-                                   cameras=("front", "wrist"), size=(16, 16))
+    root = write_synthetic_dataset(
+        tmp_path_factory.mktemp("wds") / "ds", n_episodes=4, length=10, cameras=("front", "wrist"), size=(16, 16)
+    )
     return geomola.open_dataset(root)
 
 
@@ -100,7 +101,9 @@ def test_codec_round_trip_is_bit_exact_and_compacts_only_losslessly():
         "pose": torch.tensor([0.1234567, -2.0, 1e-9]),
         "mask": torch.tensor([True, False]),
         "counts": np.arange(4, dtype=np.int64),
-        "instruction": "push the box", "episode": 3, "weight": 0.5,
+        "instruction": "push the box",
+        "episode": 3,
+        "weight": 0.5,
     }
     assert compact(item["rgb"].numpy())[0] == "u8_unit"
     assert compact(item["rgb_sym"].numpy())[0] == "u8_sym"
@@ -196,7 +199,9 @@ def test_finished_export_refuses_other_options(ds, keyposes, tmp_path):
     assert read_index(out)["kind"] == "policy"
     export_training_samples(ds, out, "policy", {"train": keyposes}, small_shards(keyposes, 4), options={"preset": "a"})
     with pytest.raises(ConfigError, match="other options"):
-        export_training_samples(ds, out, "policy", {"train": keyposes}, small_shards(keyposes, 4), options={"preset": "b"})
+        export_training_samples(
+            ds, out, "policy", {"train": keyposes}, small_shards(keyposes, 4), options={"preset": "b"}
+        )
 
 
 # --- splitting and equal counts ---------------------------------------------------------------------
@@ -284,8 +289,8 @@ def test_is_webdataset_path_and_open_training_data(exported, ds):
 
 
 def test_trainer_over_shards_resumes_mid_epoch_like_an_uninterrupted_run(exported, tmp_path):
-    from geomola.train import Trainer, read_metrics
     from geomola.runs.config import RunConfig, TrainConfig
+    from geomola.train import Trainer, read_metrics
 
     out, _, _, _ = exported
 
@@ -297,8 +302,11 @@ def test_trainer_over_shards_resumes_mid_epoch_like_an_uninterrupted_run(exporte
             x = batch["ee_state_past"].mean(dim=(1, 2)) + 0.01 * batch["frame"].float()[:, None]
             return (model(x) ** 2).mean(), {}
 
-        cfg = RunConfig(kind="wdstest", optim={"lr": 0.05},
-                        train=TrainConfig(batch_size=4, steps=steps, log_every=1, ckpt_every=100))
+        cfg = RunConfig(
+            kind="wdstest",
+            optim={"lr": 0.05},
+            train=TrainConfig(batch_size=4, steps=steps, log_every=1, ckpt_every=100),
+        )
         stream = ShardSamples(str(out), batch_size=4, shuffle_buffer=8)
         result = Trainer(model, loss_fn, stream, cfg, tmp_path / folder, resume=resume).fit()
         assert result.step == steps
@@ -335,8 +343,12 @@ def test_augmented_policy_samples_from_shards_equal_the_samplers(ds, tmp_path):
     augmented = KeyposeSampleDataset(ds, mode="keypose", image_size=16, augment=True, scale_range=(0.6, 1.4), seed=5)
     export_split(plain, tmp_path / "kp", "train", small_shards(plain, 5))
     instructions = {i: rec.instructions for i, rec in enumerate(ds.episodes)}
-    stream = ShardSamples(str(tmp_path / "kp" / "train-{000000..000002}.tar"), resample=False, shuffle_buffer=4,
-                          transform=KeyposeAugment(instructions, seed=5, scale_range=(0.6, 1.4)))
+    stream = ShardSamples(
+        str(tmp_path / "kp" / "train-{000000..000002}.tar"),
+        resample=False,
+        shuffle_buffer=4,
+        transform=KeyposeAugment(instructions, seed=5, scale_range=(0.6, 1.4)),
+    )
     for epoch in (0, 1):
         augmented.set_epoch(epoch)
         stream.set_epoch(epoch)

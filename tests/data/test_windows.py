@@ -11,7 +11,13 @@ import torch
 from torch.utils.data import DataLoader
 
 import geomola
-from geomola.data.windows import FrameWindowDataset, collate_windows, denormalize_points, normalize_points, window_frames
+from geomola.data.windows import (
+    FrameWindowDataset,
+    collate_windows,
+    denormalize_points,
+    normalize_points,
+    window_frames,
+)
 from geomola.errors import ConfigError
 
 if str(Path(__file__).resolve().parents[2]) not in sys.path:  # until pytest's pythonpath includes the repo root
@@ -22,7 +28,9 @@ from tests.fixtures.synthetic import write_synthetic_dataset  # noqa: E402
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
     root = tmp_path_factory.mktemp("win") / "ds"
-    return geomola.open_dataset(write_synthetic_dataset(root, n_episodes=3, length=10, cameras=("front", "wrist"), size=(16, 20)))
+    return geomola.open_dataset(
+        write_synthetic_dataset(root, n_episodes=3, length=10, cameras=("front", "wrist"), size=(16, 20))
+    )
 
 
 def test_window_frames_known_answer():
@@ -125,8 +133,8 @@ def test_invalid_points_are_zero_and_masked(ds, monkeypatch):
 
 
 def test_trains_through_the_trainer_with_workers(ds, tmp_path):
-    from geomola.train import Trainer, read_metrics
     from geomola.runs.config import RunConfig, TrainConfig
+    from geomola.train import Trainer, read_metrics
 
     torch.manual_seed(0)
     head = torch.nn.Conv2d(3, 3, 1)
@@ -136,8 +144,11 @@ def test_trains_through_the_trainer_with_workers(ds, tmp_path):
         err = (head(past) - batch["pointmap_future"][:, 0]) * batch["valid_future"][:, 0]
         return err.pow(2).mean(), {"n_instr": float(len(batch["instruction"]))}
 
-    cfg = RunConfig(kind="wintest", optim={"lr": 0.01},
-                    train=TrainConfig(batch_size=4, steps=4, log_every=2, ckpt_every=4, num_workers=1))
+    cfg = RunConfig(
+        kind="wintest",
+        optim={"lr": 0.01},
+        train=TrainConfig(batch_size=4, steps=4, log_every=2, ckpt_every=4, num_workers=1),
+    )
     data = FrameWindowDataset(ds, [0, 1], window=2, cameras="front")
     assert Trainer(head, loss_fn, data, cfg, tmp_path, collate_fn=collate_windows).fit().step == 4
     assert [r["n_instr"] for r in read_metrics(tmp_path)] == [4.0, 4.0]

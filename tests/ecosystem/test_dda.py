@@ -8,8 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from geomola.pipelines.dda import DDASource, read_dat
-from geomola.pipelines.driver import ConvertOptions, convert
 from numcodecs import blosc
 
 import geomola
@@ -17,6 +15,8 @@ from geomola.data.dda_export import blosc_compress, export_3dda, keyframes
 from geomola.errors import ConfigError, InputError
 from geomola.geometry.camera_fit import fit_pinhole
 from geomola.models.backbones import load_clip_rn50
+from geomola.pipelines.dda import DDASource, read_dat
+from geomola.pipelines.driver import ConvertOptions, convert
 from tests.fixtures.synthetic import write_synthetic_dataset
 
 OPTS = ConvertOptions(show_progress=False)
@@ -24,7 +24,9 @@ OPTS = ConvertOptions(show_progress=False)
 
 @pytest.fixture(scope="module")
 def ours(tmp_path_factory) -> Path:
-    return write_synthetic_dataset(tmp_path_factory.mktemp("dda") / "ds", n_episodes=3, length=12, cameras=("front", "wrist"), n_arms=1)
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("dda") / "ds", n_episodes=3, length=12, cameras=("front", "wrist"), n_arms=1
+    )
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +44,12 @@ def test_dat_files_have_3dda_layout(ours, packaged):
     k = len(frames) - 1
     assert len(raw) == 6 and raw[0] == list(range(k))
     assert isinstance(raw[1], np.ndarray) and raw[1].dtype == np.float32 and raw[1].shape == (k, 2, 2, 3, 32, 32)
-    np.testing.assert_allclose(raw[1][:, 0, 0] / 2 + 0.5, ep.rgb("front", frames[:-1]).transpose(0, 3, 1, 2) / 255.0, atol=1e-6)
-    np.testing.assert_array_equal(raw[1][:, 1, 1], np.nan_to_num(ep.pointmap("wrist", frames[:-1])).transpose(0, 3, 1, 2))
+    np.testing.assert_allclose(
+        raw[1][:, 0, 0] / 2 + 0.5, ep.rgb("front", frames[:-1]).transpose(0, 3, 1, 2) / 255.0, atol=1e-6
+    )
+    np.testing.assert_array_equal(
+        raw[1][:, 1, 1], np.nan_to_num(ep.pointmap("wrist", frames[:-1])).transpose(0, 3, 1, 2)
+    )
     action, gripper = torch.cat([raw[2][i] for i in raw[0]]), torch.cat([raw[4][i] for i in raw[0]])
     state = ep.get("ee_state")[:, 0]
     np.testing.assert_array_equal(action.numpy(), state[frames[1:]])
@@ -117,8 +123,14 @@ def test_tensor_storages_are_read_weights_only(tmp_path, monkeypatch):
     def forbidden(_):
         raise AssertionError("torch.storage._load_from_bytes was called")
 
-    episode = [[0], np.zeros((1, 1, 2, 3, 4, 4), np.float32), [torch.arange(8.0)[None]], [{"front": (1, 2)}],
-               [torch.ones(1, 8)], [torch.zeros(2, 8)]]
+    episode = [
+        [0],
+        np.zeros((1, 1, 2, 3, 4, 4), np.float32),
+        [torch.arange(8.0)[None]],
+        [{"front": (1, 2)}],
+        [torch.ones(1, 8)],
+        [torch.zeros(2, 8)],
+    ]
     path = tmp_path / "ep0.dat"
     path.write_bytes(blosc_compress(pickle.dumps(episode)))
     monkeypatch.setattr(torch.storage, "_load_from_bytes", forbidden)
@@ -141,7 +153,9 @@ def test_3dda_checkpoint_gives_the_clip_backbone(tmp_path):
     weight = {f"module.encoder.backbone.{k}": v for k, v in visual.items()}
     weight["module.prediction_head.time_emb.0.weight"] = torch.zeros(4, 4)  # the rest of the policy
     path = tmp_path / "last.pth"
-    torch.save({"weight": weight, "optimizer": {"state": {}, "param_groups": []}, "iter": 600000, "best_loss": 0.1}, path)
+    torch.save(
+        {"weight": weight, "optimizer": {"state": {}, "param_groups": []}, "iter": 600000, "best_loss": 0.1}, path
+    )
     model = load_clip_rn50(path)
     torch.testing.assert_close(model.state_dict()["layer4.2.conv3.weight"], visual["layer4.2.conv3.weight"])
     torch.save({"weight": {"module.prediction_head.x": torch.zeros(1)}}, tmp_path / "nobackbone.pth")

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from geomola.pipelines.dda import DDASource
-from geomola.pipelines.driver import ConvertOptions, convert
 
 import geomola
 from geomola.data.dda_export import export_3dda, keyframes
+from geomola.pipelines.dda import DDASource
+from geomola.pipelines.driver import ConvertOptions, convert
 
 OPTS = ConvertOptions(show_progress=False)
 
@@ -31,15 +31,20 @@ def test_real_sample_through_3dda(rlbench_converted, tmp_path):
 
 def test_real_sample_through_lerobot(rlbench_converted, tmp_path):
     pytest.importorskip("pyarrow", reason="pyarrow is not installed (pip install 'geomola[ecosystem]')")
-    from geomola.pipelines.lerobot import LeRobotSource
-
     from geomola.data.lerobot_export import export_lerobot
+    from geomola.pipelines.lerobot import LeRobotSource
 
     export_lerobot(rlbench_converted, tmp_path / "lr")
     convert(LeRobotSource(), tmp_path / "lr", tmp_path / "back", OPTS)
     a, b = geomola.open_dataset(rlbench_converted), geomola.open_dataset(tmp_path / "back")
-    names = ["ee_pose", "gripper", "gripper_raw", "joints", *(f"extras/{k}" for k in a.manifest.extras),
-             *(f"front/{f}" for f in ("rgb", "pointmap", "intrinsics", "extrinsics"))]
+    names = [
+        "ee_pose",
+        "gripper",
+        "gripper_raw",
+        "joints",
+        *(f"extras/{k}" for k in a.manifest.extras),
+        *(f"front/{f}" for f in ("rgb", "pointmap", "intrinsics", "extrinsics")),
+    ]
     assert b.manifest.extras == a.manifest.extras
     for i in range(len(a)):
         for name in names:

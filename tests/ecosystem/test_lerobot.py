@@ -14,8 +14,6 @@ pytest.importorskip("pandas", reason="pandas is not installed (pip install 'geom
 pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is not installed (pip install 'geomola[ecosystem]')")
 
 import pyarrow.parquet as pq
-from geomola.pipelines.driver import ConvertOptions, convert
-from geomola.pipelines.lerobot import LeRobotSource
 
 import geomola
 from geomola.data import lerobot_format as lf
@@ -24,6 +22,8 @@ from geomola.data.validate import validate_dataset
 from geomola.data.video import read_mp4
 from geomola.errors import InputError
 from geomola.geometry import backproject_np
+from geomola.pipelines.driver import ConvertOptions, convert
+from geomola.pipelines.lerobot import LeRobotSource
 from tests.fixtures import lerobot_writer
 from tests.fixtures.synthetic import write_synthetic_dataset
 
@@ -34,7 +34,9 @@ OPTS = ConvertOptions(show_progress=False)
 @pytest.fixture(scope="module")
 def ours(tmp_path_factory) -> Path:
     """Two arms, two cameras, 3 episodes of 12 frames."""
-    return write_synthetic_dataset(tmp_path_factory.mktemp("lr") / "ds", n_episodes=3, length=12, cameras=("front", "wrist"), n_arms=2)
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("lr") / "ds", n_episodes=3, length=12, cameras=("front", "wrist"), n_arms=2
+    )
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +54,15 @@ def _assert_same_episodes(a, b, cameras, pointmaps=True):
             np.testing.assert_array_equal(ea.get(name), eb.get(name), err_msg=name)
         for cam in cameras:
             for field in ("rgb", "intrinsics", "extrinsics", *(("pointmap",) if pointmaps else ())):
-                np.testing.assert_array_equal(ea.get(f"{cam}/{field}"), eb.get(f"{cam}/{field}"), err_msg=f"{cam}/{field}")
-        assert (ea.task, ea.instructions, ea.record.variation, ea.record.keyposes) == (eb.task, eb.instructions, eb.record.variation, eb.record.keyposes)
+                np.testing.assert_array_equal(
+                    ea.get(f"{cam}/{field}"), eb.get(f"{cam}/{field}"), err_msg=f"{cam}/{field}"
+                )
+        assert (ea.task, ea.instructions, ea.record.variation, ea.record.keyposes) == (
+            eb.task,
+            eb.instructions,
+            eb.record.variation,
+            eb.record.keyposes,
+        )
 
 
 def test_export_has_the_v3_layout(ours, exported):
@@ -62,15 +71,25 @@ def test_export_has_the_v3_layout(ours, exported):
     assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 3 and info["total_frames"] == 36
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     feats = info["features"]
-    assert feats["observation.images.front"]["dtype"] == "video" and feats["observation.images.front"]["shape"] == [32, 32, 3]
-    assert feats["observation.pointmap.wrist"] == {"dtype": "float32", "shape": [32, 32, 3], "names": ["height", "width", "xyz"]}
+    assert feats["observation.images.front"]["dtype"] == "video" and feats["observation.images.front"]["shape"] == [
+        32,
+        32,
+        3,
+    ]
+    assert feats["observation.pointmap.wrist"] == {
+        "dtype": "float32",
+        "shape": [32, 32, 3],
+        "names": ["height", "width", "xyz"],
+    }
     assert feats["observation.state"]["shape"] == [16] and feats["action"]["shape"] == [16]
     assert not any("/" in k for k in feats)
     assert info["geomola"]["manifest"]["n_arms"] == 2
     # frames: two files (episodes 0-1, then 2), one row per frame, global index contiguous
     files = sorted((exported / "data").glob("*/*.parquet"))
     assert [f.name for f in files] == ["file-000.parquet", "file-001.parquet"]
-    rows = pa.concat_tables([pq.read_table(f, columns=["index", "episode_index", "frame_index", "timestamp"]) for f in files]).to_pydict()
+    rows = pa.concat_tables(
+        [pq.read_table(f, columns=["index", "episode_index", "frame_index", "timestamp"]) for f in files]
+    ).to_pydict()
     assert rows["index"] == list(range(36)) and rows["episode_index"] == [e for e in range(3) for _ in range(12)]
     np.testing.assert_allclose(rows["timestamp"][:12], np.arange(12) / 10.0, rtol=1e-6)
     # episodes table: where each episode's frames and video segments lie
@@ -80,7 +99,9 @@ def test_export_has_the_v3_layout(ours, exported):
     assert eps["videos/observation.images.front/from_timestamp"] == [0.0, 1.2, 0.0]
     assert eps["tasks"][0] == [ds.episodes[0].instructions[0]]
     tasks = pq.read_table(exported / lf.TASKS_PATH).to_pandas()
-    assert list(tasks.index) == list(dict.fromkeys(r.instructions[0] for r in ds.episodes)) and list(tasks["task_index"]) == [0, 1]
+    assert list(tasks.index) == list(dict.fromkeys(r.instructions[0] for r in ds.episodes)) and list(
+        tasks["task_index"]
+    ) == [0, 1]
     # the second episode's video segment starts at frame 12 of file-000.mp4 and holds its RGB exactly
     mp4 = exported / "videos/observation.images.front/chunk-000/file-000.mp4"
     np.testing.assert_array_equal(read_mp4(mp4, 12, 12, 10.0, (32, 32)), ds.episode(1).rgb("front"))
@@ -104,7 +125,9 @@ def test_round_trip_gives_the_same_arrays(ours, exported, tmp_path):
 
 
 def test_action_is_the_next_state(ours, exported):
-    t = pq.read_table(exported / "data/chunk-000/file-000.parquet", columns=["observation.state", "action", "episode_index"]).to_pydict()
+    t = pq.read_table(
+        exported / "data/chunk-000/file-000.parquet", columns=["observation.state", "action", "episode_index"]
+    ).to_pydict()
     state, action = np.array(t["observation.state"][:12]), np.array(t["action"][:12])
     np.testing.assert_array_equal(action[:-1], state[1:])
     np.testing.assert_array_equal(action[-1], state[-1])
@@ -139,10 +162,14 @@ def _hf_features(features: dict):
 
 def test_hugging_face_datasets_and_pyav_read_the_export(ours, exported):
     """The readers LeRobot itself is built on: `datasets` for the frames, PyAV for the videos."""
-    datasets = pytest.importorskip("datasets", reason="`datasets` is not installed (pip install 'geomola[ecosystem-check]')")
+    datasets = pytest.importorskip(
+        "datasets", reason="`datasets` is not installed (pip install 'geomola[ecosystem-check]')"
+    )
     av = pytest.importorskip("av", reason="PyAV is not installed (pip install 'geomola[ecosystem-check]')")
     info = json.loads((exported / lf.INFO_PATH).read_text())
-    hf = datasets.Dataset.from_parquet([str(p) for p in sorted((exported / "data").glob("*/*.parquet"))], features=_hf_features(info["features"]))
+    hf = datasets.Dataset.from_parquet(
+        [str(p) for p in sorted((exported / "data").glob("*/*.parquet"))], features=_hf_features(info["features"])
+    )
     ds = geomola.open_dataset(ours)
     assert len(hf) == 36
     row = hf.with_format("numpy")[15]  # episode 1, frame 3
@@ -155,7 +182,11 @@ def test_hugging_face_datasets_and_pyav_read_the_export(ours, exported):
     mp4 = exported / info["video_path"].format(video_key="observation.images.wrist", chunk_index=0, file_index=0)
     with av.open(str(mp4)) as container:
         stream = container.streams.video[0]
-        frames = [f for f in container.decode(stream) if abs(float(f.pts * stream.time_base) - (start + 3 / info["fps"])) < 0.5 / info["fps"]]
+        frames = [
+            f
+            for f in container.decode(stream)
+            if abs(float(f.pts * stream.time_base) - (start + 3 / info["fps"])) < 0.5 / info["fps"]
+        ]
         assert len(frames) == 1
         np.testing.assert_array_equal(frames[0].to_ndarray(format="rgb24"), ep.rgb("wrist", 3))
 
@@ -168,7 +199,9 @@ def test_lerobot_reads_the_export(exported):
             LeRobotDatasetMetadata,
         )
     except Exception as exc:  # noqa: BLE001 - lerobot 0.4 needs torch < 2.11 and a CPU torchvision, absent here
-        pytest.skip(f"lerobot cannot be imported here ({type(exc).__name__}: {exc}); the pyarrow, datasets and PyAV checks stand in")
+        pytest.skip(
+            f"lerobot cannot be imported here ({type(exc).__name__}: {exc}); the pyarrow, datasets and PyAV checks stand in"
+        )
     meta = LeRobotDatasetMetadata("local/geomola", root=exported)
     assert (meta.total_episodes, meta.total_frames, meta.fps) == (3, 36, 10.0)
     assert meta.video_keys == ["observation.images.front", "observation.images.wrist"]
@@ -194,7 +227,9 @@ def test_rgb_only_dataset_converts_and_says_what_it_lacks(ours, exported, tmp_pa
     np.testing.assert_array_equal(ep.rgb("front"), geomola.open_dataset(ours).episode(1).rgb("front"))
     assert np.isnan(ep.intrinsics("front")).all()
     assert validate_dataset(tmp_path / "rgb") == []  # an uncalibrated RGB-only camera is sound
-    np.testing.assert_array_equal(ep.get("extras/action"), pq.read_table(generic / "data/chunk-000/file-000.parquet").to_pydict()["action"][12:24])
+    np.testing.assert_array_equal(
+        ep.get("extras/action"), pq.read_table(generic / "data/chunk-000/file-000.parquet").to_pydict()["action"][12:24]
+    )
 
 
 def test_v21_with_depth_and_a_calibration_file(tmp_path):
@@ -212,7 +247,9 @@ def test_v21_with_depth_and_a_calibration_file(tmp_path):
     for e in (0, 1):
         ep = ds.episode(e)
         np.testing.assert_array_equal(ep.rgb("front"), truth[e]["rgb"])
-        expected = np.stack([backproject_np(d, K, c2w) for d in truth[e]["depth"]]).astype(np.float16).astype(np.float32)
+        expected = (
+            np.stack([backproject_np(d, K, c2w) for d in truth[e]["depth"]]).astype(np.float16).astype(np.float32)
+        )
         np.testing.assert_allclose(ep.pointmap("front"), expected, atol=2e-3, equal_nan=True)
         np.testing.assert_array_equal(ep.get("joints"), truth[e]["state"])
         np.testing.assert_array_equal(ep.get("extras/action"), truth[e]["action"])

@@ -38,8 +38,17 @@ def test_consistency_of_known_motions_equals_hand_computation():
     s2 = 1 / math.sqrt(2)
     # code 0: +x, +y, (+x+y)/sqrt2, plus a still frame (left out): cosines 0, 1/sqrt2, 1/sqrt2
     # code 1: down, down, up: cosines 1, -1, -1
-    tr = np.array([[0.02, 0, 0], [0, 0.05, 0], [0.03 * s2, 0.03 * s2, 0], [0.0005, 0, 0],
-                   [0, 0, -0.03], [0, 0, -0.01], [0, 0, 0.04]])[:, None]
+    tr = np.array(
+        [
+            [0.02, 0, 0],
+            [0, 0.05, 0],
+            [0.03 * s2, 0.03 * s2, 0],
+            [0.0005, 0, 0],
+            [0, 0, -0.03],
+            [0, 0, -0.01],
+            [0, 0, 0.04],
+        ]
+    )[:, None]
     labels = np.array([0, 0, 0, 0, 1, 1, 1])
     scores, counts, overall = cm.label_consistency(tr, labels)
     c0, c1 = (0 + 2 * s2) / 3, (1 - 1 - 1) / 3
@@ -86,10 +95,14 @@ def test_labeling_motion_rows_and_descriptions():
 
 def test_describe_arm_axes_and_still():
     assert cm.describe_arm(np.array([0.0, 0, 0.001]), 1.0, np.array([1.0, 0, 0]), 0, 0) == "still"
-    assert cm.describe_arm(np.array([0.031, -0.02, 0.001]), 0.0, np.array([1.0, 0, 0]), 0, 0.9) == \
-        "+x 3.1 cm, -y 2.0 cm, gripper opens"
-    assert cm.describe_arm(np.zeros(3), 30.0, np.array([0.6, 0.0, 0.8]), 0, 0) == \
-        "rotates 30 deg about (+0.60, +0.00, +0.80)"
+    assert (
+        cm.describe_arm(np.array([0.031, -0.02, 0.001]), 0.0, np.array([1.0, 0, 0]), 0, 0.9)
+        == "+x 3.1 cm, -y 2.0 cm, gripper opens"
+    )
+    assert (
+        cm.describe_arm(np.zeros(3), 30.0, np.array([0.6, 0.0, 0.8]), 0, 0)
+        == "rotates 30 deg about (+0.60, +0.00, +0.80)"
+    )
 
 
 def test_two_arms_describe_each_arm():

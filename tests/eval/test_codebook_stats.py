@@ -89,7 +89,9 @@ def test_codebook_stats_task_codes_vs_motion_codes():
     stats = cs.codebook_stats(codes, tasks, num_codes=16)
     info = {t.labeling: t for t in stats.task_information}
     assert info["position 0"].nmi == pytest.approx(1.0)
-    assert info["position 1"].nmi < 0.01 and info["position 1"].nmi == pytest.approx(info["position 1"].nmi_chance, abs=0.005)
+    assert info["position 1"].nmi < 0.01 and info["position 1"].nmi == pytest.approx(
+        info["position 1"].nmi_chance, abs=0.005
+    )
     assert info["tuple"].nmi > info["tuple"].nmi_chance + 0.3
     assert stats.positions[0].perplexity == pytest.approx(3.0, rel=0.02)
     assert stats.positions[0].dead_codes == [i for i in range(16) if i not in (2, 5, 9)]

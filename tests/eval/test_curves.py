@@ -13,12 +13,44 @@ from geomola.eval import curves
 from geomola.runs.metrics_log import read_metrics_file
 
 RECORDS = [
-    {"split": "train", "step": 10, "epoch": 0, "loss": 4.0, "loss_pointmap": 3.0, "loss_rgb": 0.5, "loss_vq": 0.5,
-     "lr": 1e-3, "perplexity": 6.0, "utilisation": 0.75, "dead_codes": 2, "samples_per_s": 50.0},
-    {"split": "train", "step": 20, "epoch": 0, "loss": 2.0, "loss_pointmap": 1.5, "loss_rgb": 0.25, "loss_vq": 0.25,
-     "lr": 5e-4, "perplexity": 3.0, "utilisation": 0.5, "dead_codes": 4, "samples_per_s": 55.0},
-    {"split": "val", "step": 20, "epoch": 0, "loss_pointmap": 1.7, "chamfer_mm": 12.5, "copy_last_chamfer_mm": 9.0,
-     "rgb_psnr": 21.0, "grad_norm": None},
+    {
+        "split": "train",
+        "step": 10,
+        "epoch": 0,
+        "loss": 4.0,
+        "loss_pointmap": 3.0,
+        "loss_rgb": 0.5,
+        "loss_vq": 0.5,
+        "lr": 1e-3,
+        "perplexity": 6.0,
+        "utilisation": 0.75,
+        "dead_codes": 2,
+        "samples_per_s": 50.0,
+    },
+    {
+        "split": "train",
+        "step": 20,
+        "epoch": 0,
+        "loss": 2.0,
+        "loss_pointmap": 1.5,
+        "loss_rgb": 0.25,
+        "loss_vq": 0.25,
+        "lr": 5e-4,
+        "perplexity": 3.0,
+        "utilisation": 0.5,
+        "dead_codes": 4,
+        "samples_per_s": 55.0,
+    },
+    {
+        "split": "val",
+        "step": 20,
+        "epoch": 0,
+        "loss_pointmap": 1.7,
+        "chamfer_mm": 12.5,
+        "copy_last_chamfer_mm": 9.0,
+        "rgb_psnr": 21.0,
+        "grad_norm": None,
+    },
 ]
 
 
@@ -41,8 +73,16 @@ def test_series_groups_and_skips_nulls():
 def test_figure_draws_exactly_the_logged_values():
     fig = curves.curves_figure(RECORDS, "t")
     panels = {ax.get_title(): ax for ax in fig.axes if ax.get_visible()}
-    assert list(panels) == ["losses", "learning rate", "codebook perplexity", "codebook utilisation", "dead codes",
-                            "future pointmap error", "future RGB", "throughput"]
+    assert list(panels) == [
+        "losses",
+        "learning rate",
+        "codebook perplexity",
+        "codebook utilisation",
+        "dead codes",
+        "future pointmap error",
+        "future RGB",
+        "throughput",
+    ]
     lines = {ln.get_label(): ln for ln in panels["losses"].get_lines()}
     assert set(lines) == {"loss", "loss_pointmap", "loss_rgb", "loss_vq", "loss_pointmap (val)"}
     np.testing.assert_array_equal(lines["loss_rgb"].get_ydata(), [0.5, 0.25])

@@ -16,7 +16,6 @@ from geomola.eval import inspect_codes as ic
 from geomola.runs import codes as rc
 from geomola.runs import latent_run as rl
 from geomola.schemas.generate import load_schema
-
 from tests.fixtures.tiny_models import tiny_latent_model as tiny_model
 
 torch.set_num_threads(1)
@@ -111,8 +110,16 @@ def _check_png(path: Path) -> tuple[int, int]:
 
 
 def test_inspect_report_validates_and_plots_are_pngs(dataset, run, tmp_path):
-    res = ic.inspect_codes(dataset, run, "all", json_path=tmp_path / "r.json", plots_dir=tmp_path / "plots",
-                           transfer="1,2,3,4", scenes=3, show_progress=False)
+    res = ic.inspect_codes(
+        dataset,
+        run,
+        "all",
+        json_path=tmp_path / "r.json",
+        plots_dir=tmp_path / "plots",
+        transfer="1,2,3,4",
+        scenes=3,
+        show_progress=False,
+    )
     doc = json.loads((tmp_path / "r.json").read_text())
     jsonschema.validate(doc, load_schema("inspect_report.schema.json"))
     assert doc["codebook"]["num_frames"] == 40 and len(doc["codebook"]["positions"]) == 4
@@ -143,11 +150,26 @@ def tiny_pretrain_run(data: Path, out: Path, image: int = 32, steps: int = 4) ->
     from geomola.runs.config import load_config
     from geomola.train.pretrain import run_pretrain
 
-    cfg = load_config("pretrain/tiny", None, {
-        "vae_train.steps": steps, "train.steps": steps, "vae_train.batch_size": 4, "train.batch_size": 4,
-        "vae_train.log_every": steps, "train.log_every": steps, "model.image_size": [image, image],
-        "options.rgb_vae_steps": steps, "options.calib_frames": 16, "options.eval_windows": 2, "options.eval_batch": 2, "options.eval_steps": 2,
-        "data.val_episodes": 0.25, "data.val_seed": 5})
+    cfg = load_config(
+        "pretrain/tiny",
+        None,
+        {
+            "vae_train.steps": steps,
+            "train.steps": steps,
+            "vae_train.batch_size": 4,
+            "train.batch_size": 4,
+            "vae_train.log_every": steps,
+            "train.log_every": steps,
+            "model.image_size": [image, image],
+            "options.rgb_vae_steps": steps,
+            "options.calib_frames": 16,
+            "options.eval_windows": 2,
+            "options.eval_batch": 2,
+            "options.eval_steps": 2,
+            "data.val_episodes": 0.25,
+            "data.val_seed": 5,
+        },
+    )
     run_pretrain(cfg, data, out, log=lambda _: None)
     return out
 
@@ -159,9 +181,24 @@ def _cli_end_to_end(data: Path, run_dir: Path, tmp_path: Path, scenes: int) -> d
     from geomola.cli.app import app
 
     report, plots = tmp_path / "r.json", tmp_path / "plots"
-    out = CliRunner().invoke(app, ["inspect-codes", "--data", str(data), "--latents", str(run_dir), "--json",
-                                   str(report), "--plots", str(plots), "--transfer", "0,1,2,3",
-                                   "--scenes", str(scenes)])
+    out = CliRunner().invoke(
+        app,
+        [
+            "inspect-codes",
+            "--data",
+            str(data),
+            "--latents",
+            str(run_dir),
+            "--json",
+            str(report),
+            "--plots",
+            str(plots),
+            "--transfer",
+            "0,1,2,3",
+            "--scenes",
+            str(scenes),
+        ],
+    )
     assert out.exit_code == 0, out.output
     assert "code usage per position" in out.output and "task information" in out.output
     doc = json.loads(report.read_text())
@@ -170,8 +207,9 @@ def _cli_end_to_end(data: Path, run_dir: Path, tmp_path: Path, scenes: int) -> d
     for p in doc["plots"]:
         _check_png(Path(p))
     assert len(doc["transfer"]["scenes"]) == scenes
-    again = CliRunner().invoke(app, ["inspect-codes", "--data", str(data), "--latents", str(run_dir),
-                                     "--episodes", "val"])
+    again = CliRunner().invoke(
+        app, ["inspect-codes", "--data", str(data), "--latents", str(run_dir), "--episodes", "val"]
+    )
     assert again.exit_code == 0 and "read back" in again.output, again.output
     return doc
 
@@ -192,7 +230,10 @@ def test_cli_on_the_real_rlbench_sample(rlbench_converted, tmp_path):
     """The same on the tiny pretrain run of the real RLBench open_drawer sample."""
     run_dir = tiny_pretrain_run(rlbench_converted, tmp_path / "run", image=64)
     doc = _cli_end_to_end(rlbench_converted, run_dir, tmp_path, scenes=2)
-    assert doc["dataset"]["source"] == "rlbench" and doc["codebook"]["num_frames"] == open_dataset(rlbench_converted).num_frames
+    assert (
+        doc["dataset"]["source"] == "rlbench"
+        and doc["codebook"]["num_frames"] == open_dataset(rlbench_converted).num_frames
+    )
 
 
 def test_cli_bad_run_folder_is_a_clear_error(dataset, tmp_path):

@@ -38,8 +38,11 @@ def test_pose_errors_known_values():
 
 
 def test_trajectory_error_averages_the_horizon():
-    batch = {"target_position": torch.zeros(1, 4, 1, 3), "target_rotation": torch.tensor(_zquat(0.0)).expand(1, 4, 1, 4),
-             "target_gripper": torch.ones(1, 4, 1)}
+    batch = {
+        "target_position": torch.zeros(1, 4, 1, 3),
+        "target_rotation": torch.tensor(_zquat(0.0)).expand(1, 4, 1, 4),
+        "target_gripper": torch.ones(1, 4, 1),
+    }
     pos = torch.zeros(1, 4, 1, 3)
     pos[0, :, 0, 0] = torch.tensor([0.0, 0.02, 0.04, 0.0])  # last step exact, 1.5 cm on average
     err = pose_errors({"position": pos, "rotation": batch["target_rotation"], "gripper": torch.ones(1, 4, 1)}, batch)
@@ -53,6 +56,8 @@ def test_summary_of_nothing_is_nan():
 
 
 def test_summary_p90_and_keypose_groups():
-    rows = [{"position_cm": float(v), "rotation_deg": 0.0, "gripper_ok": True, "trajectory_cm": float(v)} for v in range(11)]
+    rows = [
+        {"position_cm": float(v), "rotation_deg": 0.0, "gripper_ok": True, "trajectory_cm": float(v)} for v in range(11)
+    ]
     m = summarize(rows)  # 0..10 cm: median 5, 90th percentile 9
     assert m.position_error_cm_median == pytest.approx(5.0) and m.position_error_cm_p90 == pytest.approx(9.0)

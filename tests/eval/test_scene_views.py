@@ -93,8 +93,17 @@ def test_ply_and_glb_read_back(ds, tmp_path):
     np.testing.assert_array_equal(ply.colors[-1, :3], (220, 40, 40))
 
     glb = trimesh.load(export_scene(ds, 0, 6, tmp_path / "f.glb"))
-    assert set(glb.geometry) == {"scene_points", "frustum_front", "frustum_side", "ee_path_arm0", "ee_path_arm1",
-                                 "keyposes_arm0", "keyposes_arm1", "ee_arm0", "ee_arm1"}
+    assert set(glb.geometry) == {
+        "scene_points",
+        "frustum_front",
+        "frustum_side",
+        "ee_path_arm0",
+        "ee_path_arm1",
+        "keyposes_arm0",
+        "keyposes_arm1",
+        "ee_arm0",
+        "ee_arm1",
+    }
     np.testing.assert_allclose(glb.geometry["scene_points"].vertices, frame.points, atol=1e-6)
     np.testing.assert_array_equal(glb.geometry["scene_points"].colors[:, :3], frame.colours)
     np.testing.assert_allclose(glb.graph["scene_points"][0], Z_UP_TO_Y_UP)
@@ -112,8 +121,24 @@ def test_export_cli(ds, tmp_path):
     out = tmp_path / "x.glb"
     assert _cli(["export", "glb", str(ds.path), "--episode", "1", "--frame", "3", "--file", str(out)]) == 0
     assert "scene_points" in trimesh.load(out).geometry
-    assert _cli(["export", "ply", str(ds.path), "--episode", "1", "--frame", "3", "--max-points", "50",
-                 "--file", str(tmp_path / "x.ply")]) == 0
+    assert (
+        _cli(
+            [
+                "export",
+                "ply",
+                str(ds.path),
+                "--episode",
+                "1",
+                "--frame",
+                "3",
+                "--max-points",
+                "50",
+                "--file",
+                str(tmp_path / "x.ply"),
+            ]
+        )
+        == 0
+    )
     assert len(trimesh.load(tmp_path / "x.ply").vertices) > 50  # 50 scene points + frusta and paths
     # bad input: a clear error, a non-zero exit, no file
     assert _cli(["export", "ply", str(ds.path), "--episode", "7", "--file", str(tmp_path / "no.ply")]) == 2
@@ -167,8 +192,11 @@ def test_recording_holds_points_cameras_paths_gripper_and_instruction(ds, tmp_pa
     for arm in (0, 1):
         assert _rows(rec[f"gripper/arm{arm}"], "Scalars:scalars") == {t: [float(grip[t, arm])] for t in frames}
         assert rec[f"world/ee/arm{arm}/path"]["static"]
-        np.testing.assert_allclose(np.array(rec[f"world/ee/arm{arm}/path"]["columns"]["LineStrips3D:strips"][0][0]),
-                                   ep.get("ee_pose")[:, arm, :3], atol=1e-6)
+        np.testing.assert_allclose(
+            np.array(rec[f"world/ee/arm{arm}/path"]["columns"]["LineStrips3D:strips"][0][0]),
+            ep.get("ee_pose")[:, arm, :3],
+            atol=1e-6,
+        )
     labels = rec["world/ee/arm0/keyposes"]["columns"]["Points3D:labels"][0]
     assert labels == ["key 0: t=4", "key 1: t=9", "key 2: t=11"]
     text = rec["instruction"]["columns"]["TextDocument:text"][0][0]
@@ -266,7 +294,7 @@ def test_failed_recording_leaves_nothing_and_spawn_needs_a_viewer(ds, tmp_path, 
         rerun_view.spawn_viewer(tmp_path / "x.rrd")
     fake = tmp_path / "bin"
     fake.mkdir()
-    (fake / "rerun").write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path / 'spawned.txt'}\n")
+    (fake / "rerun").write_text(f'#!/bin/sh\necho "$@" > {tmp_path / "spawned.txt"}\n')
     (fake / "rerun").chmod(0o755)
     monkeypatch.setenv("PATH", str(fake))
     rerun_view.spawn_viewer(tmp_path / "x.rrd").wait(timeout=30)

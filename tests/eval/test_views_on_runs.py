@@ -21,19 +21,37 @@ def test_view_with_a_trained_policy(synthetic_dataset, tmp_path):
     from geomola.eval.rerun_view import query_frames, recording_contents
 
     run = tmp_path / "policy"
-    res = CliRunner().invoke(app, ["train-policy", "--data", str(synthetic_dataset), "--out", str(run), "--no-latents",
-                                   "--preset", "tiny", "--set", "train.steps=2", "--set", "train.log_every=1"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "train-policy",
+            "--data",
+            str(synthetic_dataset),
+            "--out",
+            str(run),
+            "--no-latents",
+            "--preset",
+            "tiny",
+            "--set",
+            "train.steps=2",
+            "--set",
+            "train.log_every=1",
+        ],
+    )
     assert res.exit_code == 0, res.output
     rrd = tmp_path / "p.rrd"
-    res = CliRunner().invoke(app, ["view", str(synthetic_dataset), "--episode", "1", "--policy", str(run),
-                                   "--every", "4", "--rrd", str(rrd)])
+    res = CliRunner().invoke(
+        app, ["view", str(synthetic_dataset), "--episode", "1", "--policy", str(run), "--every", "4", "--rrd", str(rrd)]
+    )
     assert res.exit_code == 0, res.output
     ep = geomola.open_dataset(synthetic_dataset).episode(1)
     queries = query_frames(ep)
     assert res.output.count("predicted keypose off by") == len(queries)
     rec = recording_contents(rrd)
     assert sorted(rec["prediction_error_mm/arm0"]["frames"]) == [f for f, _ in queries]
-    targets = dict(zip(rec["world/ee/arm0/target"]["frames"], rec["world/ee/arm0/target"]["columns"]["Points3D:positions"]))
+    targets = dict(
+        zip(rec["world/ee/arm0/target"]["frames"], rec["world/ee/arm0/target"]["columns"]["Points3D:positions"])
+    )
     for frame, key in queries:
         np.testing.assert_allclose(np.array(targets[frame])[0], ep.get("ee_pose", key)[0, :3], atol=1e-6)
 
@@ -68,13 +86,14 @@ def test_pretrain_run_futures_curves_and_codes(synthetic_dataset, tmp_path):
     assert {"losses", "codebook perplexity", "codebook utilisation", "dead codes"} <= titles
 
     pytest.importorskip("rerun", reason="rerun-sdk (the viz extra) is not installed")
+    from geomola.eval.rerun_view import recording_contents
     from geomola.runs.codes import assignments
     from geomola.runs.latent_run import load_run
-    from geomola.eval.rerun_view import recording_contents
 
     rrd = tmp_path / "codes.rrd"
-    res = CliRunner().invoke(app, ["view", str(synthetic_dataset), "--episode", "0", "--latents", str(run),
-                                   "--rrd", str(rrd)])
+    res = CliRunner().invoke(
+        app, ["view", str(synthetic_dataset), "--episode", "0", "--latents", str(run), "--rrd", str(rrd)]
+    )
     assert res.exit_code == 0, res.output
     codes = assignments(load_run(run), geomola.open_dataset(synthetic_dataset), [0], show_progress=False)[0][0]
     logged = recording_contents(rrd)["latents/codes"]

@@ -142,12 +142,13 @@ def test_calvin_real_frame_lands_table_and_blocks():
         pytest.skip(f"real CALVIN sample not present at {path}")
     frame = np.load(path)
     view = look_at_view_matrix(CALVIN_STATIC["eye"], CALVIN_STATIC["target"], CALVIN_STATIC["up"])
-    pts = backproject_np(frame["depth_static"], intrinsics_from_fov(10.0, 200, 200),
-                         opencv_c2w_from_opengl_view(view)).reshape(-1, 3)
+    pts = backproject_np(
+        frame["depth_static"], intrinsics_from_fov(10.0, 200, 200), opencv_c2w_from_opengl_view(view)
+    ).reshape(-1, 3)
     counts, edges = np.histogram(pts[:, 2], bins=np.arange(0.2, 1.0, 0.01))
     assert edges[counts.argmax()] == pytest.approx(0.44, abs=0.011)  # the table plane
     for b in range(3):
-        block = frame["scene_obs"][6 + 6 * b: 9 + 6 * b]
+        block = frame["scene_obs"][6 + 6 * b : 9 + 6 * b]
         assert np.linalg.norm(pts - block, axis=1).min() < 0.025
 
 

@@ -131,8 +131,12 @@ def _centroid(img):
 
 @pytest.mark.parametrize(
     "size, interp",
-    [((20, 15), cv2.INTER_AREA), ((40, 30), cv2.INTER_LINEAR), ((50, 30), cv2.INTER_LINEAR),
-     ((160, 120), cv2.INTER_LINEAR)],
+    [
+        ((20, 15), cv2.INTER_AREA),
+        ((40, 30), cv2.INTER_LINEAR),
+        ((50, 30), cv2.INTER_LINEAR),
+        ((160, 120), cv2.INTER_LINEAR),
+    ],
 )
 def test_scale_intrinsics_matches_cv2_resize(size, interp):
     W, H = 80, 60

@@ -10,13 +10,15 @@ LO, HI = np.array([-1.0, 0.0, 0.5]), np.array([1.0, 2.0, 1.5])
 
 
 def test_crop_mask_known_points_numpy_and_torch():
-    pts = np.array([
-        [0.0, 1.0, 1.0],    # inside
-        [1.0, 2.0, 1.5],    # on the upper corner: inside (closed box)
-        [1.01, 1.0, 1.0],   # x too large
-        [0.0, -0.1, 1.0],   # y too small
-        [0.0, 1.0, np.nan],  # no depth
-    ])
+    pts = np.array(
+        [
+            [0.0, 1.0, 1.0],  # inside
+            [1.0, 2.0, 1.5],  # on the upper corner: inside (closed box)
+            [1.01, 1.0, 1.0],  # x too large
+            [0.0, -0.1, 1.0],  # y too small
+            [0.0, 1.0, np.nan],  # no depth
+        ]
+    )
     expected = [True, True, False, False, False]
     assert crop_points_to_bounds(pts, LO, HI).tolist() == expected
     mask_t = crop_points_to_bounds(torch.as_tensor(pts, dtype=torch.float32), LO, HI)

@@ -80,7 +80,7 @@ def test_batched_equals_per_item():
     valid = torch.rand(5, 300) > 0.2
     batched = farthest_point_sampling(pts, 40, valid=valid, seed=5)
     for b in range(5):
-        single = farthest_point_sampling(pts[b: b + 1], 40, valid=valid[b: b + 1], start=batched[b: b + 1, 0])
+        single = farthest_point_sampling(pts[b : b + 1], 40, valid=valid[b : b + 1], start=batched[b : b + 1, 0])
         assert torch.equal(single[0], batched[b])
 
 

@@ -122,8 +122,9 @@ def test_euler_hand_computed_cases():
 
 def test_euler_round_trips_and_gimbal_lock():
     rng = np.random.default_rng(3)
-    e = np.stack([rng.uniform(-math.pi, math.pi, 300), rng.uniform(-1.5, 1.5, 300),
-                  rng.uniform(-math.pi, math.pi, 300)], -1)
+    e = np.stack(
+        [rng.uniform(-math.pi, math.pi, 300), rng.uniform(-1.5, 1.5, 300), rng.uniform(-math.pi, math.pi, 300)], -1
+    )
     np.testing.assert_allclose(matrix_to_euler_xyz(euler_xyz_to_matrix(e)), e, atol=1e-9)
     q = euler_xyz_to_quat_xyzw(e)
     np.testing.assert_allclose(quat_xyzw_to_matrix(q), euler_xyz_to_matrix(e), atol=1e-12)
@@ -190,8 +191,9 @@ def test_geodesic_angle_known_rotations():
     assert geodesic_angle_np(np.eye(3), Rx(1e-7)) == pytest.approx(1e-7, rel=1e-6)  # acos would fail
     Rs = np.stack([Rz(0.3), Ry(2.0)])
     np.testing.assert_allclose(geodesic_angle(Rs, np.eye(3)), [0.3, 2.0])
-    np.testing.assert_allclose(geodesic_angle_torch(torch.as_tensor(Rs), torch.eye(3, dtype=torch.float64)).numpy(),
-                               [0.3, 2.0])
+    np.testing.assert_allclose(
+        geodesic_angle_torch(torch.as_tensor(Rs), torch.eye(3, dtype=torch.float64)).numpy(), [0.3, 2.0]
+    )
     q1, q2 = matrix_to_quat_xyzw(Rx(0.5)), matrix_to_quat_xyzw(Rx(0.5) @ Ry(-0.4))
     assert quat_angle_xyzw(q1, q2) == pytest.approx(0.4)
     assert quat_angle_xyzw(q1, -q1) == pytest.approx(0.0, abs=1e-12)

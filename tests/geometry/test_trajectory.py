@@ -42,9 +42,11 @@ def test_knots_are_interpolated_and_a_cubic_is_reproduced_between_them():
     np.testing.assert_allclose(p[::2], pos, atol=1e-12)
     # a straight line is reproduced exactly by the natural spline (zero second derivatives)
     line = np.linspace(0, 1, 4)[:, None] * np.array([1.0, -2.0, 3.0])
-    np.testing.assert_allclose(cubic_resample(line, np.array([0.5, 1.25, 2.75])),
-                               np.array([0.5, 1.25, 2.75])[:, None] / 3 * np.array([1.0, -2.0, 3.0]),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        cubic_resample(line, np.array([0.5, 1.25, 2.75])),
+        np.array([0.5, 1.25, 2.75])[:, None] / 3 * np.array([1.0, -2.0, 3.0]),
+        atol=1e-12,
+    )
 
 
 def test_rotation_midpoints_are_slerp():

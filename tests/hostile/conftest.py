@@ -51,7 +51,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 # A conversion in a child process that stops after `pause_after` frames: it writes READY, waits for GO
 # (or dies with os._exit(137) when GO is "kill"), then goes on. argv: raw out pause_after workdir overwrite
-PAUSED_CONVERSION = '''
+PAUSED_CONVERSION = """
 import os, sys, time
 from pathlib import Path
 from geomola.data import store
@@ -71,7 +71,7 @@ def paused_append(self, frame):
     original(self, frame)
 store.ShardWriter._append = paused_append
 convert(RLBenchSource(), raw, out, ConvertOptions(show_progress=False, episodes_per_shard=1, overwrite=overwrite))
-'''
+"""
 
 
 class PausedConversion:
@@ -83,7 +83,19 @@ class PausedConversion:
 
         work.mkdir(parents=True, exist_ok=True)
         self.work = work
-        self.proc = subprocess.Popen([sys.executable, "-c", PAUSED_CONVERSION, str(raw), str(out), str(pause_after), str(work), "1" if overwrite else "0"], cwd=REPO)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                PAUSED_CONVERSION,
+                str(raw),
+                str(out),
+                str(pause_after),
+                str(work),
+                "1" if overwrite else "0",
+            ],
+            cwd=REPO,
+        )
         deadline = time.time() + 120
         while not (work / "READY").exists():
             assert self.proc.poll() is None, "the paused conversion ended before it paused"
@@ -109,8 +121,9 @@ def small_dataset(tmp_path_factory) -> Path:
     """A valid two-camera converted dataset (3 episodes of 8 frames, 16x16, 2 shards), written once per session."""
     from tests.fixtures.synthetic import write_synthetic_dataset
 
-    return write_synthetic_dataset(tmp_path_factory.mktemp("hostile") / "ds", n_episodes=3, length=8,
-                                   cameras=("front", "wrist"), size=(16, 16))
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("hostile") / "ds", n_episodes=3, length=8, cameras=("front", "wrist"), size=(16, 16)
+    )
 
 
 @pytest.fixture
@@ -131,8 +144,9 @@ def small_export(small_dataset, tmp_path_factory) -> Path:
     train = FrameWindowDataset(ds, episodes=[0, 1], window=2, cameras=["front"])
     val = FrameWindowDataset(ds, episodes=[2], window=2, cameras=["front"])
     out = tmp_path_factory.mktemp("hostile") / "wds"
-    export_training_samples(ds, out, "pretrain", {"train": train, "val": val},
-                            4 * entry_bytes(encode_sample(train[0])) + 2 * 10240)
+    export_training_samples(
+        ds, out, "pretrain", {"train": train, "val": val}, 4 * entry_bytes(encode_sample(train[0])) + 2 * 10240
+    )
     return out
 
 

@@ -8,7 +8,6 @@ a file; after the fix the archive is refused from its zip entries, before anythi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Tuple
 
 import pytest
 import torch
@@ -29,11 +28,11 @@ class Planted(nn.Module):
         return x
 
     @torch.jit.export
-    def __getstate__(self) -> Tuple[str, bool]:
+    def __getstate__(self) -> tuple[str, bool]:
         return (self.marker, self.training)
 
     @torch.jit.export
-    def __setstate__(self, state: Tuple[str, bool]) -> None:
+    def __setstate__(self, state: tuple[str, bool]) -> None:
         self.marker = state[0]
         written = torch.from_file(state[0], shared=True, size=4, dtype=torch.uint8)  # creates the file
         self.training = state[1] or int(written.numel()) < 0

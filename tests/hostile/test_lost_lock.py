@@ -43,7 +43,9 @@ def test_second_overwrite_fails_and_out_survives(tmp_path, capsys):
 
 def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path, capsys):
     raw, out = rlbench_task(tmp_path / "raw"), tmp_path / "out"
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True
+    )
     lock_path(out).write_text(dead.stdout)  # left behind by a conversion that was killed
     assert run_cli(["convert", "rlbench", raw, out, "-q"], capsys)[0] == 0
     assert len(geomola.open_dataset(out)) == 2 and not lock_path(out).exists()
@@ -51,11 +53,15 @@ def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path, capsys):
 
 def test_killed_conversion_with_workers_leaves_no_live_lock(tmp_path, capsys):
     raw, out = rlbench_task(tmp_path / "raw"), tmp_path / "out"
-    script = ("import os, sys; from pathlib import Path; from geomola.data import store;"
-              "from geomola.pipelines.driver import ConvertOptions, convert; from geomola.pipelines.rlbench import RLBenchSource;"
-              "store.ShardWriter._append = lambda self, frame: os._exit(137);"
-              "convert(RLBenchSource(), Path(sys.argv[1]), Path(sys.argv[2]), ConvertOptions(show_progress=False, jobs=2))")
-    assert subprocess.run([sys.executable, "-c", script, str(raw), str(out)], check=False).returncode == 137  # its workers outlive it
+    script = (
+        "import os, sys; from pathlib import Path; from geomola.data import store;"
+        "from geomola.pipelines.driver import ConvertOptions, convert; from geomola.pipelines.rlbench import RLBenchSource;"
+        "store.ShardWriter._append = lambda self, frame: os._exit(137);"
+        "convert(RLBenchSource(), Path(sys.argv[1]), Path(sys.argv[2]), ConvertOptions(show_progress=False, jobs=2))"
+    )
+    assert (
+        subprocess.run([sys.executable, "-c", script, str(raw), str(out)], check=False).returncode == 137
+    )  # its workers outlive it
     assert run_cli(["convert", "rlbench", raw, out, "-q"], capsys)[0] == 0
     assert len(geomola.open_dataset(out)) == 2
 
@@ -64,7 +70,11 @@ def test_training_run_folder_is_locked(synthetic_dataset, tmp_path, capsys):
     run = tmp_path / "policy"
     run.mkdir()
     with folder_lock(run, "training run"):  # a training process holds the run
-        line = one_line_error(*run_cli(["train-policy", "--data", synthetic_dataset, "--out", run, "--no-latents", "--steps", "1"], capsys))
+        line = one_line_error(
+            *run_cli(
+                ["train-policy", "--data", synthetic_dataset, "--out", run, "--no-latents", "--steps", "1"], capsys
+            )
+        )
     assert "another training run is writing it" in line
     assert list(run.iterdir()) == []
 
@@ -72,6 +82,10 @@ def test_training_run_folder_is_locked(synthetic_dataset, tmp_path, capsys):
 def test_pretrain_run_folder_is_locked(synthetic_dataset, tmp_path, capsys):
     run = tmp_path / "pt"
     with folder_lock(run, "training run"):
-        line = one_line_error(*run_cli(["pretrain", "--data", synthetic_dataset, "--out", run, "--steps", "1", "--vae-steps", "1"], capsys))
+        line = one_line_error(
+            *run_cli(
+                ["pretrain", "--data", synthetic_dataset, "--out", run, "--steps", "1", "--vae-steps", "1"], capsys
+            )
+        )
     assert "another training run is writing it" in line
     assert not run.exists()

@@ -25,9 +25,19 @@ SIZE = 16
 def make_policy(n_arms: int = 1) -> Policy:
     """A randomly initialised tiny no-latents policy on one camera (checks come before the model runs)."""
     torch.manual_seed(0)
-    model = Policy3D(preset("tiny", workspace_lo=[-0.5, -0.5, 0.0], workspace_hi=[0.5, 0.5, 1.0], no_latents=True,
-                            image_size=SIZE, n_arms=n_arms))
-    cfg = SimpleNamespace(options=SimpleNamespace(eval_sampler="ddim", eval_steps=2), model=SimpleNamespace(cameras=["front"]))
+    model = Policy3D(
+        preset(
+            "tiny",
+            workspace_lo=[-0.5, -0.5, 0.0],
+            workspace_hi=[0.5, 0.5, 1.0],
+            no_latents=True,
+            image_size=SIZE,
+            n_arms=n_arms,
+        )
+    )
+    cfg = SimpleNamespace(
+        options=SimpleNamespace(eval_sampler="ddim", eval_steps=2), model=SimpleNamespace(cameras=["front"])
+    )
     return Policy(model, cfg)
 
 
@@ -36,8 +46,12 @@ def observation(n_arms: int = 1, **over) -> dict:
     ys, xs = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32) / SIZE - 0.5
     pm = np.stack([xs, ys, np.full_like(xs, 0.3)], -1)
     state = np.tile(np.array([0.0, 0.0, 0.5, 0, 0, 0, 1, 1], np.float32), (n_arms, 1))
-    obs = {"rgb": {"front": np.full((SIZE, SIZE, 3), 128, np.uint8)}, "pointmap": {"front": pm},
-           "ee_state": state, "instruction": "open the drawer"}
+    obs = {
+        "rgb": {"front": np.full((SIZE, SIZE, 3), 128, np.uint8)},
+        "pointmap": {"front": pm},
+        "ee_state": state,
+        "instruction": "open the drawer",
+    }
     obs.update(over)
     return obs
 
@@ -89,16 +103,19 @@ def test_one_valid_point_is_enough(policy):
     assert np.isfinite(policy.act(observation(pointmap={"front": pm}))["position"]).all()
 
 
-@pytest.mark.parametrize("state", [np.zeros(7), np.zeros(9), np.zeros((2, 8)), np.zeros(16), np.zeros((4, 4)),
-                                   np.zeros((1, 1, 1, 8)), []])
+@pytest.mark.parametrize(
+    "state", [np.zeros(7), np.zeros(9), np.zeros((2, 8)), np.zeros(16), np.zeros((4, 4)), np.zeros((1, 1, 1, 8)), []]
+)
 def test_state_of_the_wrong_length_is_refused(policy, state):
     """Traceback (numpy's "cannot reshape") or, for 16 values, a silent second arm."""
     with pytest.raises(InputError, match=r"ee_state has shape .* the policy drives 1 arm\(s\): give \(1, 8\)"):
         policy.act(observation(ee_state=state))
 
 
-@pytest.mark.parametrize("state", ["0 0 0.5 0 0 0 1 1", None, [[0.0] * 8, [0.0] * 3], {"x": 1},
-                                   np.array(["a"] * 8), [True] * 8, [object()] * 8])
+@pytest.mark.parametrize(
+    "state",
+    ["0 0 0.5 0 0 0 1 1", None, [[0.0] * 8, [0.0] * 3], {"x": 1}, np.array(["a"] * 8), [True] * 8, [object()] * 8],
+)
 def test_state_of_the_wrong_type_is_refused(policy, state):
     """Traceback: numpy's ValueError / TypeError on a string, None, a ragged list or a dict."""
     with pytest.raises(InputError, match=r"ee_state (must hold numbers|is not an array of numbers)"):

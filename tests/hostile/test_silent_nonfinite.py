@@ -20,8 +20,10 @@ from tests.hostile.conftest import one_line_error, run_cli
 
 def strict_json(path):
     """Parse JSON refusing NaN and Infinity (as every strict JSON reader does)."""
+
     def refuse(token):
         raise ValueError(f"{path} holds {token}")
+
     return json.loads(path.read_text(), parse_constant=refuse)
 
 
@@ -60,11 +62,21 @@ def test_non_finite_joint_is_skipped_and_the_manifest_is_strict_json(tmp_path, c
 
 
 def test_non_finite_calvin_robot_state_names_the_frame_file(tmp_path, capsys):
-    split = write_calvin_split(tmp_path / "training", n_episodes=2, episode_len=6, lang=False, static_size=16, gripper_size=8, tactile_size=(4, 4))
+    split = write_calvin_split(
+        tmp_path / "training",
+        n_episodes=2,
+        episode_len=6,
+        lang=False,
+        static_size=16,
+        gripper_size=8,
+        tactile_size=(4, 4),
+    )
     bad = frame_file(split.path, split.episodes[0][0] + 3)
     with np.load(bad) as z:
         arrays = {k: z[k] for k in z.files}
     arrays["robot_obs"][1] = np.nan
     np.savez_compressed(bad, **arrays)
-    line = one_line_error(*run_cli(["convert", "calvin", split.path, tmp_path / "out", "--segments", "play", "-q"], capsys))
+    line = one_line_error(
+        *run_cli(["convert", "calvin", split.path, tmp_path / "out", "--segments", "play", "-q"], capsys)
+    )
     assert "frame 3" in line and bad.name in line

@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import torch
 
-from geomola.train import policy as tp
 from geomola.runs.checkpoint import seed_everything
 from geomola.runs.config import load_config
+from geomola.train import policy as tp
 
 
 def _weights(dataset, out, seed: int) -> dict[str, torch.Tensor]:
-    cfg = load_config("policy/tiny", None, {"train.steps": 2, "train.seed": seed, "model.no_latents": True,
-                                            "train.ckpt_every": 2, "train.log_every": 2})
+    cfg = load_config(
+        "policy/tiny",
+        None,
+        {"train.steps": 2, "train.seed": seed, "model.no_latents": True, "train.ckpt_every": 2, "train.log_every": 2},
+    )
     tp.run_train_policy(cfg, dataset, out, log=lambda s: None)
     from geomola.eval.policy_api import Policy
 

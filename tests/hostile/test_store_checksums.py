@@ -35,7 +35,7 @@ def block_file(root: Path, name: str) -> Path:
 def chunk_span(path: Path, row: int) -> tuple[int, int]:
     """(offset, nbytes) of inner chunk `row` of a shard file, from its index."""
     data = path.read_bytes()
-    index = np.frombuffer(data[-(16 * BLOCK_FRAMES + 4):-4], "<u8").reshape(BLOCK_FRAMES, 2)
+    index = np.frombuffer(data[-(16 * BLOCK_FRAMES + 4) : -4], "<u8").reshape(BLOCK_FRAMES, 2)
     return int(index[row, 0]), int(index[row, 1])
 
 
@@ -58,8 +58,9 @@ def problems_of(root: Path) -> list[str]:
     return [str(p) for p in validate_dataset(root)]
 
 
-@pytest.mark.parametrize("name", ["cameras/front/rgb", "cameras/wrist/rgb", "cameras/front/pointmap",
-                                  "cameras/wrist/pointmap"])
+@pytest.mark.parametrize(
+    "name", ["cameras/front/rgb", "cameras/wrist/rgb", "cameras/front/pointmap", "cameras/wrist/pointmap"]
+)
 def test_flipped_byte_in_an_image_frame(dataset_copy, name):
     """Silent wrong result: the frame decoded to other pixels / points, and validate said ok (it never read RGB)."""
     path = flip_frame(dataset_copy, name)
@@ -73,8 +74,18 @@ def test_flipped_byte_in_an_image_frame(dataset_copy, name):
     ep.get(f"{cam}/{field}", FRAME + 1)  # the other frames still read
 
 
-@pytest.mark.parametrize("name", ["ee_pose", "joints", "gripper", "gripper_raw", "cameras/front/extrinsics",
-                                  "cameras/wrist/intrinsics", "scene_sample"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "ee_pose",
+        "joints",
+        "gripper",
+        "gripper_raw",
+        "cameras/front/extrinsics",
+        "cameras/wrist/intrinsics",
+        "scene_sample",
+    ],
+)
 def test_flipped_byte_in_a_low_dim_chunk(dataset_copy, name):
     """Silent wrong result: a flipped byte in a pose chunk gave other poses (or a blosc error without the file)."""
     chunk = dataset_copy / SHARD / name / "c" / "0"
@@ -93,7 +104,9 @@ def test_flipped_byte_in_a_shard_index(dataset_copy):
     """Silent wrong result / traceback: a corrupt index pointed the reader at other bytes."""
     path = block_file(dataset_copy, "cameras/front/rgb")
     flip(path, path.stat().st_size - 4 - 16 * BLOCK_FRAMES + 16 * ROW)  # the offset of row ROW
-    message = rf"{path}: cameras/front/rgb chunk index of episode 0 frame 0 \(shard row 0\) onwards: crc32c checksum mismatch"
+    message = (
+        rf"{path}: cameras/front/rgb chunk index of episode 0 frame 0 \(shard row 0\) onwards: crc32c checksum mismatch"
+    )
     with pytest.raises(InputError, match=message):
         geomola.open_dataset(dataset_copy).episode(0).rgb("front", 0)
     problems = problems_of(dataset_copy)
@@ -104,12 +117,18 @@ def test_truncated_image_shard_file(dataset_copy):
     """Traceback: a shard file cut short (a copy interrupted) raised OSError / blosc errors."""
     path = block_file(dataset_copy, "cameras/wrist/pointmap")
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
-    with pytest.raises(InputError, match=rf"{path}: cameras/wrist/pointmap chunk index of episode 0 frame 0 "
-                                         r"\(shard row 0\) onwards: crc32c checksum mismatch"):
+    with pytest.raises(
+        InputError,
+        match=rf"{path}: cameras/wrist/pointmap chunk index of episode 0 frame 0 "
+        r"\(shard row 0\) onwards: crc32c checksum mismatch",
+    ):
         geomola.open_dataset(dataset_copy).episode(0).pointmap("wrist")
     path.write_bytes(path.read_bytes()[:100])  # shorter than the index itself
-    with pytest.raises(InputError, match=rf"{path}: cameras/wrist/pointmap chunk index .*: the file has 100 bytes, "
-                                         "fewer than its index \\(truncated file\\)"):
+    with pytest.raises(
+        InputError,
+        match=rf"{path}: cameras/wrist/pointmap chunk index .*: the file has 100 bytes, "
+        "fewer than its index \\(truncated file\\)",
+    ):
         geomola.open_dataset(dataset_copy).episode(0).pointmap("wrist")
     assert len(problems_of(dataset_copy)) == 1
 
@@ -166,7 +185,7 @@ def downgrade_to_schema_1_0(root: Path) -> None:
                 for f in (shard / name / "c").rglob("*"):
                     if f.is_file():
                         data = f.read_bytes()
-                        index = np.frombuffer(data[-(16 * BLOCK_FRAMES + 4):-4], "<u8").reshape(-1, 2).copy()
+                        index = np.frombuffer(data[-(16 * BLOCK_FRAMES + 4) : -4], "<u8").reshape(-1, 2).copy()
                         chunks = [data[o : o + n - 4] for o, n in index if o != np.iinfo(np.uint64).max]
                         offsets = np.cumsum([0] + [len(c) for c in chunks])
                         for i, c in enumerate(chunks):
@@ -205,6 +224,9 @@ def test_corrupt_pointmap_in_a_store_without_checksums_does_not_crash_validate(o
     offset, nbytes = chunk_span(path, ROW)
     flip(path, offset, 16)  # the blosc header of the chunk
     problems = problems_of(old_store)
-    assert any(p.startswith(f"{path}: cameras/front/pointmap episode {EPISODE} frame {FRAME} (shard row {ROW}): "
-                            "cannot be decompressed") for p in problems), problems
-
+    assert any(
+        p.startswith(
+            f"{path}: cameras/front/pointmap episode {EPISODE} frame {FRAME} (shard row {ROW}): cannot be decompressed"
+        )
+        for p in problems
+    ), problems

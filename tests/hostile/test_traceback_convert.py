@@ -28,7 +28,9 @@ def corrupt_member(npz: Path, member: str) -> None:
     with zipfile.ZipFile(npz) as z:
         info = z.getinfo(member)
     data = bytearray(npz.read_bytes())
-    name_len, extra_len = (int.from_bytes(data[info.header_offset + o : info.header_offset + o + 2], "little") for o in (26, 28))
+    name_len, extra_len = (
+        int.from_bytes(data[info.header_offset + o : info.header_offset + o + 2], "little") for o in (26, 28)
+    )
     start = info.header_offset + 30 + name_len + extra_len
     data[start : start + 16] = b"\xff" * 16
     npz.write_bytes(bytes(data))
@@ -146,7 +148,9 @@ def _failing_convert(tmp_path, on_error: str):
     raw = tmp_path / "raw"
     raw.mkdir(exist_ok=True)
     source = FailingSource(n_episodes=4, length=6, cameras=("front",), size=(8, 8), n_arms=1, seed=0)
-    return convert(source, raw, tmp_path / "out", ConvertOptions(show_progress=False, on_error=on_error, episodes_per_shard=2))
+    return convert(
+        source, raw, tmp_path / "out", ConvertOptions(show_progress=False, on_error=on_error, episodes_per_shard=2)
+    )
 
 
 def test_foreign_errors_of_a_reader_fail_naming_the_episode(tmp_path):

@@ -30,6 +30,7 @@ def tamper_index(export: Path, edit) -> Path:
 def rename_first_train_shard(name):
     def edit(index):
         index["splits"]["train"]["shards"][0]["name"] = name
+
     return edit
 
 
@@ -43,15 +44,30 @@ def test_shell_command_in_shard_name_runs_nothing(export_copy, tmp_path, how):
     """Code executed: `x.tar; touch P` spliced into `pipe:cat DIR/x.tar; touch P -` ran touch."""
     planted = tmp_path / "P"
     index = tamper_index(export_copy, rename_first_train_shard(f"x.tar; touch {planted}"))
-    data = {"pipe_index": f"pipe:cat {index}", "folder": str(export_copy),
-            "pipe_pattern": f"pipe:cat {export_copy}/train-{{000000..000001}}.tar"}[how]
+    data = {
+        "pipe_index": f"pipe:cat {index}",
+        "folder": str(export_copy),
+        "pipe_pattern": f"pipe:cat {export_copy}/train-{{000000..000001}}.tar",
+    }[how]
     with pytest.raises(InputError, match=r"index\.json: split 'train' shard 0: name 'x\.tar; touch .*refused"):
         read_all(data)
     assert not planted.exists()
 
 
-@pytest.mark.parametrize("name", ["../train-000000.tar", "/etc/passwd", "pipe:touch P", "train-000000.tar -",
-                                  "train-0.tar", "val-000000.tar", "train-000000.tar\n", "train-00000a.tar", 7])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "../train-000000.tar",
+        "/etc/passwd",
+        "pipe:touch P",
+        "train-000000.tar -",
+        "train-0.tar",
+        "val-000000.tar",
+        "train-000000.tar\n",
+        "train-00000a.tar",
+        7,
+    ],
+)
 def test_shard_name_outside_the_export_pattern_is_refused(export_copy, name):
     """Silent wrong result: a name with a path or another split's prefix read a file that is not this split's shard."""
     index = tamper_index(export_copy, rename_first_train_shard(name))
@@ -61,8 +77,10 @@ def test_shard_name_outside_the_export_pattern_is_refused(export_copy, name):
 
 def test_split_name_with_shell_characters_is_refused(export_copy):
     """Code executed (through the split's shard names): split names must be lower-case [a-z0-9_]."""
+
     def edit(index):
         index["splits"]["x;id"] = index["splits"].pop("val")
+
     index = tamper_index(export_copy, edit)
     with pytest.raises(InputError, match=rf"{index}: split name 'x;id' is not lower-case"):
         read_all(str(export_copy), "x;id")
@@ -74,8 +92,10 @@ def test_split_name_with_shell_characters_is_refused(export_copy):
 @pytest.mark.parametrize("samples", [-1, "4", 2.5, None, True])
 def test_sample_count_that_is_not_a_count_is_refused(export_copy, samples):
     """Traceback / silent wrong result: a count of "4" or -1 came out as a TypeError or a wrong epoch length."""
+
     def edit(index):
         index["splits"]["train"]["shards"][0]["samples"] = samples
+
     index = tamper_index(export_copy, edit)
     with pytest.raises(InputError, match=rf"{index}: shard train-000000.tar: sample count .* is not a non-negative"):
         open_training_data(str(export_copy), "pretrain")
@@ -83,8 +103,10 @@ def test_sample_count_that_is_not_a_count_is_refused(export_copy, samples):
 
 def test_splits_that_are_not_a_mapping_are_refused(export_copy):
     """Traceback: `splits` as a list raised a raw TypeError."""
+
     def edit(index):
         index["splits"] = [index["splits"]["train"]]
+
     index = tamper_index(export_copy, edit)
     with pytest.raises(InputError, match=rf"{index}: is not an index.json"):
         read_all(f"pipe:cat {index}")

@@ -74,8 +74,11 @@ def test_truncated_tar(export_copy, keep):
     """Traceback: tarfile's ReadError came out raw (or a partial last sample as a KeyError)."""
     tar = export_copy / SHARD
     tar.write_bytes(tar.read_bytes()[: int(tar.stat().st_size * keep)])
-    expect_error(export_copy, r": (tar is truncated or corrupt (after sample \d{9}|before its first sample)"
-                              r"|sample \d{9}: sample (has no meta.json|lacks member)|holds \d samples, the export's)")
+    expect_error(
+        export_copy,
+        r": (tar is truncated or corrupt (after sample \d{9}|before its first sample)"
+        r"|sample \d{9}: sample (has no meta.json|lacks member)|holds \d samples, the export's)",
+    )
 
 
 def test_tar_cut_at_a_member_boundary_has_fewer_samples_than_the_index(export_copy):
@@ -98,8 +101,15 @@ def test_meta_json_that_is_not_json(export_copy):
     expect_error(export_copy, rf": sample {key}: meta.json is not valid JSON")
 
 
-@pytest.mark.parametrize("meta", [{"fields": 3, "values": {}}, {"fields": [["rgb_past", "numpy", "rot13"]], "values": {}},
-                                  ["fields"], {"fields": [["x", "json", ""]], "values": {}}])
+@pytest.mark.parametrize(
+    "meta",
+    [
+        {"fields": 3, "values": {}},
+        {"fields": [["rgb_past", "numpy", "rot13"]], "values": {}},
+        ["fields"],
+        {"fields": [["x", "json", ""]], "values": {}},
+    ],
+)
 def test_meta_json_of_another_shape(export_copy, meta):
     """Traceback: TypeError / KeyError from a meta.json with other fields, encodings or values."""
     key = tamper(export_copy, lambda c, k: c.__setitem__(f"{k}.meta.json", json.dumps(meta).encode()))
@@ -108,26 +118,32 @@ def test_meta_json_of_another_shape(export_copy, meta):
 
 def test_object_array_member_is_refused(export_copy):
     """Traceback: numpy's "Object arrays cannot be loaded when allow_pickle=False" without the sample."""
+
     def edit(c, k):
         name = next(n for n in c if n.startswith(k) and n.endswith(".npy"))
         c[name] = npy(np.array([{"a": 1}], dtype=object), allow_pickle=True)
+
     key = tamper(export_copy, edit)
     expect_error(export_copy, rf": sample {key}: holds an object \(pickled\) array; refused")
 
 
 def test_unreadable_npy_member(export_copy):
     """Traceback: a .npy member of random bytes."""
+
     def edit(c, k):
         name = next(n for n in c if n.startswith(k) and n.endswith(".npy"))
         c[name] = b"\x93NUMPY garbage"
+
     key = tamper(export_copy, edit)
     expect_error(export_copy, rf": sample {key}: is not a readable sample")
 
 
 def test_missing_npy_member(export_copy):
     """Traceback before: the error named the sample but not in the tar's terms; now tar and sample."""
+
     def edit(c, k):
         del c[next(n for n in c if n.startswith(k) and n.endswith(".npy"))]
+
     key = tamper(export_copy, edit)
     expect_error(export_copy, rf": sample {key}: sample lacks member")
 
@@ -138,10 +154,12 @@ def raw_fields(content: dict[str, bytes], key: str) -> list[list[str]]:
 
 def test_member_of_another_shape_is_refused(export_copy):
     """Silent wrong result: a member of another shape decoded and went to the model."""
+
     def edit(c, k):
         name, _, enc = next(f for f in raw_fields(c, k) if f[1] != "json")
         stored = np.load(io.BytesIO(c[f"{k}.{name}.npy"]))
         c[f"{k}.{name}.npy"] = npy(np.concatenate([stored, stored]))
+
     key = tamper(export_copy, edit)
     expect_error(export_copy, rf": sample {key}: field '\w+' is float32 \[.*\], the export's index says float32 \[")
     pattern = f"pipe:cat {export_copy}/train-{{000000..000001}}.tar"  # shards named by a pattern: same check
@@ -151,6 +169,7 @@ def test_member_of_another_shape_is_refused(export_copy):
 
 def test_member_of_another_dtype_is_refused(export_copy):
     """Silent wrong result: a float64 member where the export wrote float32."""
+
     def edit(c, k):
         fields = raw_fields(c, k)
         i = next(i for i, f in enumerate(fields) if f[1] != "json")
@@ -161,19 +180,25 @@ def test_member_of_another_dtype_is_refused(export_copy):
         meta = json.loads(c[f"{k}.meta.json"])
         meta["fields"] = fields
         c[f"{k}.meta.json"] = json.dumps(meta).encode()
+
     key = tamper(export_copy, edit)
     expect_error(export_copy, rf": sample {key}: field '\w+' is float64 ")
 
 
 def test_extra_field_is_refused(export_copy):
     """Silent wrong result: a sample with a field the export never wrote."""
+
     def edit(c, k):
         meta = json.loads(c[f"{k}.meta.json"])
         meta["fields"].append(["sneaky", "json", ""])
         meta["values"]["sneaky"] = 1
         c[f"{k}.meta.json"] = json.dumps(meta).encode()
+
     key = tamper(export_copy, edit)
-    expect_error(export_copy, rf": sample {key}: sample fields differ from the export's index: missing \[\], unknown \['sneaky'\]")
+    expect_error(
+        export_copy,
+        rf": sample {key}: sample fields differ from the export's index: missing \[\], unknown \['sneaky'\]",
+    )
 
 
 def test_index_records_every_fields_dtype_and_shape(small_export):

@@ -54,7 +54,7 @@ def test_clip_rn50_loads_strictly_with_the_real_key_names(clip_file):
     path, state = clip_file
     model = load_clip_rn50(path)
     own = model.state_dict()
-    expected = {k[len("visual."):] for k in state if k.startswith("visual.")}
+    expected = {k[len("visual.") :] for k in state if k.startswith("visual.")}
     assert {k for k in own if not k.endswith("num_batches_tracked")} == expected
     torch.testing.assert_close(own["layer3.2.conv2.weight"], state["visual.layer3.2.conv2.weight"])
 

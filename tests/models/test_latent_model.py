@@ -10,9 +10,17 @@ import torch
 
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
-from geomola.models.pretrain_presets import (CodebookConfig, DiffusionConfig, EncoderConfig,
-                                             LatentModelConfig, TextConfig, VAEConfig, config_from_dict,
-                                             config_to_dict, get_preset)
+from geomola.models.pretrain_presets import (
+    CodebookConfig,
+    DiffusionConfig,
+    EncoderConfig,
+    LatentModelConfig,
+    TextConfig,
+    VAEConfig,
+    config_from_dict,
+    config_to_dict,
+    get_preset,
+)
 from geomola.models.text import WordTokenizer
 from geomola.models.vae import PointmapNormalizer
 
@@ -24,16 +32,29 @@ LO, HI = (-0.5, -0.5, 0.0), (0.5, 0.5, 1.0)
 
 def tiny_cfg(branches=("pointmap", "rgb"), text: str = "builtin") -> LatentModelConfig:
     return LatentModelConfig(
-        image_size=(S, S), window=W, branches=branches, bounds_lo=LO, bounds_hi=HI,
-        vae=VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4,
-                      mid_block_attention=False),
+        image_size=(S, S),
+        window=W,
+        branches=branches,
+        bounds_lo=LO,
+        bounds_hi=HI,
+        vae=VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4, mid_block_attention=False),
         encoder=EncoderConfig(patch_size=8, hidden=32, depth=1, heads=2, mlp_ratio=2.0, n_queries=4),
         codebook=CodebookConfig(num_codes=8, code_dim=8, replace_schedule=((100, 10),)),
-        diffusion=DiffusionConfig(hidden=32, depth=1, heads=2, mlp_ratio=2.0, latent_patch=4,
-                                  train_timesteps=50, inference_steps=5, beta_schedule="linear",
-                                  beta_start=1e-4, beta_end=0.02),
-        text=TextConfig(kind=text, dim=16, depth=1, heads=2, max_len=8, stored_dim=6,
-                        vocab=WordTokenizer.from_texts(INSTR).vocab()),
+        diffusion=DiffusionConfig(
+            hidden=32,
+            depth=1,
+            heads=2,
+            mlp_ratio=2.0,
+            latent_patch=4,
+            train_timesteps=50,
+            inference_steps=5,
+            beta_schedule="linear",
+            beta_start=1e-4,
+            beta_end=0.02,
+        ),
+        text=TextConfig(
+            kind=text, dim=16, depth=1, heads=2, max_len=8, stored_dim=6, vocab=WordTokenizer.from_texts(INSTR).vocab()
+        ),
     )
 
 
@@ -49,16 +70,27 @@ def window_batch(seed: int = 0, shift: float = 0.0) -> dict:
     base = torch.rand(B, 1, S, S, 3, generator=g) * 0.6 - 0.3
     base[..., 2] += 0.5
     t = torch.arange(2 * W, dtype=torch.float32).reshape(1, -1, 1, 1, 1)
-    metres = base + t * torch.tensor([shift, 0.0, 0.0]) if shift else base + 0.02 * torch.randn(
-        B, 2 * W, S, S, 3, generator=g)
+    metres = (
+        base + t * torch.tensor([shift, 0.0, 0.0])
+        if shift
+        else base + 0.02 * torch.randn(B, 2 * W, S, S, 3, generator=g)
+    )
     metres[:, :, :3, :3] = float("nan")  # an invalid corner
     pm, valid = norm.normalize(metres)
     pm, valid = pm.permute(0, 1, 4, 2, 3), valid[:, :, None]
     rgb = torch.rand(B, 2 * W, 3, S, S, generator=g) * 2 - 1
-    return {"rgb_past": rgb[:, :W], "rgb_future": rgb[:, W:], "pointmap_past": pm[:, :W],
-            "pointmap_future": pm[:, W:], "valid_past": valid[:, :W], "valid_future": valid[:, W:],
-            "pad_past": torch.ones(B, W, dtype=torch.bool), "pad_future": torch.ones(B, W, dtype=torch.bool),
-            "instruction": INSTR[:B], "lang_embedding": torch.randn(B, 6, generator=g)}
+    return {
+        "rgb_past": rgb[:, :W],
+        "rgb_future": rgb[:, W:],
+        "pointmap_past": pm[:, :W],
+        "pointmap_future": pm[:, W:],
+        "valid_past": valid[:, :W],
+        "valid_future": valid[:, W:],
+        "pad_past": torch.ones(B, W, dtype=torch.bool),
+        "pad_future": torch.ones(B, W, dtype=torch.bool),
+        "instruction": INSTR[:B],
+        "lang_embedding": torch.randn(B, 6, generator=g),
+    }
 
 
 def test_both_branches_have_parameters_and_loss_terms():
@@ -68,7 +100,9 @@ def test_both_branches_have_parameters_and_loss_terms():
     assert any(n.startswith("branches.rgb.") for n in names)
     loss, metrics = m.loss(window_batch())
     assert {"loss_pointmap", "loss_rgb", "loss_vq", "perplexity", "utilisation", "dead_codes"} <= set(metrics)
-    assert metrics["loss"] == pytest.approx(metrics["loss_pointmap"] + metrics["loss_rgb"] + metrics["loss_vq"], rel=1e-5)
+    assert metrics["loss"] == pytest.approx(
+        metrics["loss_pointmap"] + metrics["loss_rgb"] + metrics["loss_vq"], rel=1e-5
+    )
     assert all(not p.requires_grad for p in m.vaes.parameters())
 
 
@@ -121,8 +155,7 @@ def test_gradients_reach_encoder_text_codebook_and_denoisers():
         loss, _ = m.loss(window_batch())
         loss.backward()
         opt.step()
-    for part in (m.encoder.patch, m.text.embed, m.branches["pointmap"].denoiser.inp,
-                 m.branches["rgb"].denoiser.inp):
+    for part in (m.encoder.patch, m.text.embed, m.branches["pointmap"].denoiser.inp, m.branches["rgb"].denoiser.inp):
         assert part.weight.grad is not None and part.weight.grad.abs().sum() > 0
     assert m.nsvq.codebook.grad.abs().sum() > 0
 
@@ -197,8 +230,9 @@ def test_cached_latents_give_the_same_loss():
 def test_stored_sentence_embeddings_and_camera_axis():
     m = build(text="stored")
     batch = window_batch()
-    two_views = {k: (v.unsqueeze(2) if k.split("_")[0] in ("rgb", "pointmap", "valid") else v)
-                 for k, v in batch.items()}  # (B, w, V=1, C, H, W), as with a camera list
+    two_views = {
+        k: (v.unsqueeze(2) if k.split("_")[0] in ("rgb", "pointmap", "valid") else v) for k, v in batch.items()
+    }  # (B, w, V=1, C, H, W), as with a camera list
     torch.manual_seed(3)
     a, metrics = m.loss(batch)
     torch.manual_seed(3)
@@ -308,7 +342,7 @@ def test_untrained_denoiser_loss_is_the_mean_square_of_its_target(prediction):
     torch.manual_seed(5)
     torch.randint(0, 20, (4,))  # the same draws as the loss: steps, then the noise
     eps = torch.randn_like(future)
-    expected = (future ** 2).mean() if prediction == "sample" else (eps ** 2).mean()
+    expected = (future**2).mean() if prediction == "sample" else (eps**2).mean()
     torch.testing.assert_close(loss, expected)
 
 

@@ -65,7 +65,7 @@ def test_vq_loss_hand_computed():
 def test_perplexity_of_known_distributions():
     assert perplexity(torch.tensor([5.0, 0, 0, 0])) == pytest.approx(1.0)
     assert perplexity(torch.tensor([3.0, 3, 3, 3, 0, 0])) == pytest.approx(4.0)
-    assert perplexity(torch.tensor([1.0, 1.0, 2.0])) == pytest.approx(2 ** 1.5)  # exp(1.5 ln 2)
+    assert perplexity(torch.tensor([1.0, 1.0, 2.0])) == pytest.approx(2**1.5)  # exp(1.5 ln 2)
     assert perplexity(torch.zeros(3)) == 0.0
 
 
@@ -163,9 +163,17 @@ def _ddp_step(rank: int, out_dir: str) -> None:
     local = torch.bincount(idx.reshape(-1), minlength=16).float()
     usage = vq.usage.clone()
     replaced = vq.replace_dead_codes(vq._last_inputs)  # each rank offers its own batch
-    torch.save({"codebook": vq.codebook.detach().clone(), "usage": usage, "total": vq.total_usage.clone(),
-                "local": local, "replaced": replaced, "after_usage": vq.usage.clone()},
-               f"{out_dir}/rank{rank}.pt")
+    torch.save(
+        {
+            "codebook": vq.codebook.detach().clone(),
+            "usage": usage,
+            "total": vq.total_usage.clone(),
+            "local": local,
+            "replaced": replaced,
+            "after_usage": vq.usage.clone(),
+        },
+        f"{out_dir}/rank{rank}.pt",
+    )
 
 
 def _ddp_worker(rank: int, world: int, init: str, out_dir: str) -> None:

@@ -91,8 +91,9 @@ def test_6d_round_trip():
     q = q / q.norm(dim=-1, keepdim=True)
     back = sixd_to_quat(quat_to_6d(q))
     torch.testing.assert_close((back * q).sum(-1).abs(), torch.ones(50), atol=1e-5, rtol=0)
-    torch.testing.assert_close(quat_to_6d(torch.tensor([0.0, 0.0, 0.0, 1.0])),
-                               torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+    torch.testing.assert_close(
+        quat_to_6d(torch.tensor([0.0, 0.0, 0.0, 1.0])), torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    )
 
 
 def test_loss_falls_when_overfitting_one_batch(trained):
@@ -128,8 +129,9 @@ def test_sample_heads_give_the_exact_noise_for_the_true_clean_sample():
     x0, eps = torch.rand(6, 1, 1, 3, generator=g) * 2 - 1, torch.randn(6, 1, 1, 3, generator=g)
     t = torch.tensor([0, 3, 7, 11, 15, 19])
     noisy = model.position_scheduler.add_noise(x0, eps, t)
-    torch.testing.assert_close(model._epsilon_from_sample(model.position_scheduler, noisy, x0, t), eps,
-                               atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(
+        model._epsilon_from_sample(model.position_scheduler, noisy, x0, t), eps, atol=1e-4, rtol=1e-4
+    )
 
 
 def test_epsilon_heads_train_and_sample():

@@ -9,8 +9,14 @@ import torch
 
 from geomola.errors import ConfigError
 from geomola.models.pretrain_presets import TextConfig, config_from_dict, config_to_dict
-from geomola.models.text import (BuiltinTextEncoder, StoredEmbeddingEncoder, WordTokenizer,
-                                 build_text_encoder, resolve_text_kind, split_words)
+from geomola.models.text import (
+    BuiltinTextEncoder,
+    StoredEmbeddingEncoder,
+    WordTokenizer,
+    build_text_encoder,
+    resolve_text_kind,
+    split_words,
+)
 
 torch.set_num_threads(1)
 

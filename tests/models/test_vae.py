@@ -10,14 +10,26 @@ import torch
 
 from geomola.errors import InputError
 from geomola.models.pretrain_presets import VAEConfig
-from geomola.models.vae import (PointmapNormalizer, build_vae, calibrate_latent_stats, chamfer_mm,
-                                init_pointmap_vae_from_rgb, input_to_pointmap, input_to_rgb,
-                                load_diffusers_vae, pointmap_error_mm, pointmap_to_input, psnr,
-                                rgb_to_input, save_vae)
+from geomola.models.vae import (
+    PointmapNormalizer,
+    build_vae,
+    calibrate_latent_stats,
+    chamfer_mm,
+    init_pointmap_vae_from_rgb,
+    input_to_pointmap,
+    input_to_rgb,
+    load_diffusers_vae,
+    pointmap_error_mm,
+    pointmap_to_input,
+    psnr,
+    rgb_to_input,
+    save_vae,
+)
 
 torch.set_num_threads(1)
-TINY = VAEConfig(block_out_channels=(8, 16), layers_per_block=1, latent_channels=4, norm_num_groups=4,
-                 mid_block_attention=False)
+TINY = VAEConfig(
+    block_out_channels=(8, 16), layers_per_block=1, latent_channels=4, norm_num_groups=4, mid_block_attention=False
+)
 
 
 def tiny_vae(seed: int = 0):
@@ -97,8 +109,7 @@ def test_calibrated_latents_are_standardised():
     assert z.std(unbiased=False).item() == pytest.approx(1.0, abs=1e-3)
     # decode inverts the standardisation: same image as decoding the raw posterior mode
     raw = vae.posterior(data[0][0]).mode()
-    torch.testing.assert_close(vae.decode(vae.encode(data[0][0])), vae.vae.decode(raw).sample,
-                               atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(vae.decode(vae.encode(data[0][0])), vae.vae.decode(raw).sample, atol=1e-4, rtol=1e-4)
 
 
 def test_save_and_load_round_trip(tmp_path):

@@ -23,7 +23,14 @@ from geomola.schemas.calibration import (
     calibration_json_schema,
     load_calibration,
 )
-from tests.fixtures.aloha_writer import BOX, CAM_HEIGHT, calibration_for, camera_calibration, write_aloha_dataset, write_aloha_episode
+from tests.fixtures.aloha_writer import (
+    BOX,
+    CAM_HEIGHT,
+    calibration_for,
+    camera_calibration,
+    write_aloha_dataset,
+    write_aloha_episode,
+)
 
 QUIET = ConvertOptions(show_progress=False)
 HAS_MUJOCO = importlib.util.find_spec("mujoco") is not None and importlib.util.find_spec("gym_aloha") is not None
@@ -39,7 +46,9 @@ def _convert(raw, out, **kwargs):
 
 
 def test_compressed_layout_decodes_to_exactly_what_was_encoded(tmp_path):
-    ep = write_aloha_episode(tmp_path / "raw" / "episode_0.hdf5", T=4, cameras=("top", "cam_low"), compressed=True, ee_pose=True)
+    ep = write_aloha_episode(
+        tmp_path / "raw" / "episode_0.hdf5", T=4, cameras=("top", "cam_low"), compressed=True, ee_pose=True
+    )
     calibration_for(("top", "cam_low"), (24, 32)).save(tmp_path / "raw" / "calibration.json")
     ds = _convert(tmp_path / "raw", tmp_path / "ds")
     with h5py.File(ep.path) as f:
@@ -64,7 +73,10 @@ def test_plain_layout_keeps_rgb_bit_exact(tmp_path):
 # ---------------------------------------------------------------------------- depth and cameras
 
 
-@pytest.mark.parametrize("layout,dtype", [("cam_depth", "float32"), ("images_depth", "uint16"), ("cam_depth", "uint16"), ("images_depth", "float32")])
+@pytest.mark.parametrize(
+    "layout,dtype",
+    [("cam_depth", "float32"), ("images_depth", "uint16"), ("cam_depth", "uint16"), ("images_depth", "float32")],
+)
 def test_depth_variants_land_on_the_table_and_box(tmp_path, layout, dtype):
     write_aloha_dataset(tmp_path / "raw", n_episodes=1, T=3, depth=layout, depth_dtype=dtype, ee_pose=True)
     ds = _convert(tmp_path / "raw", tmp_path / "ds")
@@ -90,7 +102,9 @@ def test_depth_scale_option_overrides_millimetres(tmp_path):
 
 def test_camera_without_depth_needs_rgb_only(tmp_path):
     write_aloha_dataset(tmp_path / "raw", n_episodes=1, T=3, depth=None, ee_pose=True)
-    with pytest.raises(InputError, match="/observations/images/top_depth and /observations/images_depth/top.*--rgb-only"):
+    with pytest.raises(
+        InputError, match="/observations/images/top_depth and /observations/images_depth/top.*--rgb-only"
+    ):
         _convert(tmp_path / "raw", tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
     ds = _convert(tmp_path / "raw", tmp_path / "ds", rgb_only=True)
@@ -119,7 +133,9 @@ def test_joints_grippers_extras_instructions_and_fps(tmp_path):
     assert m.conversion["options"]["calibration_data"]["cameras"]["top"]["width"] == 32
     ep = ds.episode(1)
     with h5py.File(raw / "episode_1.hdf5") as f:
-        qpos, qvel, action, ee = (f[k][:] for k in ("/observations/qpos", "/observations/qvel", "/action", "/observations/ee_pose"))
+        qpos, qvel, action, ee = (
+            f[k][:] for k in ("/observations/qpos", "/observations/qvel", "/action", "/observations/ee_pose")
+        )
     np.testing.assert_array_equal(ep.get("joints"), qpos)
     np.testing.assert_array_equal(ep.get("extras/action"), action)
     np.testing.assert_array_equal(ep.get("extras/qvel"), qvel)
@@ -162,6 +178,7 @@ def test_forward_kinematics_known_poses():
 def test_forward_kinematics_matches_the_simulators_ee_pose():
     pytest.importorskip("dm_control")
     import mujoco
+
     from geomola.pipelines.aloha_fk import forward_kinematics
     from geomola.sim.aloha_env import AlohaSimEnv
 
@@ -237,8 +254,9 @@ def test_calibration_errors_name_the_file(tmp_path):
 
 
 def test_calibration_schema_file_matches_the_model():
-    import jsonschema
     from pathlib import Path
+
+    import jsonschema
 
     import geomola.schemas.calibration as module
 
@@ -276,10 +294,14 @@ def test_truncated_hdf5_and_skip(tmp_path):
 def test_mismatched_lengths_and_skip(tmp_path):
     raw = write_aloha_dataset(tmp_path / "raw", n_episodes=2, T=6, ee_pose=True)
     write_aloha_episode(raw / "episode_1.hdf5", T=6, image_frames=5, ee_pose=True)
-    with pytest.raises(InputError, match="mismatched lengths: /observations/images/top has 5 frames but /observations/qpos has 6"):
+    with pytest.raises(
+        InputError, match="mismatched lengths: /observations/images/top has 5 frames but /observations/qpos has 6"
+    ):
         _convert(raw, tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
-    manifest = convert(AlohaSource(), raw, tmp_path / "ds", ConvertOptions(show_progress=False, on_error="skip", jobs=2))
+    manifest = convert(
+        AlohaSource(), raw, tmp_path / "ds", ConvertOptions(show_progress=False, on_error="skip", jobs=2)
+    )
     assert manifest.num_episodes == 1 and manifest.skipped[0].path.endswith("episode_1.hdf5")
     assert "mismatched lengths" in manifest.skipped[0].reason
 
@@ -301,8 +323,23 @@ def test_cli_convert_aloha_end_to_end(tmp_path):
     raw = write_aloha_dataset(tmp_path / "raw", n_episodes=3, T=5, compressed=True, ee_pose=True, calibration=False)
     calibration_for(("top",), (24, 32)).save(tmp_path / "cams.json")
     runner = CliRunner()
-    r = runner.invoke(app, ["convert", "aloha", str(raw), str(tmp_path / "ds"), "--calibration", str(tmp_path / "cams.json"),
-                            "--instruction", "transfer the cube", "--jobs", "2", "--episodes-per-shard", "2"])
+    r = runner.invoke(
+        app,
+        [
+            "convert",
+            "aloha",
+            str(raw),
+            str(tmp_path / "ds"),
+            "--calibration",
+            str(tmp_path / "cams.json"),
+            "--instruction",
+            "transfer the cube",
+            "--jobs",
+            "2",
+            "--episodes-per-shard",
+            "2",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "3 episodes, 15 frames" in r.output
     ds = geomola.open_dataset(tmp_path / "ds")
@@ -311,6 +348,10 @@ def test_cli_convert_aloha_end_to_end(tmp_path):
 
 def test_cli_missing_calibration_exits_nonzero(tmp_path):
     raw = write_aloha_dataset(tmp_path / "raw", n_episodes=1, T=2, calibration=False)
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "aloha", str(raw), str(tmp_path / "o")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "geomola.cli.app", "convert", "aloha", str(raw), str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 1 and "no camera calibration given" in proc.stderr and "--calibration" in proc.stderr
     assert not (tmp_path / "o").exists()

@@ -31,7 +31,9 @@ SMALL = dict(static_size=24, gripper_size=12, tactile_size=(8, 6))
 @pytest.fixture(scope="module")
 def split(tmp_path_factory):
     """Two play episodes of 20 frames, two language segments each, tiny images."""
-    return write_calvin_split(tmp_path_factory.mktemp("calvin") / "training", n_episodes=2, episode_len=20, segments_per_episode=2, **SMALL)
+    return write_calvin_split(
+        tmp_path_factory.mktemp("calvin") / "training", n_episodes=2, episode_len=20, segments_per_episode=2, **SMALL
+    )
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +98,14 @@ def test_real_blocks_land_on_points_of_their_colour(real_episode):
     raw, _, frame, _ = real_episode
     pts = frame.cameras["static"].pointmap.reshape(-1, 3)
     r, g, b = frame.cameras["static"].rgb.reshape(-1, 3).astype(int).T
-    colours = {"red": (r > 120) & (g < 60) & (b < 60), "blue": (b > 120) & (r < 60) & (g < 60), "pink": (r > 120) & (b > 120) & (g < 80)}
-    blocks = {name: raw["scene_obs"][6 + 6 * i : 9 + 6 * i] for i, name in enumerate(("red", "blue", "pink"))}  # scene D order
+    colours = {
+        "red": (r > 120) & (g < 60) & (b < 60),
+        "blue": (b > 120) & (r < 60) & (g < 60),
+        "pink": (r > 120) & (b > 120) & (g < 80),
+    }
+    blocks = {
+        name: raw["scene_obs"][6 + 6 * i : 9 + 6 * i] for i, name in enumerate(("red", "blue", "pink"))
+    }  # scene D order
     for name, centre in blocks.items():
         own = pts[colours[name]]
         near = own[np.linalg.norm(own - centre, axis=1) < 0.1]
@@ -117,7 +125,9 @@ def test_real_gripper_camera_rides_on_the_tcp(real_episode):
     assert 0.1 < np.linalg.norm(c2w[:3, 3] - tcp) < 0.2  # mounted 14 cm up and 10 cm back
     # The camera looks down, towards the table below the gripper.
     assert c2w[2, 2] < -0.5
-    np.testing.assert_allclose(quat_xyzw_to_matrix(opened.context.ee_pose[0, 0, 3:]), euler_xyz_to_matrix(raw["robot_obs"][3:6]), atol=1e-9)
+    np.testing.assert_allclose(
+        quat_xyzw_to_matrix(opened.context.ee_pose[0, 0, 3:]), euler_xyz_to_matrix(raw["robot_obs"][3:6]), atol=1e-9
+    )
     assert opened.context.gripper[0, 0] == 1.0 and opened.context.gripper_raw[0, 0] == 1.0  # +1 = open
 
 
@@ -128,7 +138,10 @@ def test_language_segments_become_episodes(split, converted):
     ds = converted
     assert ds.manifest.source == "calvin" and ds.manifest.fps == 30.0
     assert ds.num_episodes == len(split.segments) == 4
-    assert ds.manifest.keypose_method.name == "dda_calvin" and ds.manifest.keypose_method.params == {"top_fraction": 0.2, "min_gap": 5}
+    assert ds.manifest.keypose_method.name == "dda_calvin" and ds.manifest.keypose_method.params == {
+        "top_fraction": 0.2,
+        "min_gap": 5,
+    }
     assert ds.manifest.extras == {"actions": [7], "rel_actions": [7], "robot_obs": [15], "scene_obs": [24]}
     assert [c.name for c in ds.manifest.cameras] == ["static", "gripper"]
     for i, (start, end, task, text) in enumerate(split.segments):
@@ -278,7 +291,9 @@ def test_frame_with_wrong_shape(tmp_path):
     with pytest.raises(InputError, match=r"rgb_static is uint8 \(10, 10, 3\), expected uint8 \(24, 24, 3\)") as err:
         convert(CalvinSource(), fx.path, tmp_path / "ds", QUIET)
     assert bad.name in str(err.value) and not (tmp_path / "ds").exists()
-    manifest = convert(CalvinSource(), fx.path, tmp_path / "ds", ConvertOptions(show_progress=False, on_error="skip", jobs=2))
+    manifest = convert(
+        CalvinSource(), fx.path, tmp_path / "ds", ConvertOptions(show_progress=False, on_error="skip", jobs=2)
+    )
     assert manifest.num_episodes == 1 and bad.name in manifest.skipped[0].reason
     arrays["rgb_static"] = np.zeros((24, 24, 3), np.uint8)
     arrays["robot_obs"] = np.zeros(14)
@@ -317,12 +332,18 @@ def test_omegaconf_lists_come_back_plain(tmp_path, monkeypatch):
             self._metadata = None
 
     AnyNode.__module__, AnyNode.__qualname__, nodes.AnyNode = "omegaconf.nodes", "AnyNode", AnyNode
-    ListConfig.__module__, ListConfig.__qualname__, listconfig.ListConfig = "omegaconf.listconfig", "ListConfig", ListConfig
+    ListConfig.__module__, ListConfig.__qualname__, listconfig.ListConfig = (
+        "omegaconf.listconfig",
+        "ListConfig",
+        ListConfig,
+    )
     monkeypatch.setitem(sys.modules, "omegaconf", types.ModuleType("omegaconf"))
     monkeypatch.setitem(sys.modules, "omegaconf.listconfig", listconfig)
     monkeypatch.setitem(sys.modules, "omegaconf.nodes", nodes)
     path = tmp_path / "embeddings.npy"
-    np.save(path, np.array({"ann": ListConfig(["open the drawer", "push the button"])}, dtype=object), allow_pickle=True)
+    np.save(
+        path, np.array({"ann": ListConfig(["open the drawer", "push the button"])}, dtype=object), allow_pickle=True
+    )
     monkeypatch.delitem(sys.modules, "omegaconf.listconfig")  # the reader must not need OmegaConf
     assert load_pickled_npy(path) == {"ann": ["open the drawer", "push the button"]}
 
@@ -342,7 +363,21 @@ def test_cli_convert_calvin_end_to_end(split, tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "ds"
-    r = runner.invoke(app, ["convert", "calvin", str(split.path), str(out), "--tasks", "open_drawer,turn_on_lightbulb", "--jobs", "2", "--keyposes", "gripper-stop"])
+    r = runner.invoke(
+        app,
+        [
+            "convert",
+            "calvin",
+            str(split.path),
+            str(out),
+            "--tasks",
+            "open_drawer,turn_on_lightbulb",
+            "--jobs",
+            "2",
+            "--keyposes",
+            "gripper-stop",
+        ],
+    )
     assert r.exit_code == 0, r.output
     ds = geomola.open_dataset(out)
     assert sorted({e.task for e in ds.episodes}) == ["open_drawer", "turn_on_lightbulb"]
@@ -357,6 +392,10 @@ def test_cli_missing_lang_exits_nonzero(tmp_path):
     import sys
 
     fx = write_calvin_split(tmp_path / "training", n_episodes=1, episode_len=3, lang=False, **SMALL)
-    proc = subprocess.run([sys.executable, "-m", "geomola.cli.app", "convert", "calvin", str(fx.path), str(tmp_path / "o")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "geomola.cli.app", "convert", "calvin", str(fx.path), str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 1 and "--segments play" in proc.stderr
     assert not (tmp_path / "o").exists()

@@ -121,7 +121,9 @@ def test_skip_mode_converts_the_rest_and_records_why(tmp_path):
     direct = tmp_path / "direct"
     write_rlbench_episode(direct / "t/all_variations/episodes/episode0", n_frames=5, size=8, seed=2, variation=0)
     _convert(direct / "t", tmp_path / "out2")
-    np.testing.assert_array_equal(ds.episode(1).rgb("front"), geomola.open_dataset(tmp_path / "out2").episode(0).rgb("front"))
+    np.testing.assert_array_equal(
+        ds.episode(1).rgb("front"), geomola.open_dataset(tmp_path / "out2").episode(0).rgb("front")
+    )
 
 
 def test_existing_output_needs_overwrite(tmp_path):
@@ -156,7 +158,9 @@ KILLER = textwrap.dedent(
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_killed_conversion_resumes_to_the_same_dataset(tmp_path, jobs):
     task = write_rlbench_task(tmp_path / "raw", n_episodes=5, n_frames=6, size=12)
-    killed = subprocess.run([sys.executable, "-c", KILLER, str(task), str(tmp_path / "resumed"), "17", str(jobs)], cwd=REPO)
+    killed = subprocess.run(
+        [sys.executable, "-c", KILLER, str(task), str(tmp_path / "resumed"), "17", str(jobs)], cwd=REPO
+    )
     assert killed.returncode == 137
     assert not (tmp_path / "resumed" / "manifest.json").exists()
     assert (tmp_path / "resumed" / "shards" / "shard-00000.zarr").exists()  # first shard finished before the kill
@@ -166,7 +170,9 @@ def test_killed_conversion_resumes_to_the_same_dataset(tmp_path, jobs):
     ma = json.loads((tmp_path / "resumed/manifest.json").read_text())
     mb = json.loads((tmp_path / "straight/manifest.json").read_text())
     assert ma == mb
-    assert sorted(p.name for p in (tmp_path / "resumed/shards").iterdir()) == sorted(p.name for p in (tmp_path / "straight/shards").iterdir())
+    assert sorted(p.name for p in (tmp_path / "resumed/shards").iterdir()) == sorted(
+        p.name for p in (tmp_path / "straight/shards").iterdir()
+    )
     for i in range(len(b)):
         for name in ("front/rgb", "front/pointmap", "wrist/extrinsics", "ee_pose", "joints"):
             np.testing.assert_array_equal(a.episode(i)[name], b.episode(i)[name])

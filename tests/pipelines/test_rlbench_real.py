@@ -20,7 +20,12 @@ def independent_peract_keyposes(obs) -> list[int]:
     prev = obs[0].gripper_open
     for i, o in enumerate(obs):
         # Python's negative indices wrap exactly as in PerAct's list-based implementation.
-        same = i < n - 2 and o.gripper_open == obs[i + 1].gripper_open and o.gripper_open == obs[i - 1].gripper_open and obs[i - 2].gripper_open == obs[i - 1].gripper_open
+        same = (
+            i < n - 2
+            and o.gripper_open == obs[i + 1].gripper_open
+            and o.gripper_open == obs[i - 1].gripper_open
+            and obs[i - 2].gripper_open == obs[i - 1].gripper_open
+        )
         is_stopped = buffer <= 0 and bool(np.allclose(o.joint_velocities, 0, atol=0.1)) and i != n - 2 and same
         buffer = 4 if is_stopped else buffer - 1
         if i != 0 and (o.gripper_open != prev or i == n - 1 or is_stopped):
@@ -71,7 +76,9 @@ def test_end_effector_projects_onto_the_gripper(rlbench_converted):
         ep = ds.episode(i)
         for t in ep.keyposes:
             pos = ep["ee_pose"][t, 0, :3].astype(np.float64)
-            uv, depth = project_points(pos[None], ep.intrinsics("front", t).astype(np.float64), ep.extrinsics("front", t).astype(np.float64))
+            uv, depth = project_points(
+                pos[None], ep.intrinsics("front", t).astype(np.float64), ep.extrinsics("front", t).astype(np.float64)
+            )
             u, v = np.round(uv[0]).astype(int)
             assert depth[0] > 0 and 0 <= u < 128 and 0 <= v < 128
             window = ep.pointmap("front", t)[max(v - 5, 0) : v + 6, max(u - 5, 0) : u + 6].reshape(-1, 3)

@@ -35,7 +35,9 @@ def test_weights_round_trip_with_named_modules(tmp_path):
     ck.save_checkpoint(tmp_path, 5, src, {"note": "x"})
     state = ck.load_checkpoint(tmp_path, dst)
     assert _equal(src, dst) and state["step"] == 5 and state["note"] == "x"
-    keys = set().union(*[{f"{n}.{k}" for k in sd} for n, sd in ck.read_weights(state["path"] + "/model.safetensors").items()])
+    keys = set().union(
+        *[{f"{n}.{k}" for k in sd} for n, sd in ck.read_weights(state["path"] + "/model.safetensors").items()]
+    )
     assert "enc.weight" in keys and "dec.1.running_mean" in keys
 
 

@@ -13,7 +13,6 @@ from geomola.models.latent_model import LatentModel
 from geomola.models.policy import Policy3D
 from geomola.runs.config import get_preset, load_config, presets
 from geomola.runs.samples import fill_policy_from_dataset, fill_pretrain_from_dataset, policy_sets, pretrain_sets
-
 from tests.fixtures.synthetic import write_synthetic_dataset
 
 torch.set_num_threads(2)
@@ -66,7 +65,9 @@ def test_pretrain_preset_builds_and_trains_one_step(name, datasets):
     for branch, vae in model.vaes.items():  # cached VAE latents (as --cache-latents feeds them): no VAE pass
         h, w = (s // vae.downsample for s in cfg.model.image_size)
         for part in ("past", "future"):
-            batch[f"latent_{branch}_{part}"] = torch.randn(1, cfg.model.window, model.n_views, vae.latent_channels, h, w)
+            batch[f"latent_{branch}_{part}"] = torch.randn(
+                1, cfg.model.window, model.n_views, vae.latent_channels, h, w
+            )
     loss, metrics = model.loss(batch)
     _step(loss, model)
 
@@ -85,12 +86,15 @@ def test_policy_preset_builds_and_trains_one_step(name, datasets):
     _step(loss, policy)
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"model.image_size": [200, 200]}, "not a multiple of model.encoder.patch_size 16"),
-    ({"model.image_size": [208, 208]}, r"26x26 latent grid .* not a multiple of model.diffusion.latent_patch 4"),
-    ({"model.encoder.heads": 5}, "not divisible by heads 5"),
-    ({"model.branches": ["depth"]}, "branches must be a non-empty subset"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"model.image_size": [200, 200]}, "not a multiple of model.encoder.patch_size 16"),
+        ({"model.image_size": [208, 208]}, r"26x26 latent grid .* not a multiple of model.diffusion.latent_patch 4"),
+        ({"model.encoder.heads": 5}, "not divisible by heads 5"),
+        ({"model.branches": ["depth"]}, "branches must be a non-empty subset"),
+    ],
+)
 def test_a_pretrain_config_that_cannot_work_is_refused_when_loaded(change, message):
     base = {"model.image_size": [256, 256], "model.encoder.patch_size": 16} if "model.image_size" in change else {}
     if "model.image_size" in change:

@@ -28,7 +28,10 @@ def test_command_config_reloads_the_saved_config_and_applies_flags(tmp_path):
     cfg = command_config("pretrain", "tiny", None, {"train.steps": 7}, tmp_path, resume=True)
     assert cfg.train.steps == 7 and cfg.model.codebook.num_codes == 16
     fresh = command_config("pretrain", "tiny", None, {}, tmp_path, resume=False)
-    assert fresh.preset == "tiny" and fresh.model.codebook.num_codes == get_preset("pretrain/tiny").model.codebook.num_codes
+    assert (
+        fresh.preset == "tiny"
+        and fresh.model.codebook.num_codes == get_preset("pretrain/tiny").model.codebook.num_codes
+    )
     with pytest.raises(ConfigError, match="is a 'pretrain' run, not a 'policy' run"):
         command_config("policy", "tiny", None, {}, tmp_path, resume=True)
 
@@ -40,8 +43,9 @@ def test_pretrain_resume_on_the_command_line_keeps_the_saved_config(tmp_path, mo
     saved = _saved_pretrain(tmp_path)
     seen = {}
     monkeypatch.setattr(pretrain, "run_pretrain", lambda cfg, data, out, **kw: seen.update(cfg=cfg, kw=kw))
-    result = CliRunner().invoke(app, ["pretrain", "--data", str(tmp_path / "ds"), "--out", str(tmp_path), "--resume",
-                                      "--steps", "5"])
+    result = CliRunner().invoke(
+        app, ["pretrain", "--data", str(tmp_path / "ds"), "--out", str(tmp_path), "--resume", "--steps", "5"]
+    )
     assert result.exit_code == 0, result.output
     assert seen["kw"]["resume"] is True
     assert seen["cfg"].model == saved.model and seen["cfg"].options == saved.options
@@ -59,9 +63,11 @@ def test_an_old_policy_config_with_options_cameras_loads_into_model_cameras(tmp_
 def test_run_kinds_load_without_importing_a_trainer(tmp_path):
     """A fresh interpreter reads a policy run's config with geomola.train never imported."""
     load_config("policy/tiny", None, {}).save(tmp_path / "config.yaml")
-    code = ("import sys; from geomola.runs.config import load_run_config; "
-            f"cfg = load_run_config({str(tmp_path)!r}); "
-            "print(cfg.kind, any(m.startswith('geomola.train') for m in sys.modules))")
+    code = (
+        "import sys; from geomola.runs.config import load_run_config; "
+        f"cfg = load_run_config({str(tmp_path)!r}); "
+        "print(cfg.kind, any(m.startswith('geomola.train') for m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["policy", "False"]
     assert load_run_config(tmp_path).kind == "policy"

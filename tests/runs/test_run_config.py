@@ -50,7 +50,9 @@ def _tiny() -> _ToyConfig:
 
 
 register_preset("toytest", "tiny", _tiny)
-register_preset("toytest", "wide", lambda: _ToyConfig(kind="toytest", **common_sections("rlbench"), model=_Model(width=64)))
+register_preset(
+    "toytest", "wide", lambda: _ToyConfig(kind="toytest", **common_sections("rlbench"), model=_Model(width=64))
+)
 
 
 def test_presets_are_registered_and_fresh():
@@ -64,7 +66,9 @@ def test_presets_are_registered_and_fresh():
 
 @pytest.mark.parametrize("suffix", [".yaml", ".json"])
 def test_round_trip_through_file(tmp_path, suffix):
-    cfg = load_config("toytest/tiny", None, {"optim.lr": 3e-4, "model.branches": ["pointmap"], "optim.betas": [0.8, 0.9]})
+    cfg = load_config(
+        "toytest/tiny", None, {"optim.lr": 3e-4, "model.branches": ["pointmap"], "optim.betas": [0.8, 0.9]}
+    )
     path = cfg.save(tmp_path / f"config{suffix}")
     again = load_config(None, path)
     assert again == cfg and isinstance(again, _ToyConfig)
@@ -82,7 +86,11 @@ def test_file_then_overrides_order(tmp_path):
 
 def test_string_overrides_from_command_line():
     key, value = parse_override("optim.lr=1e-4")
-    cfg = load_config("toytest/tiny", None, dict([(key, value), parse_override("train.amp=true"), parse_override("optim.grad_clip=null")]))
+    cfg = load_config(
+        "toytest/tiny",
+        None,
+        dict([(key, value), parse_override("train.amp=true"), parse_override("optim.grad_clip=null")]),
+    )
     assert cfg.optim.lr == 1e-4 and cfg.train.amp is True and cfg.optim.grad_clip is None
 
 

@@ -16,7 +16,9 @@ def test_schema_file_matches_models(file_name):
     if text is None:
         pytest.skip(f"the model behind {file_name} is not part of this build")
     assert (HERE / file_name).exists(), f"run `python -m geomola.schemas.generate`: {file_name} is missing"
-    assert (HERE / file_name).read_text() == text, f"{file_name} drifted from its model: run `python -m geomola.schemas.generate`"
+    assert (HERE / file_name).read_text() == text, (
+        f"{file_name} drifted from its model: run `python -m geomola.schemas.generate`"
+    )
 
 
 def test_converted_manifest_validates_against_schema_file(synthetic_dataset):

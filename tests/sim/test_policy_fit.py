@@ -10,8 +10,16 @@ import torch
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 # the ALOHA benchmark's policy input: 64x64 images (the cube covers 2x2 pixels), 8 samples a batch
-FIT_OVERRIDES = {"model.image_size": 64, "train.batch_size": 8, "model.fps_ratio": 0.125, "model.no_latents": True,
-                 "train.epochs": None, "train.ckpt_every": 1_000_000, "train.log_every": 500, "data.val_episodes": 0}
+FIT_OVERRIDES = {
+    "model.image_size": 64,
+    "train.batch_size": 8,
+    "model.fps_ratio": 0.125,
+    "model.no_latents": True,
+    "train.epochs": None,
+    "train.ckpt_every": 1_000_000,
+    "train.log_every": 500,
+    "data.val_episodes": 0,
+}
 
 
 def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
@@ -20,8 +28,8 @@ def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
     from geomola.eval.policy_api import Policy
     from geomola.pipelines.aloha import AlohaSource
     from geomola.pipelines.driver import ConvertOptions, convert
-    from geomola.sim.recorder import record
     from geomola.runs.config import load_config
+    from geomola.sim.recorder import record
     from geomola.train.policy import run_train_policy
 
     threads = torch.get_num_threads()
@@ -34,12 +42,15 @@ def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
         run_train_policy(cfg, tmp_path / "data", tmp_path / "policy", log=lambda m: None)
         policy = Policy.load(tmp_path / "policy", device="cpu")
         ds = geomola.open_dataset(tmp_path / "data")
-        report = evaluate_offline(policy, evaluation_samples(policy, ds, "train", show_progress=False),
-                                  show_progress=False)
+        report = evaluate_offline(
+            policy, evaluation_samples(policy, ds, "train", show_progress=False), show_progress=False
+        )
     finally:
         torch.set_num_threads(threads)
-    table = {k: (round(m.position_error_cm_median, 2), round(m.position_error_cm_p90, 2))
-             for k, m in report.per_keypose.items()}
+    table = {
+        k: (round(m.position_error_cm_median, 2), round(m.position_error_cm_p90, 2))
+        for k, m in report.per_keypose.items()
+    }
     print(f"per keypose index (median, p90) cm: {table}")  # pytest -s shows it
     assert len(table) >= 9  # start -> first keypose, ..., the pose above the cube (1), the grasp (2), ...
     worst = max(m.position_error_cm_median for m in report.per_keypose.values())

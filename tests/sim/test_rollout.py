@@ -136,8 +136,11 @@ def test_as_targets_accepts_arrays_and_dicts():
     np.testing.assert_allclose(as_targets(key), key[None])
     traj = np.stack([key] * 5)
     assert as_targets(traj[None]).shape == (5, 2, 8)  # a batch axis of 1 is dropped
-    d = {"position": torch.tensor(traj[None, ..., :3]), "rotation": torch.tensor(2 * traj[None, ..., 3:7]),
-         "gripper": torch.tensor(traj[None, ..., 7])}
+    d = {
+        "position": torch.tensor(traj[None, ..., :3]),
+        "rotation": torch.tensor(2 * traj[None, ..., 3:7]),
+        "gripper": torch.tensor(traj[None, ..., 7]),
+    }
     np.testing.assert_allclose(as_targets(d), traj, atol=1e-12)  # quaternions normalised
     with pytest.raises(InputError, match="expected"):
         as_targets(np.zeros((2, 7)))
@@ -233,8 +236,16 @@ def test_doing_nothing_scores_zero(env):
 
 
 def test_rollout_summary_json_and_video(tmp_path, env):
-    summary = rollout(ScriptedKeyposes(env), episodes=2, seed=7, max_steps=300, video_dir=tmp_path / "v",
-                      video_format="gif", env=env, execution=AS_COMMANDED)
+    summary = rollout(
+        ScriptedKeyposes(env),
+        episodes=2,
+        seed=7,
+        max_steps=300,
+        video_dir=tmp_path / "v",
+        video_format="gif",
+        env=env,
+        execution=AS_COMMANDED,
+    )
     assert summary.success_rate == 1.0 and summary.stages == {0: 0, 1: 0, 2: 0, 3: 0, 4: 2}
     d = json.loads(summary.save(tmp_path / "r.json").read_text())
     assert d["success_rate"] == 1.0 and d["stages"]["4"] == 2 and len(d["per_episode"]) == 2

@@ -77,7 +77,9 @@ def settled(gl_ok):
             rgb, depth = env.render()
             cal = AlohaCalibration.model_validate_json(camera_calibration(env).model_dump_json())
             out[camera] = dict(
-                depth=depth, cal=cal.camera(camera), cube=env.object_pose("red_box_joint"),
+                depth=depth,
+                cal=cal.camera(camera),
+                cube=env.object_pose("red_box_joint"),
                 half=env.geom_half_size("red_box"),
             )
     return out

@@ -99,8 +99,10 @@ def test_bad_arguments_raise_clear_errors():
 
 
 def test_static_cameras():
-    static = {cam: AlohaSimEnv("transfer-cube", camera=cam, render=False).camera_is_static()
-              for cam in ("top", "angle", "left_pillar", "front_close", "left_wrist")}
+    static = {
+        cam: AlohaSimEnv("transfer-cube", camera=cam, render=False).camera_is_static()
+        for cam in ("top", "angle", "left_pillar", "front_close", "left_wrist")
+    }
     assert static == {"top": True, "angle": True, "left_pillar": True, "front_close": False, "left_wrist": False}
 
 

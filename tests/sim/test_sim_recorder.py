@@ -132,7 +132,9 @@ def test_cli_records_and_reports_success(tmp_path, gl_ok):
 
     from geomola.cli.record import app
 
-    res = CliRunner().invoke(app, ["aloha-sim", str(tmp_path / "o"), "--episodes", "1", "--size", "24x32", "--seed", "2"])
+    res = CliRunner().invoke(
+        app, ["aloha-sim", str(tmp_path / "o"), "--episodes", "1", "--size", "24x32", "--seed", "2"]
+    )
     assert res.exit_code == 0, res.output
     assert "scripted success 1/1 = 100%" in res.output
     assert (tmp_path / "o" / "episode_0.hdf5").exists()

@@ -55,7 +55,11 @@ SCRIPT = textwrap.dedent(
 
 
 def _env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+    }
     repo = str(Path(__file__).resolve().parents[2])
     env.update(OMP_NUM_THREADS="1", PYTHONPATH=repo + os.pathsep + env.get("PYTHONPATH", ""))
     return env

@@ -11,9 +11,9 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from geomola.errors import ConfigError
-from geomola.train import Trainer, read_metrics
-from geomola.runs.config import RunConfig, Section, TrainConfig
 from geomola.runs.checkpoint import list_checkpoints
+from geomola.runs.config import RunConfig, Section, TrainConfig
+from geomola.train import Trainer, read_metrics
 
 torch.set_num_threads(1)
 

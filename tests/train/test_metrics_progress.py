@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from geomola.errors import InputError
-from geomola.train.metrics import MetricsWriter, read_metrics, truncate_metrics
 from geomola.runs.progress import Progress, format_fields, track
+from geomola.train.metrics import MetricsWriter, read_metrics, truncate_metrics
 
 
 def test_metrics_round_trip_torn_line_and_truncate(tmp_path):
@@ -18,8 +18,11 @@ def test_metrics_round_trip_torn_line_and_truncate(tmp_path):
         w.write({"step": 1, "loss": torch.tensor(0.5), "bad": math.nan})
         w.write({"step": 2, "loss": 0.25})
         w.write({"step": 3, "loss": 0.125})
-    assert read_metrics(tmp_path) == [{"step": 1, "loss": 0.5, "bad": None}, {"step": 2, "loss": 0.25},
-                                      {"step": 3, "loss": 0.125}]
+    assert read_metrics(tmp_path) == [
+        {"step": 1, "loss": 0.5, "bad": None},
+        {"step": 2, "loss": 0.25},
+        {"step": 3, "loss": 0.125},
+    ]
     with open(tmp_path / "metrics.jsonl", "a") as f:
         f.write('{"step": 4, "lo')  # a crash mid-line
     assert [r["step"] for r in read_metrics(tmp_path)] == [1, 2, 3]

@@ -13,11 +13,10 @@ import torch
 import geomola
 from geomola.errors import ConfigError
 from geomola.runs.config import load_config
-from geomola.runs.latent_run import load_vaes
-from geomola.runs.samples import frame_windows
-from geomola.runs.latent_run import load_latent_model
+from geomola.runs.latent_run import load_latent_model, load_vaes
 from geomola.runs.pretrain_config import PretrainConfig
 from geomola.runs.samples import fill_pretrain_from_dataset as fill_from_dataset
+from geomola.runs.samples import frame_windows
 from geomola.train.pretrain import CachedLatentWindows, build_latent_cache
 
 if str(Path(__file__).resolve().parents[2]) not in sys.path:
@@ -26,15 +25,29 @@ from tests.fixtures.synthetic import write_synthetic_dataset  # noqa: E402
 
 torch.set_num_threads(1)
 SMALL = {  # a model small enough for seconds-long CPU tests
-    "model.image_size": [32, 32], "model.window": 2,
-    "model.vae.block_out_channels": [8, 16], "model.vae.norm_num_groups": 4, "model.vae.mid_block_attention": False,
-    "model.encoder.hidden": 32, "model.encoder.depth": 1, "model.encoder.heads": 2,
-    "model.diffusion.hidden": 32, "model.diffusion.depth": 1, "model.diffusion.heads": 2,
-    "model.diffusion.latent_patch": 4, "model.diffusion.inference_steps": 2,
-    "model.text.dim": 16, "model.text.heads": 2,
-    "vae_train.steps": 2, "vae_train.batch_size": 4, "options.rgb_vae_steps": 2, "train.steps": 2,
+    "model.image_size": [32, 32],
+    "model.window": 2,
+    "model.vae.block_out_channels": [8, 16],
+    "model.vae.norm_num_groups": 4,
+    "model.vae.mid_block_attention": False,
+    "model.encoder.hidden": 32,
+    "model.encoder.depth": 1,
+    "model.encoder.heads": 2,
+    "model.diffusion.hidden": 32,
+    "model.diffusion.depth": 1,
+    "model.diffusion.heads": 2,
+    "model.diffusion.latent_patch": 4,
+    "model.diffusion.inference_steps": 2,
+    "model.text.dim": 16,
+    "model.text.heads": 2,
+    "vae_train.steps": 2,
+    "vae_train.batch_size": 4,
+    "options.rgb_vae_steps": 2,
+    "train.steps": 2,
     "train.batch_size": 4,
-    "options.eval_windows": 4, "options.eval_batch": 4, "options.calib_frames": 8,
+    "options.eval_windows": 4,
+    "options.eval_batch": 4,
+    "options.calib_frames": 8,
 }
 
 
@@ -85,7 +98,14 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
     vae = json.loads((out / "vae" / "metrics.json").read_text())
     assert {"median_mm", "p90_mm"} <= set(vae["pointmap"]["train"]) and "psnr" in vae["rgb"]["val"]
     ev = json.loads((out / "latents" / "eval.json").read_text())
-    for key in ("chamfer_mm", "copy_last_chamfer_mm", "pm_l1_mm", "copy_last_pm_l1_mm", "rgb_psnr", "copy_last_rgb_psnr"):
+    for key in (
+        "chamfer_mm",
+        "copy_last_chamfer_mm",
+        "pm_l1_mm",
+        "copy_last_pm_l1_mm",
+        "rgb_psnr",
+        "copy_last_rgb_psnr",
+    ):
         assert np.isfinite(ev["train"][key])
     records = [json.loads(line) for line in (out / "latents" / "metrics.jsonl").read_text().splitlines()]
     train = [r for r in records if r["split"] == "train"]
@@ -139,8 +159,23 @@ def test_ablation_reuses_the_vaes_of_an_earlier_run(ds, tmp_path):
     res = CliRunner().invoke(app, ["pretrain", "--data", str(ds.path), "--out", str(base), "--stage", "vae", *common])
     assert res.exit_code == 0, res.output
     abl = tmp_path / "no_rgb"
-    res = CliRunner().invoke(app, ["pretrain", "--data", str(ds.path), "--out", str(abl), "--stage", "latents",
-                                   "--vae-run", str(base), "--branches", "pointmap", *common])
+    res = CliRunner().invoke(
+        app,
+        [
+            "pretrain",
+            "--data",
+            str(ds.path),
+            "--out",
+            str(abl),
+            "--stage",
+            "latents",
+            "--vae-run",
+            str(base),
+            "--branches",
+            "pointmap",
+            *common,
+        ],
+    )
     assert res.exit_code == 0, res.output
     model = load_latent_model(abl)
     assert list(model.branches) == ["pointmap"] and list(model.vaes) == ["pointmap"]

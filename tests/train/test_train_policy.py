@@ -10,13 +10,12 @@ import torch
 from typer.testing import CliRunner
 
 import geomola
-from geomola.runs import codes as rc
-from geomola.runs.latent_run import load_run
 from geomola.eval.offline import evaluate_offline, evaluation_samples, plot_trajectories
 from geomola.eval.policy_api import Policy
-from geomola.train import policy as tp
+from geomola.runs import codes as rc
 from geomola.runs.config import load_config
-
+from geomola.runs.latent_run import load_run
+from geomola.train import policy as tp
 from tests.fixtures.tiny_models import tiny_pretrain_folder
 
 torch.set_num_threads(2)
@@ -29,7 +28,12 @@ def latent_folder(synthetic_dataset, tmp_path):
 
 
 def _cfg(steps: int, **model):
-    values = {"train.steps": steps, "train.ckpt_every": 2, "train.log_every": 2, **{f"model.{k}": v for k, v in model.items()}}
+    values = {
+        "train.steps": steps,
+        "train.ckpt_every": 2,
+        "train.log_every": 2,
+        **{f"model.{k}": v for k, v in model.items()},
+    }
     return load_config("policy/tiny", None, values)
 
 
@@ -84,8 +88,7 @@ def test_latent_policy_uses_the_frozen_codebook_and_the_same_codes(synthetic_dat
         got = policy.encode_codes(_frame_obs(ds, 1, frame), ds.episodes[1].instructions[0])
         np.testing.assert_array_equal(got.numpy()[0], codes[1][frame])
     assert policy.act(_frame_obs(ds, 1, 0))["position"].shape == (1, 1, 3)
-    report = evaluate_offline(policy, evaluation_samples(policy, ds, "val", show_progress=False),
-                              show_progress=False)
+    report = evaluate_offline(policy, evaluation_samples(policy, ds, "val", show_progress=False), show_progress=False)
     assert report.overall.n > 0
 
 
@@ -115,8 +118,13 @@ def test_policy_folder_loads_alone_after_a_move(synthetic_dataset, tmp_path, lat
     for key in want:
         np.testing.assert_array_equal(got[key], want[key])
     # resuming the moved folder needs no --latents either: it trains on with its own copy
-    result = tp.run_train_policy(load_config(None, moved / "config.yaml").with_overrides({"train.steps": 4}),
-                                 synthetic_dataset, moved, resume=True, log=lambda s: None)
+    result = tp.run_train_policy(
+        load_config(None, moved / "config.yaml").with_overrides({"train.steps": 4}),
+        synthetic_dataset,
+        moved,
+        resume=True,
+        log=lambda s: None,
+    )
     assert result["step"] == 4
 
 
@@ -139,11 +147,40 @@ def test_cli_train_policy_and_evaluate(synthetic_dataset, tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "policy"
-    res = runner.invoke(app, ["train-policy", "--data", str(synthetic_dataset), "--out", str(out), "--no-latents",
-                              "--steps", "2", "--set", "model.embedding_dim=24", "--set", "model.num_heads=2"])
+    res = runner.invoke(
+        app,
+        [
+            "train-policy",
+            "--data",
+            str(synthetic_dataset),
+            "--out",
+            str(out),
+            "--no-latents",
+            "--steps",
+            "2",
+            "--set",
+            "model.embedding_dim=24",
+            "--set",
+            "model.num_heads=2",
+        ],
+    )
     assert res.exit_code == 0, res.output
-    res = runner.invoke(app, ["evaluate", "--policy", str(out), "--data", str(synthetic_dataset), "--episodes", "all",
-                              "--sampler", "ddpm", "--out", str(tmp_path / "ev")])
+    res = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--policy",
+            str(out),
+            "--data",
+            str(synthetic_dataset),
+            "--episodes",
+            "all",
+            "--sampler",
+            "ddpm",
+            "--out",
+            str(tmp_path / "ev"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "overall" in res.output
     data = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
@@ -155,8 +192,15 @@ def test_cli_train_policy_and_evaluate(synthetic_dataset, tmp_path):
 def test_tiny_policy_overfits_a_real_rlbench_demo(rlbench_converted, tmp_path):
     """Issue 5: the tiny preset overfits the real open_drawer demos; next-keypose error < 2 cm with DDIM-10."""
     # measured: 800 steps give 1.02 cm, 0.9 deg, gripper 9/9 (17 min on a loaded 2-core box, ~2 min idle)
-    values = {"model.no_latents": True, "train.steps": 800, "train.batch_size": 8, "train.log_every": 100,
-              "train.ckpt_every": 800, "data.val_episodes": 0, "options.augment": False}
+    values = {
+        "model.no_latents": True,
+        "train.steps": 800,
+        "train.batch_size": 8,
+        "train.log_every": 100,
+        "train.ckpt_every": 800,
+        "data.val_episodes": 0,
+        "options.augment": False,
+    }
     out = tmp_path / "policy"
     tp.run_train_policy(load_config("policy/tiny", None, values), rlbench_converted, out, log=lambda s: None)
     ds = geomola.open_dataset(rlbench_converted)

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from geomola.data.windows import collate_windows
 from geomola.eval.outliers import NEIGHBOURS, STD_RATIO, inlier_mask
 from geomola.models.vae import chamfer_mm
 
@@ -77,7 +78,6 @@ def future_chamfer(
     Predicted points are taken at target-valid pixels, as in `LatentModel.evaluate_future`.
     Returns model_raw, model_clean, copy_last_raw, copy_last_clean (mm) and the removed fractions.
     """
-    from geomola.data.windows import collate_windows
 
     model.eval()
     w = model.cfg.window

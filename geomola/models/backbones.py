@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geomola.errors import InputError
+from geomola.models.dda_weights import dda_backbone_state
 
 TORCHSCRIPT_MEMBERS = ("constants.pkl", "code")  # entries torch.jit.save writes and torch.save never does
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -240,9 +241,9 @@ def visual_state_dict(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
 def load_clip_rn50(path: str | Path) -> CLIPResNet50:
     """A frozen CLIPResNet50 with weights from a local file (full CLIP or visual-only key names, or a
     3D Diffuser Actor checkpoint)."""
-    from geomola.models.dda_weights import dda_backbone_state
 
-    state = dda_backbone_state(path) or visual_state_dict(read_state_dict(path))
+    raw = read_state_dict(path)
+    state = dda_backbone_state(raw) or visual_state_dict(raw)
     pos = state.get("attnpool.positional_embedding")
     if pos is None:
         raise InputError(path, "not a CLIP ResNet state dict: no attnpool.positional_embedding")

@@ -7,7 +7,8 @@ tower sits under `encoder.backbone.` with OpenAI's key names (conv1, layer1..4, 
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 
@@ -15,18 +16,12 @@ DDP_PREFIX = "module."
 BACKBONE_PREFIX = "encoder.backbone."
 
 
-def dda_backbone_state(path: str | Path) -> dict[str, torch.Tensor] | None:
-    """The CLIP image-tower tensors of a 3D Diffuser Actor checkpoint (prefixes stripped), or None when
-    `path` is not such a checkpoint (then the caller reads it as a plain weights file)."""
-    path = Path(path)
-    if not path.is_file() or path.suffix == ".safetensors":
-        return None
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 - not a weights-only torch file: not a 3D Diffuser Actor checkpoint
-        return None
-    weight = obj.get("weight") if isinstance(obj, dict) else None
-    if not isinstance(weight, dict):
+def dda_backbone_state(checkpoint: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
+    """The CLIP image-tower tensors of a loaded 3D Diffuser Actor checkpoint (prefixes stripped), or None
+    when `checkpoint` is not one. The file is read by `backbones.read_state_dict`, which refuses
+    TorchScript before anything in it is unpickled."""
+    weight = checkpoint.get("weight")
+    if not isinstance(weight, Mapping):
         return None
     state = {(k.removeprefix(DDP_PREFIX)): v for k, v in weight.items()}
     backbone = {k[len(BACKBONE_PREFIX) :]: v for k, v in state.items() if k.startswith(BACKBONE_PREFIX)}

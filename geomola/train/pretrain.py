@@ -41,6 +41,7 @@ from geomola.runs.pretrain_config import PretrainConfig, PretrainOptions
 from geomola.runs.sample_spec import check_spec, pretrain_spec
 from geomola.runs.samples import fill_pretrain_from_dataset, frame_windows, pretrain_sets, run_split
 from geomola.train import distributed as dist
+from geomola.train import future_figures
 from geomola.train.loop import Trainer
 from geomola.train.wds_sets import pretrain_streams
 
@@ -399,7 +400,6 @@ def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> di
     report["codebook"] = model.nsvq.metrics()
     (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
     _log_future(report, model, log)
-    from geomola.train import future_figures
 
     future_figures.write_future_figures(
         model,

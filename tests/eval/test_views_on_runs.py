@@ -79,9 +79,10 @@ def test_pretrain_run_futures_curves_and_codes(synthetic_dataset, tmp_path):
     res = CliRunner().invoke(app, ["plot", str(run)])
     assert res.exit_code == 0, res.output
     assert sorted(p.name for p in (run / "plots").glob("*.png")) == ["latents.png", "vae_pointmap.png", "vae_rgb.png"]
-    from geomola.eval.curves import curves_figure, read_records
+    from geomola.eval.curves import curves_figure
+    from geomola.runs.metrics_log import read_metrics_file
 
-    fig = curves_figure(read_records(run / "latents" / "metrics.jsonl"), "x")
+    fig = curves_figure(read_metrics_file(run / "latents" / "metrics.jsonl"), "x")
     titles = {ax.get_title() for ax in fig.axes if ax.get_visible()}
     assert {"losses", "codebook perplexity", "codebook utilisation", "dead codes"} <= titles
 

@@ -51,6 +51,9 @@ def pretrain(
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.codebook.num_codes=32"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
+    log: Optional[Literal["tensorboard"]] = typer.Option(
+        None, "--log", help="tensorboard: also log every metric to TensorBoard event files in each stage's folder"
+    ),
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
     from geomola.cli.run_lock import run_folder_lock
@@ -74,6 +77,8 @@ def pretrain(
         "model.cameras": parse_list(cameras) or None,
         "train.steps": steps,
         "vae_train.steps": vae_steps,
+        "train.log": [log] if log else None,
+        "vae_train.log": [log] if log else None,
         "options.rgb_vae_steps": vae_steps,  # each VAE: the RGB one too (the tiny preset sets its own)
         "data.val_episodes": val_episodes,
     }

@@ -38,6 +38,9 @@ def train_policy(
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.embedding_dim=96"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
+    log: Optional[Literal["tensorboard"]] = typer.Option(
+        None, "--log", help="tensorboard: also log every metric to TensorBoard event files in POLICY/tensorboard/"
+    ),
 ) -> None:
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
     from geomola.cli.run_lock import run_folder_lock
@@ -52,6 +55,7 @@ def train_policy(
         "model.backbone_weights": None if backbone_weights is None else str(backbone_weights.resolve()),
         "model.cameras": parse_list(cameras) or None,
         "train.steps": steps,
+        "train.log": [log] if log else None,
     }
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:

@@ -18,9 +18,7 @@ from matplotlib.figure import Figure
 
 from geomola.data.preview import save_figure
 from geomola.errors import ConfigError, InputError
-from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file
-
-NOT_PLOTTED = ("step", "epoch", "split")
+from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file, record_scalars
 
 
 @dataclass(frozen=True)
@@ -91,17 +89,10 @@ def series(records: Sequence[dict[str, Any]]) -> dict[tuple[str, str], tuple[lis
     """Per (split, key): the steps and finite values of every numeric metric, in record order."""
     out: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
     for r in records:
-        split, step = str(r.get("split", "train")), r.get("step")
-        if not isinstance(step, (int, float)):
-            continue
-        for key, value in r.items():
-            if key in NOT_PLOTTED or isinstance(value, bool) or not isinstance(value, (int, float)):
-                continue
-            if not math.isfinite(value):
-                continue
+        for split, key, step, value in record_scalars(r):
             xs, ys = out.setdefault((split, key), ([], []))
-            xs.append(int(step))
-            ys.append(float(value))
+            xs.append(step)
+            ys.append(value)
     return out
 
 

@@ -50,6 +50,9 @@ class TrainConfig(Section):
     steps: int | None = Field(None, gt=0, description="total optimiser steps; takes precedence over epochs")
     epochs: int | None = Field(None, gt=0)
     log_every: int = Field(10, gt=0)
+    log: list[Literal["tensorboard"]] = Field(
+        default_factory=list, description="loggers beside metrics.jsonl: tensorboard (RUN/tensorboard/)"
+    )
     ckpt_every: int = Field(1000, gt=0)
     keep_last: int = Field(3, gt=0, description="checkpoints kept in the run folder")
     val_every: int = Field(0, ge=0, description="validate every N steps (and at the end); 0 = only at the end")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,3 +32,20 @@ def read_metrics_file(path: str | Path) -> list[dict[str, Any]]:
             raise InputError(path, f"line {i + 1} is not a JSON object")
         records.append(record)
     return records
+
+
+NOT_SCALARS = ("step", "epoch", "split")
+
+
+def record_scalars(record: dict[str, Any]) -> Iterator[tuple[str, str, int, float]]:
+    """(split, key, step, value) of every finite numeric metric of one record; nothing without a step.
+
+    The curve plots and the live TensorBoard mirror both read records through this, so they agree."""
+    split, step = str(record.get("split", "train")), record.get("step")
+    if isinstance(step, bool) or not isinstance(step, (int, float)):
+        return
+    for key, value in record.items():
+        if key in NOT_SCALARS or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        if math.isfinite(value):
+            yield split, key, int(step), float(value)

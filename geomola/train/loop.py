@@ -285,7 +285,7 @@ class Trainer:
                 truncate_metrics(self.run_dir, 0)  # records of an attempt that never checkpointed
             seed_everything(self.cfg.train.seed + dist.rank())
         if dist.is_main():
-            self._metrics = MetricsWriter(self.run_dir)
+            self._metrics = MetricsWriter(self.run_dir, tensorboard="tensorboard" in self.cfg.train.log)
         dist.barrier()
 
     # -- one step --------------------------------------------------------------------------------

@@ -8,7 +8,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file
+from geomola.errors import ConfigError
+from geomola.runs.metrics_log import METRICS_NAME, read_metrics_file, record_scalars
+
+TENSORBOARD_DIR = "tensorboard"
 
 
 def _clean(value: Any) -> Any:
@@ -30,21 +33,41 @@ def _metrics_path(run: str | Path) -> Path:
     return run if run.suffix == ".jsonl" else run / METRICS_NAME
 
 
-class MetricsWriter:
-    """Appends records to a run's metrics.jsonl; each line is written whole and flushed."""
+def tensorboard_writer(folder: Path) -> Any:
+    """A TensorBoard SummaryWriter into `folder`, or a ConfigError saying how to install tensorboard."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:
+        raise ConfigError(
+            f"--log tensorboard needs the tensorboard package ({exc}): pip install 'geomola[viz]'"
+        ) from None
+    return SummaryWriter(log_dir=str(folder))
 
-    def __init__(self, run: str | Path):
+
+class MetricsWriter:
+    """Appends records to a run's metrics.jsonl; each line is written whole and flushed. With
+    `tensorboard`, every numeric metric also goes to TensorBoard event files in RUN/tensorboard/,
+    tagged SPLIT/KEY at the record's step (as `geomola plot --log tensorboard` writes them)."""
+
+    def __init__(self, run: str | Path, tensorboard: bool = False):
         self.path = _metrics_path(run)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._board = tensorboard_writer(self.path.parent / TENSORBOARD_DIR) if tensorboard else None
         self._file = open(self.path, "a", encoding="utf-8")
 
     def write(self, record: dict[str, Any]) -> None:
         """Append one record (NaN/inf are stored as null)."""
-        self._file.write(json.dumps(_clean(record), allow_nan=False) + "\n")
+        clean = _clean(record)
+        self._file.write(json.dumps(clean, allow_nan=False) + "\n")
         self._file.flush()
+        if self._board is not None:
+            for split, key, step, value in record_scalars(clean):
+                self._board.add_scalar(f"{split}/{key}", value, global_step=step)
 
     def close(self) -> None:
         """Flush to disk and close."""
+        if self._board is not None:
+            self._board.close()
         if not self._file.closed:
             self._file.flush()
             os.fsync(self._file.fileno())

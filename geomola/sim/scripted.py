@@ -11,7 +11,7 @@ front of the two arms; the left arm, rolled 90 degrees so its fingers close vert
 cube there; the right arm lets go and backs away. The opening in place and the stop above the
 cube each give the converter's keypose heuristic (gripper changes, arm stops) a keypose, so that
 the straight line between consecutive keyposes stays on the demonstrated path (a keypose policy
-executes those lines).
+executes those lines); so does a rest where the lifted cube turns towards the meeting point.
 insertion: each arm grasps its object (left the socket, right the peg) from above and lifts
 it; at its re-plan steps (`InsertionPolicy.replan_steps`) the policy reads where the objects actually sit in the grippers
 and plans the meeting so that the peg's axis lines up with the socket's, then pushes it in.
@@ -116,11 +116,22 @@ class ScriptedPolicy:
 
 
 class TransferCubePolicy(ScriptedPolicy):
-    """Right arm picks the cube and hands it to the left arm at a meeting point."""
+    """Right arm picks the cube and hands it to the left arm at a meeting point.
 
+    Every turn of the path is a rest of `pause_steps`, so that the converter's keypose heuristic
+    (gripper changes, arm stops) puts a keypose there and the straight line between consecutive
+    keyposes is the demonstrated path. The cube is lifted to a point `lift_offset` to the right of
+    the meeting point and only then brought in sideways, after the left arm has stopped clear of
+    it: with a cube near the middle of the table, a straight line from the grasp to the meeting
+    point came up under the waiting left fingers and knocked the cube off (the recorded keyposes
+    executed by the rollout failed on 5 of 20 seeds, all with the cube at x < 4.5 cm).
+    """
+
+    episode_steps = 540
     meet = np.array([0.0, 0.5, 0.25])
     open_steps = 20  # both grippers open in place at the start
-    pause_steps = 40  # the right arm rests this long 8 cm above the cube (10 steps did not settle it)
+    pause_steps = 40  # each rest at a turn of the path (10 steps did not bring the arm to rest)
+    lift_offset = np.array([0.08, 0.0, 0.0])  # where the lifted cube rests before going to the meeting point
 
     def plan(self, start: np.ndarray) -> tuple[WaypointTrajectory, WaypointTrajectory]:
         """Waypoints from the cube's position at reset (it then drops onto the table)."""
@@ -129,36 +140,41 @@ class TransferCubePolicy(ScriptedPolicy):
         cube[2] = env.geom_half_size("red_box")[2]  # resting on the table (z = 0)
         grasp = cube + [0.0, 0.0, 0.015]
         above = grasp + [0.0, 0.0, 0.08]
-        m = self.meet
+        m, rest = self.meet, self.pause_steps
         q_r = axis_angle_quat((0, 1, 0), -60.0)
         q_l = axis_angle_quat((1, 0, 0), 90.0)
+        at_meet = 300  # the right arm holds the cube at the meeting point from here
+        left_in = at_meet + rest + 40  # the left arm has come in around the cube
+        closed = left_in + 30
         right = WaypointTrajectory(
             [
                 _wp(0, start[1, :3], start[1, 3:], CLOSED),
                 _wp(self.open_steps, start[1, :3], start[1, 3:], OPEN),
                 _wp(70, above, q_r, OPEN),
-                _wp(70 + self.pause_steps, above, q_r, OPEN),  # long enough for the arm to come to rest
+                _wp(70 + rest, above, q_r, OPEN),
                 _wp(140, grasp, q_r, OPEN),
                 _wp(175, grasp, q_r, CLOSED),
-                _wp(200, m + [0.05, 0, 0], q_r, CLOSED),
-                _wp(220, m, q_r, CLOSED),
-                _wp(290, m, q_r, CLOSED),
-                _wp(310, m, q_r, OPEN),
-                _wp(360, m + [0.1, 0, 0], q_r, OPEN),
-                _wp(400, m + [0.1, 0, 0], q_r, OPEN),
+                _wp(220, m + self.lift_offset, q_r, CLOSED),
+                _wp(220 + rest, m + self.lift_offset, q_r, CLOSED),
+                _wp(at_meet, m, q_r, CLOSED),
+                _wp(closed + rest // 2, m, q_r, CLOSED),
+                _wp(closed + rest // 2 + 20, m, q_r, OPEN),
+                _wp(closed + rest // 2 + 70, m + [0.1, 0, 0], q_r, OPEN),
+                _wp(self.episode_steps, m + [0.1, 0, 0], q_r, OPEN),
             ]
         )
-        left_at = m + [0.02, 0, -0.02]
+        left_wait, left_at = m + [-0.1, 0, -0.02], m + [0.02, 0, -0.02]
         left = WaypointTrajectory(
             [
                 _wp(0, start[0, :3], start[0, 3:], CLOSED),
                 _wp(self.open_steps, start[0, :3], start[0, 3:], OPEN),
-                _wp(100, m + [-0.1, 0, -0.02], q_l, OPEN),
-                _wp(260, left_at, q_l, OPEN),
-                _wp(290, left_at, q_l, CLOSED),
-                _wp(310, left_at, q_l, CLOSED),
-                _wp(360, m + [-0.1, 0, -0.02], q_l, CLOSED),
-                _wp(400, m + [-0.1, 0, -0.02], q_l, CLOSED),
+                _wp(100, left_wait, q_l, OPEN),
+                _wp(at_meet + rest, left_wait, q_l, OPEN),  # until the right arm rests at the meeting point
+                _wp(left_in, left_at, q_l, OPEN),
+                _wp(closed, left_at, q_l, CLOSED),
+                _wp(closed + rest // 2 + 20, left_at, q_l, CLOSED),
+                _wp(closed + rest // 2 + 70, left_wait, q_l, CLOSED),
+                _wp(self.episode_steps, left_wait, q_l, CLOSED),
             ]
         )
         return left, right

@@ -24,7 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 import geomola
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
 from geomola.data.locks import folder_lock
-from geomola.data.memory import limit_heap_fragmentation
+from geomola.data.memory import heap_fragmentation_limited
 from geomola.data.stats import statistics_from_shards
 from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
@@ -369,12 +369,11 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
     conversion into it fails at once and leaves this one's output alone.
     """
     opts = opts or ConvertOptions()
-    limit_heap_fragmentation()  # flat RSS however many episodes stream through (workers inherit it)
     raw, out = Path(raw), Path(out)
     if not raw.exists():
         raise InputError(raw, "does not exist")
     check_paths(raw, out)
-    with folder_lock(out, "conversion"):
+    with folder_lock(out, "conversion"), heap_fragmentation_limited():
         recover_swap(out, MANIFEST_NAME)
         try:
             items = source.discover(raw)

@@ -80,7 +80,7 @@ TASKS: dict[str, TaskSpec] = {
         xml="bimanual_viperx_end_effector_transfer_cube.xml",
         objects=("red_box_joint",),
         instruction="pick up the red cube with the right arm and hand it over to the left arm",
-        episode_steps=400,
+        episode_steps=540,
     ),
     "insertion": TaskSpec(
         name="insertion",

@@ -20,8 +20,8 @@ Each episode file (FORMATS.md, ALOHA joint layout; T frames):
   the mocap to an ee_pose holds the arm there.
 
 Time: the physics runs at 50 Hz control steps; at `fps` < 50 one frame is recorded every
-50 // fps control steps (fps 25: every second step), so an episode of 400 control steps gives
-200 frames at 25 fps. Images are gzip-compressed per frame (lossless, transparent to readers).
+50 // fps control steps (fps 25: every second step), so a transfer-cube episode of 540 control
+steps gives 270 frames at 25 fps. Images are gzip-compressed per frame (lossless, transparent to readers).
 """
 
 from __future__ import annotations

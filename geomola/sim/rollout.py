@@ -41,7 +41,7 @@ from geomola.sim.aloha_env import AlohaSimEnv, task_spec
 from geomola.sim.stages import STAGES, SUCCESS_REWARD, stage_counts, success_rate, wilson_interval
 
 DEFAULT_SEED = 100_000  # far from the recorder's seeds 0, 1, ... so rollouts see unseen object poses
-DEFAULT_MAX_STEPS = 600  # 12 s of 50 Hz control; the scripted demos take 400 steps
+DEFAULT_MAX_STEPS = 600  # 12 s of 50 Hz control; a scripted transfer-cube demo takes 540 steps
 VIDEO_FORMATS = ("mp4", "gif")
 
 

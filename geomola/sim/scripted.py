@@ -94,13 +94,16 @@ def _wp(t: int, xyz, quat, gripper: float) -> Waypoint:
 class ScriptedPolicy:
     """Base: a pair of trajectories (left, right) planned at reset; `act(t)` gives the (2, 8) target."""
 
-    episode_steps = 400
-
     def __init__(self, env: AlohaSimEnv) -> None:
         self.env = env
         start = env.ee_pose()
         self.start = start
         self.left, self.right = self.plan(start)
+
+    @property
+    def episode_steps(self) -> int:
+        """Control steps of one scripted episode (the task's, `TaskSpec.episode_steps`)."""
+        return self.env.spec.episode_steps
 
     def plan(self, start: np.ndarray) -> tuple[WaypointTrajectory, WaypointTrajectory]:
         """Per-arm trajectories from the tool poses at reset (2, 7)."""
@@ -127,7 +130,6 @@ class TransferCubePolicy(ScriptedPolicy):
     executed by the rollout failed on 5 of 20 seeds, all with the cube at x < 4.5 cm).
     """
 
-    episode_steps = 540
     meet = np.array([0.0, 0.5, 0.25])
     open_steps = 20  # both grippers open in place at the start
     pause_steps = 40  # each rest at a turn of the path (10 steps did not bring the arm to rest)

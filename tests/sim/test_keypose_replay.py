@@ -11,7 +11,7 @@ import pytest
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 
-def test_replayed_keyposes_lift_the_cube_in_most_demos(tmp_path, gl_ok):
+def test_replayed_keyposes_hand_the_cube_over_in_every_demo(tmp_path, gl_ok):
     import geomola
     from geomola.pipelines.aloha import AlohaSource
     from geomola.pipelines.driver import ConvertOptions, convert
@@ -20,7 +20,9 @@ def test_replayed_keyposes_lift_the_cube_in_most_demos(tmp_path, gl_ok):
     from geomola.sim.rollout import Execution, execute
 
     raw = tmp_path / "raw" / "transfer-cube"
-    record(raw, task="transfer-cube", episodes=6, seed=0, height=64, width=64, fps=25)
+    # seeds 100000, 100003 and 100004 put the cube near the middle of the table (x < 4.5 cm), where the
+    # straight keypose line from the grasp to the meeting point once passed under the left fingers
+    record(raw, task="transfer-cube", episodes=6, seed=100_000, height=64, width=64, fps=25)
     convert(AlohaSource(), raw, tmp_path / "data", ConvertOptions(show_progress=False))
     ds = geomola.open_dataset(tmp_path / "data")
     env = AlohaSimEnv("transfer-cube", camera="top", height=64, width=64)
@@ -41,7 +43,6 @@ def test_replayed_keyposes_lift_the_cube_in_most_demos(tmp_path, gl_ok):
     finally:
         env.close()
     print(f"replayed keyposes, best stages: {best}")  # pytest -s shows it
-    # measured best stages 4, 4, 4, 2, 4, 4: every replay lifts the cube, five hand it over. Before
-    # the demos paused above the cube and the execution waited for the arms to arrive: 1, 1, 4, 2,
-    # 1, 1; with the execution that also closed the gripper while descending: 0, 2, 2, 2, 0, 0
-    assert min(best) >= 2 and sum(b == 4 for b in best) >= 4, best
+    # measured 4, 4, 4, 4, 4, 4 since the demos rest where the lifted cube turns to the meeting
+    # point; before, 2, 4, 4, 2, 2, 4 on these seeds (14 of 20 handed over on seeds 100000-100019)
+    assert best == [4] * len(best), best

@@ -21,13 +21,14 @@ from geomola.sim.calibration import AlohaCalibration  # noqa: E402
 pytestmark = pytest.mark.sim
 
 H, W = 48, 64
+FRAMES = TASKS["transfer-cube"].episode_steps // 2  # 25 fps of 50 Hz control
 LAYOUT = {
-    "action": ((200, 14), np.float32),
-    "observations/qpos": ((200, 14), np.float32),
-    "observations/qvel": ((200, 14), np.float32),
-    "observations/ee_pose": ((200, 2, 7), np.float32),
-    "observations/images/top": ((200, H, W, 3), np.uint8),
-    "observations/images/top_depth": ((200, H, W), np.float32),
+    "action": ((FRAMES, 14), np.float32),
+    "observations/qpos": ((FRAMES, 14), np.float32),
+    "observations/qvel": ((FRAMES, 14), np.float32),
+    "observations/ee_pose": ((FRAMES, 2, 7), np.float32),
+    "observations/images/top": ((FRAMES, H, W, 3), np.uint8),
+    "observations/images/top_depth": ((FRAMES, H, W), np.float32),
 }
 
 

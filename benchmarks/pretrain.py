@@ -2,7 +2,7 @@
 
     python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
                                   [--threads 2] [--workers 2] [--data CONVERTED]
-                                  [--episodes 3 --length 24 --size 64]
+                                  [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M]]
 
 Per preset: samples/s of one training step of the motion-latent model (loss over the frozen
 VAEs from raw frames, backward, AdamW on the trainable parameters) on a batch of --batch frame
@@ -14,6 +14,12 @@ at least 5x the tiny step; the rlbench step at >= 30 % of the matmul FLOP/s.
 
 Without --data a small synthetic dataset (one camera) is written first; the real RLBench sample,
 once converted (`geomola convert`), can be passed as --data. Timings are best of --repeats.
+
+With --run, a finished pretraining run's future prediction is evaluated again first, as
+`geomola pretrain --eval` does but writing nothing into the run: future-pointmap L1 and Chamfer
+over all pixels and over the moving ones (true displacement above --moving-threshold metres, the
+run's setting by default) beside copying the last frame raw and through the pointmap VAE, on its
+training and held-out windows.
 """
 
 from __future__ import annotations
@@ -126,12 +132,23 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--length", type=int, default=24)
     parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--run", type=Path, help="a finished pretraining run: print its future-prediction figures")
+    parser.add_argument("--moving-threshold", type=float, help="metres (default: the run's, 0.01)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
 
     import geomola
 
+    if args.run is not None:
+        from geomola.errors import GeomolaError
+        from geomola.train.pretrain import evaluate_pretrain
+
+        print(f"future prediction of {args.run} (evaluated again, nothing written):")
+        try:
+            evaluate_pretrain(args.run, log=print, moving_threshold_m=args.moving_threshold, write=False)
+        except GeomolaError as exc:
+            sys.exit(f"error: {exc}")
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
         if data is None:

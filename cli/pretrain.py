@@ -51,6 +51,11 @@ def pretrain(
     config: Path = typer.Option(None, "--config", help="YAML/JSON file overriding the preset"),
     overrides: list[str] = typer.Option([], "--set", help="dotted override, e.g. --set model.codebook.num_codes=32"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out with its saved config"),
+    moving_threshold: float = typer.Option(
+        None,
+        "--moving-threshold",
+        help="metres of true displacement above which the evaluation counts a future pixel as moving (default 0.01)",
+    ),
     log: Optional[Literal["tensorboard"]] = typer.Option(
         None, "--log", help="tensorboard: also log every metric to TensorBoard event files in each stage's folder"
     ),
@@ -62,7 +67,7 @@ def pretrain(
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
     if evaluate is not None:
-        evaluate_pretrain(evaluate, log=console.print)
+        evaluate_pretrain(evaluate, log=console.print, moving_threshold_m=moving_threshold)
         return
     if data is None or out is None:
         usage_mistake("needs --data OUT and --out RUN (or --eval RUN)")
@@ -81,6 +86,7 @@ def pretrain(
         "vae_train.log": [log] if log else None,
         "options.rgb_vae_steps": vae_steps,  # each VAE: the RGB one too (the tiny preset sets its own)
         "data.val_episodes": val_episodes,
+        "options.moving_threshold_m": moving_threshold,
     }
     values.update({k: v for k, v in flags.items() if v is not None})
     if steps is not None:

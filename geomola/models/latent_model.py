@@ -22,6 +22,7 @@ import torch.nn as nn
 from geomola.errors import InputError
 from geomola.models.future_diffusion import FutureBranch
 from geomola.models.motion_encoder import MotionEncoder
+from geomola.models.motion_pixels import MOVING_THRESHOLD_M, MotionMasks, pixel_errors
 from geomola.models.nsvq import NSVQ
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.text import build_text_encoder
@@ -32,7 +33,6 @@ from geomola.models.vae import (
     chamfer_mm,
     input_to_pointmap,
     input_to_rgb,
-    pointmap_error_mm,
     psnr,
 )
 
@@ -283,11 +283,14 @@ class LatentModel(nn.Module):
         steps: int | None = None,
         generator: torch.Generator | None = None,
         chamfer_points: int = 2048,
+        moving_threshold_m: float = MOVING_THRESHOLD_M,
     ) -> dict:
         """Future-prediction quality against copying the last past frame (raw and through the VAE).
 
         Pointmaps: Chamfer distance (mm; predicted points taken at target-valid pixels) and
-        per-pixel L1 (mm, mean |dx|,|dy|,|dz| over target-valid pixels); RGB: PSNR (dB).
+        per-pixel L1 and median error (mm, `motion_pixels.pixel_errors`), each also over the moving
+        pixels only (true displacement from the last past frame above moving_threshold_m), with
+        the moving fraction and the threshold; RGB: PSNR (dB).
         """
         wb = self.window_batch(batch)
         pred = self.predict_future(batch, steps=steps, generator=generator)
@@ -297,6 +300,7 @@ class LatentModel(nn.Module):
             tgt, tv = wb.metres[:, :, w:], wb.valid[:, :, w:, 0]
             last = wb.metres[:, :, w - 1 : w].expand_as(tgt)
             last_v = wb.valid[:, :, w - 1 : w, 0].expand_as(tv)
+            masks = MotionMasks.of_frames(last, last_v, tgt, tv, moving_threshold_m)
             vae_last = input_to_pointmap(
                 self.vaes["pointmap"].decode_frames(self.latents(wb, "pointmap")[:, :, w - 1 : w]), self.normalizer
             ).expand_as(tgt)
@@ -305,9 +309,11 @@ class LatentModel(nn.Module):
                 ("copy_last_", last, last_v),
                 ("copy_last_vae_", vae_last, tv),
             ):
-                err = pointmap_error_mm(p, tgt, tv & pv)
-                res[f"{tag}pm_l1_mm"], res[f"{tag}pm_median_mm"] = err["l1_mm"], err["median_mm"]
+                res.update({f"{tag}{k}": v for k, v in pixel_errors(p, pv, tgt, masks).items()})
                 res[f"{tag}chamfer_mm"] = _mean_chamfer(p, pv, tgt, tv, chamfer_points)
+                res[f"{tag}chamfer_moving_mm"] = _mean_chamfer(p, pv & masks.moving, tgt, masks.moving, chamfer_points)
+            res["moving_fraction"] = masks.moving_fraction()
+            res["moving_threshold_m"] = masks.threshold_m
         if "rgb" in self.branches:
             tgt = input_to_rgb(wb.rgb[:, :, w:])
             res["rgb_psnr"] = psnr(pred["rgb"], tgt)

@@ -7,6 +7,7 @@ import copy
 from pydantic import Field, field_validator
 
 from geomola.errors import ConfigError
+from geomola.models.motion_pixels import MOVING_THRESHOLD_M
 from geomola.models.pretrain_presets import LatentModelConfig, check_latent_config
 from geomola.runs.config import OptimConfig, RunConfig, Section, TrainConfig
 
@@ -29,6 +30,11 @@ class PretrainOptions(Section):
     eval_windows: int = Field(32, gt=0, description="windows per split in the future-prediction evaluation")
     eval_batch: int = Field(8, gt=0)
     eval_steps: int | None = Field(None, gt=0, description="DDPM steps when sampling for evaluation (default: model's)")
+    moving_threshold_m: float = Field(
+        MOVING_THRESHOLD_M,
+        gt=0,
+        description="true displacement (m) above which a future pixel counts as moving in the evaluation",
+    )
 
 
 class PretrainConfig(RunConfig):

@@ -22,6 +22,7 @@ from geomola.data.wds_shards import is_webdataset_path
 from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
+from geomola.models.motion_pixels import MOVING_THRESHOLD_M
 from geomola.models.vae import (
     KLAutoencoder,
     PointmapNormalizer,
@@ -275,21 +276,33 @@ def build_latent_cache(
 # ----------------------------------------------------------------------------- stage latents
 @torch.no_grad()
 def future_metrics(
-    model: LatentModel, windows: Dataset, n: int, batch: int, steps: int | None, seed: int = 0
+    model: LatentModel,
+    windows: Dataset,
+    n: int,
+    batch: int,
+    steps: int | None,
+    seed: int = 0,
+    moving_threshold_m: float = MOVING_THRESHOLD_M,
 ) -> dict[str, float]:
-    """evaluate_future averaged over up to n windows (weighted by batch size)."""
+    """evaluate_future averaged over up to n windows (weighted by batch size, per figure over the
+    batches where it is defined: a batch without moving pixels has no moving-pixel figures)."""
     model.eval()
     dev = model.nsvq.codebook.device
     sums: dict[str, float] = {}
-    count = 0
+    weights: dict[str, int] = {}
     g = torch.Generator(device=dev).manual_seed(seed)
     for b in _batches(windows, _subset(len(windows), n), batch):
-        res = model.evaluate_future(b, steps=steps, generator=g)
+        res = model.evaluate_future(b, steps=steps, generator=g, moving_threshold_m=moving_threshold_m)
         k = len(b["frame"])
         for key, v in res.items():
-            sums[key] = sums.get(key, 0.0) + v * k
-        count += k
-    return {key: v / count for key, v in sums.items()}
+            weights.setdefault(key, 0)
+            if np.isfinite(v):
+                sums[key] = sums.get(key, 0.0) + v * k
+                weights[key] += k
+    out = {key: sums[key] / k if k else float("nan") for key, k in weights.items()}
+    if "moving_threshold_m" in out:  # a setting, not an average
+        out["moving_threshold_m"] = float(moving_threshold_m)
+    return out
 
 
 def run_latent_stage(
@@ -326,7 +339,14 @@ def run_latent_stage(
         model.on_train_step_end(step)
 
     def val_fn(step: int) -> dict[str, float]:
-        res = future_metrics(model, val_set, opts.eval_windows, opts.eval_batch, opts.eval_steps)
+        res = future_metrics(
+            model,
+            val_set,
+            opts.eval_windows,
+            opts.eval_batch,
+            opts.eval_steps,
+            moving_threshold_m=opts.moving_threshold_m,
+        )
         losses = [
             model.loss(b)[1] for b in _batches(val_set, _subset(len(val_set), opts.eval_windows), opts.eval_batch)
         ]
@@ -344,34 +364,64 @@ def run_latent_stage(
         hooks=[on_step_end],
         resume=resume,
     ).fit()
-    report = {"train": future_metrics(model, train_eval, opts.eval_windows, opts.eval_batch, opts.eval_steps)}
+    report = {
+        "train": future_metrics(
+            model,
+            train_eval,
+            opts.eval_windows,
+            opts.eval_batch,
+            opts.eval_steps,
+            moving_threshold_m=opts.moving_threshold_m,
+        )
+    }
     if val_set is not None:  # the Trainer validated at the last step already
         report["val"] = {k: v for k, v in result.last_val.items() if k not in ("split", "step", "epoch")}
     report["codebook"] = model.nsvq.metrics()
     if dist.is_main():
         (out / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
-    _log_future(report, model, log)
+    log_future(report, model.nsvq.num_codes, log)
     return report
 
 
-def _log_future(report: dict, model: LatentModel, log: Callable[[str], None]) -> None:
-    """One line per split: future prediction beside the copy-last-frame baseline, then the codebook."""
+def _beside_copy_last(r: dict, key: str) -> str:
+    """`key`'s figure beside copy-last's, raw and through the VAE: "24.9 mm vs copy-last 37.6, through the VAE 44.8"."""
+    return f"{r[key]:.1f} mm vs copy-last {r[f'copy_last_{key}']:.1f}, through the VAE {r[f'copy_last_vae_{key}']:.1f}"
+
+
+def log_future(report: dict, num_codes: int, log: Callable[[str], None]) -> None:
+    """Per split: future pointmaps over all and over moving pixels beside copying the last frame
+    (raw and through the pointmap VAE), RGB beside copy-last; then the codebook."""
     for split in ("train", "val"):
         r = report.get(split)
         if r and "pm_l1_mm" in r:
             log(
-                f"future pointmaps ({split}): L1 {r['pm_l1_mm']:.1f} mm vs copy-last {r['copy_last_pm_l1_mm']:.1f}; "
-                f"Chamfer {r['chamfer_mm']:.1f} mm vs {r['copy_last_chamfer_mm']:.1f}"
+                f"future pointmaps ({split}): L1 {_beside_copy_last(r, 'pm_l1_mm')}; "
+                f"Chamfer {_beside_copy_last(r, 'chamfer_mm')}"
+            )
+            log(
+                f"  moving pixels ({100 * r['moving_fraction']:.1f} % move > {1000 * r['moving_threshold_m']:g} mm): "
+                f"L1 {_beside_copy_last(r, 'pm_l1_moving_mm')}; static: L1 {_beside_copy_last(r, 'pm_l1_static_mm')}"
             )
         if r and "rgb_psnr" in r:
             log(f"future RGB ({split}): PSNR {r['rgb_psnr']:.2f} dB vs copy-last {r['copy_last_rgb_psnr']:.2f}")
     cb = report["codebook"]
-    used = round(cb["run_utilisation"] * model.nsvq.num_codes)
-    log(f"codebook: {used} of {model.nsvq.num_codes} codes used over the run, perplexity {cb['run_perplexity']:.2f}")
+    used = round(cb["run_utilisation"] * num_codes)
+    log(f"codebook: {used} of {num_codes} codes used over the run, perplexity {cb['run_perplexity']:.2f}")
 
 
-def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> dict:
-    """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again."""
+def evaluate_pretrain(
+    run: str | Path,
+    log: Callable[[str], None] = print,
+    moving_threshold_m: float | None = None,
+    write: bool = True,
+) -> dict:
+    """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again.
+
+    moving_threshold_m overrides the run's `options.moving_threshold_m`; with write=False nothing is
+    written into the run (no eval.json, no pictures), only logged and returned.
+    """
+    if moving_threshold_m is not None and not moving_threshold_m > 0:
+        raise ConfigError(f"the moving-pixel threshold must be > 0 metres, got {moving_threshold_m}")
     run = Path(run)
     cfg = load_run_config(run / LATENT_DIR)
     if not isinstance(cfg, PretrainConfig):
@@ -380,35 +430,31 @@ def evaluate_pretrain(run: str | Path, log: Callable[[str], None] = print) -> di
     ds = open_dataset(resolve_saved_path(cfg.data.path, run))
     train_eps, val_eps = run_split(cfg, len(ds))
     m, opts = cfg.latent_config(), cfg.options
-    report = {
-        "train": future_metrics(
-            model,
-            frame_windows(ds, train_eps, m, m.window, opts.stride),
-            opts.eval_windows,
-            opts.eval_batch,
-            opts.eval_steps,
-        )
-    }
-    if val_eps:
-        report["val"] = future_metrics(
-            model,
-            frame_windows(ds, val_eps, m, m.window, opts.stride),
-            opts.eval_windows,
-            opts.eval_batch,
-            opts.eval_steps,
-        )
+    threshold = opts.moving_threshold_m if moving_threshold_m is None else moving_threshold_m
+    report = {}
+    for split, eps in (("train", train_eps), ("val", val_eps)):
+        if eps:
+            report[split] = future_metrics(
+                model,
+                frame_windows(ds, eps, m, m.window, opts.stride),
+                opts.eval_windows,
+                opts.eval_batch,
+                opts.eval_steps,
+                moving_threshold_m=threshold,
+            )
     report["codebook"] = model.nsvq.metrics()
-    (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
-    _log_future(report, model, log)
-
-    future_figures.write_future_figures(
-        model,
-        frame_windows(ds, val_eps or train_eps, m, m.window, opts.stride),
-        run / LATENT_DIR / future_figures.FUTURES_DIR,
-        steps=opts.eval_steps,
-        split="val" if val_eps else "train",
-        log=log,
-    )
+    if write:
+        (run / LATENT_DIR / "eval.json").write_text(json.dumps(report, indent=2))
+    log_future(report, model.nsvq.num_codes, log)
+    if write:
+        future_figures.write_future_figures(
+            model,
+            frame_windows(ds, val_eps or train_eps, m, m.window, opts.stride),
+            run / LATENT_DIR / future_figures.FUTURES_DIR,
+            steps=opts.eval_steps,
+            split="val" if val_eps else "train",
+            log=log,
+        )
     return report
 
 

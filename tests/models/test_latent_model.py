@@ -212,6 +212,26 @@ def test_copy_last_baseline_known_answer():
     assert "rgb_psnr" not in res
 
 
+def test_moving_pixel_figures_known_answer():
+    m = build(("pointmap",)).eval()
+    batch = window_batch(3, shift=0.02)  # every valid pixel moves 2 cm in x per frame
+    res = m.evaluate_future(batch, steps=2, chamfer_points=64)
+    # both future frames move (20 and 40 mm > 10 mm): all pixels are moving pixels, none static
+    assert res["moving_fraction"] == 1.0 and res["moving_threshold_m"] == 0.01
+    assert res["copy_last_pm_l1_moving_mm"] == pytest.approx(10.0, abs=0.05)
+    assert res["copy_last_pm_l1_moving_mm"] == pytest.approx(res["copy_last_pm_l1_mm"], abs=1e-4)
+    assert np.isnan(res["copy_last_pm_l1_static_mm"]) and np.isnan(res["pm_l1_static_mm"])
+    for tag in ("", "copy_last_", "copy_last_vae_"):
+        for key in ("pm_l1_moving_mm", "pm_median_moving_mm", "chamfer_moving_mm"):
+            assert np.isfinite(res[tag + key]), tag + key
+    # above 3 cm only the second future frame moves: 40 mm moving, 20 mm static
+    res = m.evaluate_future(batch, steps=2, chamfer_points=64, moving_threshold_m=0.03)
+    assert res["moving_fraction"] == 0.5 and res["moving_threshold_m"] == 0.03
+    assert res["copy_last_pm_l1_moving_mm"] == pytest.approx(40 / 3, abs=0.05)
+    assert res["copy_last_pm_l1_static_mm"] == pytest.approx(20 / 3, abs=0.05)
+    assert res["copy_last_pm_median_moving_mm"] == pytest.approx(40.0, abs=0.1)
+
+
 def test_cached_latents_give_the_same_loss():
     m = build()
     batch = window_batch()

@@ -8,7 +8,8 @@ Pretraining run::
     RUN/vae/metrics.json             pointmap error in mm (median, p90) and RGB PSNR, train / held out
     RUN/latent_cache/                cached VAE latents (--cache-latents)
     RUN/latents/                     Trainer run of the motion-latent model (config.yaml, checkpoints/)
-    RUN/latents/eval.json            future prediction vs copy-last-frame, train / held-out windows
+    RUN/latents/eval.json            future prediction vs copy-last-frame (raw, through the VAE), over
+                                     all and moving pixels, train / held-out windows
     RUN/inspect/codes-<key>.npz      cached code assignments of a dataset (see geomola.runs.codes)
 
 Policy run::

@@ -35,3 +35,15 @@ def test_without_vae_steps_the_preset_decides(captured, tmp_path):
     r = runner.invoke(app, ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "tiny"])
     assert r.exit_code == 0, r.output
     assert (captured["cfg"].vae_train.steps, captured["cfg"].options.rgb_vae_steps) == (1500, 200)
+
+
+def test_moving_threshold_reaches_the_config(captured, tmp_path):
+    args = ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "run")]
+    r = runner.invoke(app, [*args, "--moving-threshold", "0.025"])
+    assert r.exit_code == 0, r.output
+    assert captured["cfg"].options.moving_threshold_m == 0.025
+    captured.clear()
+    assert runner.invoke(app, args).exit_code == 0
+    assert captured["cfg"].options.moving_threshold_m == 0.01  # the default: 1 cm
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "other"), "--moving-threshold", "0"])
+    assert r.exit_code != 0 and "moving_threshold_m" in str(r.exception or r.output)

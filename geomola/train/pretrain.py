@@ -400,8 +400,9 @@ def log_future(report: dict, num_codes: int, log: Callable[[str], None]) -> None
             )
             log(
                 f"  moving pixels ({100 * r['moving_fraction']:.1f} % move > {1000 * r['moving_threshold_m']:g} mm): "
-                f"L1 {_beside_copy_last(r, 'pm_l1_moving_mm')}; static: L1 {_beside_copy_last(r, 'pm_l1_static_mm')}"
+                f"L1 {_beside_copy_last(r, 'pm_l1_moving_mm')}; Chamfer {_beside_copy_last(r, 'chamfer_moving_mm')}"
             )
+            log(f"  static pixels: L1 {_beside_copy_last(r, 'pm_l1_static_mm')}")
         if r and "rgb_psnr" in r:
             log(f"future RGB ({split}): PSNR {r['rgb_psnr']:.2f} dB vs copy-last {r['copy_last_rgb_psnr']:.2f}")
     cb = report["codebook"]

@@ -3,7 +3,8 @@
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
                                    [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
                                    [--policy-batch 8] [--dense-stride 0] [--fps-ratio 0.125] [--rotary-scale 10]
-                                   [--policies with-latents,no-latents] [--set KEY=VALUE ...] [--json FILE]
+                                   [--policies with-latents,no-latents,no-latents@10,no-latents@25]
+                                   [--set KEY=VALUE ...] [--json FILE] [--plot FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
@@ -18,6 +19,13 @@
    success rates with their 95 % Wilson interval and the distribution of best reward stages (0-4)
    for both (all in the --json file too: rollout.success_wilson_95, rollout.stages).
 
+`no-latents@N` is the no-latents policy trained on the first N demos only (a conversion of those),
+for the data-efficiency figure: success against the number of demos, with its Wilson interval, in the
+JSON (`data_efficiency`) and as a PNG (`--plot`, default WORK/data_efficiency.png).
+
+Each policy's rollouts are kept in WORK/policy-NAME/rollout.json, and the table, the JSON and the PNG
+cover every policy of WORK that has one: two processes (one per core) can train different
+`--policies` into the same WORK, and `--policies none` then only reports.
 Stages whose output already exists in --work are reused (delete the folder for a fresh run).
 """
 
@@ -42,13 +50,45 @@ from geomola.sim.rollout import DEFAULT_SEED, RolloutSummary  # noqa: E402
 POLICIES = ("with-latents", "no-latents")
 
 
+def parse_policy(name: str, demos: int) -> tuple[str, int | None]:
+    """(kind, number of demos or None for all) of a policy name: with-latents, no-latents, no-latents@N."""
+    kind, _, count = name.partition("@")
+    if kind not in POLICIES or (count and (kind != "no-latents" or not count.isdigit())):
+        raise ValueError(f"policy {name!r}: one of {', '.join(POLICIES)} or no-latents@N")
+    n = int(count) if count else None
+    if n is not None and not 1 <= n <= demos:
+        raise ValueError(f"policy {name!r}: N must be in 1..{demos} (--demos)")
+    return kind, n
+
+
+def demo_subset(work: Path, raw: Path, n: int) -> Path:
+    """The first `n` recorded demos (episode_0 .. episode_{n-1}, seeds 0 .. n-1), converted on their own."""
+    from geomola.pipelines.aloha import AlohaSource
+    from geomola.pipelines.driver import ConvertOptions, convert
+
+    sub, data = work / f"raw-{n}" / raw.name, work / f"data-{n}"
+    if not (data / "manifest.json").is_file():
+        sub.mkdir(parents=True, exist_ok=True)
+        for f in raw.iterdir():
+            episode = f.stem.startswith("episode_") and f.suffix == ".hdf5"
+            if (not episode or int(f.stem.split("_")[1]) < n) and not (sub / f.name).exists():
+                (sub / f.name).symlink_to(f.resolve())
+        convert(AlohaSource(), sub, data, ConvertOptions(show_progress=False))
+    return data
+
+
+def raw_folder(work: Path) -> Path:
+    """Where the recorded demos of WORK lie."""
+    return work / "raw" / "transfer-cube"
+
+
 def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[Path, dict]:
     """Scripted demos into work/raw, converted into work/data (reused when present)."""
     from geomola.pipelines.aloha import AlohaSource
     from geomola.pipelines.driver import ConvertOptions, convert
     from geomola.sim.recorder import record
 
-    raw, data = work / "raw" / "transfer-cube", work / "data"  # the converter names the task after the folder
+    raw, data = raw_folder(work), work / "data"  # the converter names the task after the folder
     info: dict = {}
     if not (raw / "instructions.json").is_file():
         t0 = time.perf_counter()
@@ -201,8 +241,9 @@ def main() -> None:
     ap.add_argument(
         "--policies",
         default="with-latents,no-latents",
-        help="which policies to train and roll out (comma-separated); e.g. one per process, "
-        "in parallel, once the shared recording and pretraining exist",
+        help="which policies to train and roll out (comma-separated): with-latents, no-latents, "
+        "no-latents@N (the first N demos only), or none (report only); e.g. one per process, in parallel, "
+        "once the shared recording and pretraining exist",
     )
     ap.add_argument(
         "--set",
@@ -213,10 +254,13 @@ def main() -> None:
         help="another policy override, e.g. --set model.embedding_dim=96 (repeatable)",
     )
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--plot", type=Path, help="data-efficiency PNG (default: WORK/data_efficiency.png)")
     args = ap.parse_args()
-    chosen = [p.strip() for p in args.policies.split(",") if p.strip()]
-    if not chosen or any(p not in POLICIES for p in chosen):
-        ap.error(f"--policies: choose from {', '.join(POLICIES)}, got {args.policies!r}")
+    chosen = [p.strip() for p in args.policies.split(",") if p.strip() and p.strip() != "none"]
+    try:
+        kinds = {name: parse_policy(name, args.demos) for name in chosen}
+    except ValueError as exc:
+        ap.error(f"--policies: {exc}")
 
     import torch
 
@@ -227,19 +271,9 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     data, info = record_and_convert(args.work, args.demos, parse_size(args.size))
     latents, pre_s = None, 0.0
-    if "with-latents" in chosen:
+    if any(kind == "with-latents" for kind, _ in kinds.values()):
         latents, pre_s = pretrain(args.work, data, args.pretrain_steps)
         print(f"pretraining: {pre_s:.0f} s", flush=True)
-    figures: dict = {
-        "setup": {
-            **info,
-            "pretrain_s": pre_s,
-            "pretrain_steps": args.pretrain_steps,
-            "budget_minutes": args.budget_minutes,
-            "threads": args.threads,
-            "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1],
-        }
-    }
     policy_overrides = {
         "model.image_size": args.policy_image_size,
         "train.batch_size": args.policy_batch,
@@ -248,38 +282,124 @@ def main() -> None:
         "model.rotary_scale": args.rotary_scale,
         **dict(parse_override(o) for o in args.overrides),
     }
-    figures["setup"]["policy_overrides"] = policy_overrides
-    summaries = {}
-    for name in chosen:
-        lat = latents if name == "with-latents" else None
+    for name, (kind, n) in kinds.items():
         out = args.work / f"policy-{name}"
+        if (out / ROLLOUT_JSON).is_file():
+            print(f"{name}: reusing {out / ROLLOUT_JSON}", flush=True)
+            continue
+        policy_data = data if n is None else demo_subset(args.work, raw_folder(args.work), n)
+        record = {"demos": n or args.demos, "policy_overrides": policy_overrides, "budget_minutes": args.budget_minutes}
         if not (out / "config.yaml").is_file() or not any(out.glob("checkpoints/*")):
-            figures[name] = {"training": train_for_budget(data, out, lat, 60 * args.budget_minutes, policy_overrides)}
-        else:
-            figures[name] = {"training": "reused"}
+            lat = latents if kind == "with-latents" else None
+            record["training"] = train_for_budget(policy_data, out, lat, 60 * args.budget_minutes, policy_overrides)
         t0 = time.perf_counter()
-        summaries[name] = roll_out(out, args.episodes, args.max_steps)
-        figures[name]["rollout"] = {k: v for k, v in summaries[name].to_dict().items() if k != "per_episode"}
-        figures[name]["rollout_s"] = time.perf_counter() - t0
+        summary = roll_out(out, args.episodes, args.max_steps)
+        record["rollout_s"] = time.perf_counter() - t0
+        summary.save(out / ROLLOUT_JSON)
+        (out / "benchmark.json").write_text(json.dumps(record, indent=2, default=str))
+    report(args, info, pre_s)
 
+
+ROLLOUT_JSON = "rollout.json"
+
+
+def collected(work: Path) -> dict[str, dict]:
+    """name -> {rollout, benchmark} of every policy under `work` that has been rolled out."""
+    found = {}
+    for folder in sorted(work.glob("policy-*")):
+        if (folder / ROLLOUT_JSON).is_file():
+            extra = folder / "benchmark.json"
+            found[folder.name.removeprefix("policy-")] = {
+                "rollout": json.loads((folder / ROLLOUT_JSON).read_text()),
+                "benchmark": json.loads(extra.read_text()) if extra.is_file() else {},
+            }
+    return found
+
+
+def data_efficiency(policies: dict[str, dict], demos: int) -> list[dict]:
+    """Success against the number of demos of the no-latents policies, fewest demos first."""
+    rows = []
+    for name, p in policies.items():
+        kind, n = parse_policy(name, demos)
+        if kind == "no-latents":
+            r = p["rollout"]
+            rows.append(
+                {
+                    "demos": n or demos,
+                    "policy": name,
+                    "episodes": r["episodes"],
+                    "success_rate": r["success_rate"],
+                    "success_wilson_95": r["success_wilson_95"],
+                }
+            )
+    return sorted(rows, key=lambda row: row["demos"])
+
+
+def plot_data_efficiency(rows: list[dict], path: Path) -> Path:
+    """Success (%) against demos with the 95 % Wilson interval as error bars."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.5, 3.2))
+    ax = fig.add_subplot()
+    x = [r["demos"] for r in rows]
+    y = [100 * r["success_rate"] for r in rows]
+    lo = [100 * (r["success_rate"] - r["success_wilson_95"][0]) for r in rows]
+    hi = [100 * (r["success_wilson_95"][1] - r["success_rate"]) for r in rows]
+    ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=4)
+    ax.set_xlabel("scripted demos")
+    ax.set_ylabel("success (%), 95 % Wilson")
+    ax.set_ylim(0, 100)
+    ax.set_xticks(x)
+    ax.set_title(f"transfer-cube, no latents, {rows[0]['episodes']} unseen seeds each", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def report(args: argparse.Namespace, info: dict, pre_s: float) -> None:
+    """Print the table of every rolled-out policy in --work; write the JSON and the data-efficiency PNG."""
+    policies = collected(args.work)
     print(
-        f"\ntransfer-cube, {args.demos} demos recorded, tiny presets, {args.budget_minutes:g} min of policy "
-        f"training each, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ (max {args.max_steps} control steps)"
+        f"\ntransfer-cube, {args.demos} demos recorded, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ "
+        f"(max {args.max_steps} control steps), threads {args.threads}, load average "
+        + " ".join(f"{v:.2f}" for v in os.getloadavg())
     )
     print(
-        f"{'policy':14s} {'steps':>6s} {'success':>8s} {'95% Wilson':>12s} "
+        f"{'policy':16s} {'demos':>5s} {'steps':>6s} {'min':>5s} {'success':>8s} {'95% Wilson':>12s} "
         + " ".join(f"stage{k:d}" for k in range(5))
         + "  >=2"
     )
-    for name, s in summaries.items():
-        tr = figures[name]["training"]
-        steps = tr["steps"] if isinstance(tr, dict) else "-"
-        lo, hi = s.success_interval()
+    for name, p in policies.items():
+        r, b = p["rollout"], p["benchmark"]
+        tr = b.get("training") or {}
+        lo, hi = r["success_wilson_95"]
         print(
-            f"{name:14s} {steps!s:>6s} {100 * s.success_rate:7.0f}% {f'{100 * lo:.0f}-{100 * hi:.0f}%':>12s} "
-            + " ".join(f"{v:6d}" for v in s.stages.values())
-            + f"  {100 * s.at_least(2):.0f}%"
+            f"{name:16s} {b.get('demos', '-')!s:>5s} {tr.get('steps', '-')!s:>6s} "
+            f"{(tr['seconds'] / 60 if 'seconds' in tr else float('nan')):5.1f} {100 * r['success_rate']:7.0f}% "
+            f"{f'{100 * lo:.0f}-{100 * hi:.0f}%':>12s} "
+            + " ".join(f"{r['stages'].get(str(k), 0):6d}" for k in range(5))
+            + f"  {100 * r['stage_at_least']['2']:.0f}%"
         )
+    rows = data_efficiency(policies, args.demos)
+    figures = {
+        "setup": {
+            **info,
+            "pretrain_s": pre_s,
+            "pretrain_steps": args.pretrain_steps,
+            "threads": args.threads,
+            "load_average": list(os.getloadavg()),
+            "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1],
+        },
+        "policies": {
+            name: {**p["benchmark"], "rollout": {k: v for k, v in p["rollout"].items() if k != "per_episode"}}
+            for name, p in policies.items()
+        },
+        "data_efficiency": rows,
+    }
+    if len(rows) >= 2:
+        png = plot_data_efficiency(rows, args.plot or args.work / "data_efficiency.png")
+        figures["data_efficiency_png"] = str(png)
+        print(f"data efficiency: {png}")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2, default=str))
         print(f"figures: {args.json}")

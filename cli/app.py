@@ -9,6 +9,7 @@ import typer.main
 from rich.markup import escape
 
 from geomola.cli.console import err_console
+from geomola.cli.options import prefer_passive_wait
 from geomola.cli.usage import ClickException, UsageError
 from geomola.errors import GeomolaError
 
@@ -58,7 +59,9 @@ def main(args: list[str] | None = None) -> None:
     Usage mistakes print click's usage line and one error line and exit 2; user-facing errors print one
     clear line and exit 1. Exceptions are matched against the click that typer itself runs on, which
     typer 0.2x vendors as `typer._click`, so the plain `click` package's classes would never match.
+    OpenMP's passive wait policy is asked for first, before any command imports torch.
     """
+    prefer_passive_wait()
     try:
         code = app(args=args, standalone_mode=False)  # click returns the code of a typer.Exit here
         if isinstance(code, int) and code:

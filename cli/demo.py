@@ -9,6 +9,7 @@ import typer
 from rich.table import Table
 
 from geomola.cli.console import console
+from geomola.cli.options import Threads, apply_threads
 
 
 def summary_table(result) -> Table:
@@ -28,11 +29,12 @@ def demo(
     quick: Annotated[bool, typer.Option("--quick", help="CI size: a ~2-minute smoke run of the whole chain")] = False,
     seed: Annotated[int, typer.Option(help="seed of the recorded demos and of training")] = 0,
     overwrite: Annotated[bool, typer.Option(help="replace an earlier demo in DIR")] = False,
-    threads: Annotated[int, typer.Option(help="torch CPU threads (1 is fastest on a busy 2-core machine)")] = 1,
+    threads: Threads = None,
 ) -> None:
     """The whole chain on a CPU in one command, on scripted ALOHA sim demos. Example: geomola demo --quick"""
     from geomola.demo import run_demo
 
+    threads = apply_threads(threads)
     result = run_demo(
         out,
         quick=quick,

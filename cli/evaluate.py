@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from geomola.cli.console import console
-from geomola.cli.options import Sampler, Split
+from geomola.cli.options import Sampler, Split, Threads, apply_threads
 
 
 def _row(name: str, m) -> list[str]:
@@ -78,12 +78,14 @@ def evaluate(
     ),
     seed: int = typer.Option(0, "--seed", help="seed of the sampling noise"),
     device: str = typer.Option(None, "--device", help="cpu or cuda (default: cuda when available)"),
+    threads: Threads = None,
 ) -> None:
     """Offline metrics of a trained policy. Example: geomola evaluate --policy runs/policy --data out/open_drawer"""
     import geomola
     from geomola.eval.offline import evaluate_offline, evaluation_samples, plot_trajectories
     from geomola.eval.policy_api import Policy
 
+    apply_threads(threads)
     pol = Policy.load(policy, device=device, sampler=sampler, steps=sample_steps, seed=seed)
     ds = geomola.open_dataset(data)
     samples = evaluation_samples(pol, ds, episodes)

@@ -8,7 +8,7 @@ from typing import Literal
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import PresetName, parse_list
+from geomola.cli.options import PresetName, Threads, apply_threads, parse_list
 
 app = typer.Typer(help="Export a converted dataset's training samples for other loaders.", no_args_is_help=True)
 
@@ -31,6 +31,7 @@ def webdataset(
     shard_size: str = typer.Option("1GB", "--shard-size", help="target shard size, e.g. 1GB, 200MB, 512MiB"),
     workers: int = typer.Option(0, "--workers", help="processes writing shards in parallel (0: this one)"),
     seed: int = typer.Option(0, "--seed", help="seed of the order samples are written in"),
+    threads: Threads = None,
 ) -> None:
     """Write the exact samples the trainer's sampler yields as webdataset shards. Example:
     geomola export webdataset out/calvin wds/calvin --for policy --preset calvin --shard-size 1GB"""
@@ -51,6 +52,7 @@ def webdataset(
         values["model.no_latents"] = True
     cfg = load_config(f"{kind}/{preset}", config, values)
     ds = geomola.open_dataset(out)
+    apply_threads(threads)  # sample building, and with --latents the motion-latent encoder that labels them
     train, val, spec = export_sets(kind, cfg, ds, None if latents is None else str(latents))
     total = len(train) + (len(val) if val is not None else 0)
     options = {"preset": preset, "sampler": spec}

@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from geomola.cli.console import console
-from geomola.cli.options import Split
+from geomola.cli.options import Split, Threads, apply_threads
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -142,6 +142,7 @@ def inspect_codes(
     workers: int = typer.Option(0, "--workers", help="data-loading worker processes"),
     top: int = typer.Option(10, "--top", help="number of most frequent tuples to report"),
     seed: int = typer.Option(0, "--seed", help="seed of the random baselines and the transfer sampling"),
+    threads: Threads = None,
 ) -> None:
     """Codebook usage, per-task codes, code -> motion. Example: geomola inspect-codes --data out/open_drawer --latents runs/pre --plots plots"""
     from geomola.errors import ConfigError
@@ -151,6 +152,7 @@ def inspect_codes(
         raise ConfigError(f"--episodes must be all, train or val, got {episodes!r}")
     if scenes < 1:
         raise ConfigError(f"--scenes must be >= 1, got {scenes}")
+    apply_threads(threads)
     result = run_inspection(
         data,
         latents,

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Literal
+import os
+import sys
+from typing import Annotated, Literal, Optional
+
+import typer
 
 from geomola.cli.usage import bad_value
 
@@ -42,3 +46,42 @@ PresetName = Literal["tiny", "rlbench", "calvin", "aloha"]
 Split = Literal["all", "train", "val"]
 Sampler = Literal["ddpm", "ddim"]
 SimTask = Literal["transfer-cube", "insertion"]
+
+
+# --threads of every command that trains or samples: a count >= 1 (0 or less is a usage mistake, exit 2);
+# left out, `geomola.runs.threads.default_threads()` picks one (OMP_NUM_THREADS, else the idle CPUs).
+Threads = Annotated[
+    Optional[int],
+    typer.Option(
+        "--threads",
+        min=1,
+        help="torch CPU threads (default: OMP_NUM_THREADS, else the CPUs this process may use less those "
+        "the load average shows busy; at least 1)",
+        show_default=False,
+    ),
+]
+
+
+def apply_threads(threads: int | None) -> int:
+    """Run torch on --threads THREADS (None: the default) in this process; print the setting (rank 0)."""
+    from geomola.cli.console import console
+    from geomola.data.dist_env import is_main
+    from geomola.runs.threads import set_threads
+
+    setting = set_threads(threads)
+    if is_main():
+        console.print(setting.describe(), style="dim")
+    return setting.threads
+
+
+def prefer_passive_wait() -> bool:
+    """Make OpenMP sleep at once when idle (OMP_WAIT_POLICY=PASSIVE) unless the user chose a policy.
+
+    OpenMP reads the variable once, when torch is first imported, so it is set only while torch is not
+    imported yet; then it holds for this process and the processes it starts. Returns whether it was set.
+    The console script calls it before any command runs (no command module imports torch at import time).
+    """
+    if "OMP_WAIT_POLICY" in os.environ or "torch" in sys.modules:
+        return False
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    return True

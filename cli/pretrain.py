@@ -8,7 +8,7 @@ from typing import Literal, Optional
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import PresetName, parse_list
+from geomola.cli.options import PresetName, Threads, apply_threads, parse_list
 from geomola.cli.usage import usage_mistake
 
 
@@ -54,6 +54,7 @@ def pretrain(
     log: Optional[Literal["tensorboard"]] = typer.Option(
         None, "--log", help="tensorboard: also log every metric to TensorBoard event files in each stage's folder"
     ),
+    threads: Threads = None,
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
     from geomola.cli.run_lock import run_folder_lock
@@ -61,6 +62,7 @@ def pretrain(
     from geomola.train.distributed import cleanup
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
+    apply_threads(threads)
     if evaluate is not None:
         evaluate_pretrain(evaluate, log=console.print)
         return

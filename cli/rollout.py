@@ -10,7 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from geomola.cli.console import console
-from geomola.cli.options import Sampler, SimTask, parse_size
+from geomola.cli.options import Sampler, SimTask, Threads, apply_threads, parse_size
 
 app = typer.Typer(help="Closed-loop rollouts in simulation.", no_args_is_help=True)
 
@@ -69,15 +69,13 @@ def rollout_aloha_sim(
         int,
         typer.Option(help="control steps to wait, at most, for the arms to arrive at each predicted pose (0: none)"),
     ] = 40,
-    threads: Annotated[int, typer.Option(help="torch CPU threads")] = 1,
+    threads: Threads = None,
 ) -> None:
     """Roll a policy out in closed loop; print success and reward stages (0-4). Example:
     geomola rollout aloha-sim --policy runs/policy --episodes 50 --video runs/videos"""
-    import torch
-
     from geomola.sim.rollout import Execution, load_policy, policy_env_settings, rollout
 
-    torch.set_num_threads(max(1, threads))
+    apply_threads(threads)
     execution = Execution(gripper_threshold=gripper_threshold, settle_max_steps=settle_steps)
     pol = load_policy(policy, sampler=sampler, steps=sample_steps)
     settings = policy_env_settings(pol)

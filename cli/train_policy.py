@@ -8,7 +8,7 @@ from typing import Literal, Optional
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import PresetName, parse_list
+from geomola.cli.options import PresetName, Threads, apply_threads, parse_list
 
 
 def train_policy(
@@ -41,6 +41,7 @@ def train_policy(
     log: Optional[Literal["tensorboard"]] = typer.Option(
         None, "--log", help="tensorboard: also log every metric to TensorBoard event files in POLICY/tensorboard/"
     ),
+    threads: Threads = None,
 ) -> None:
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
     from geomola.cli.run_lock import run_folder_lock
@@ -48,6 +49,7 @@ def train_policy(
     from geomola.train.distributed import cleanup
     from geomola.train.policy import run_train_policy
 
+    apply_threads(threads)
     values = dict(parse_override(o) for o in overrides)
     flags = {
         "model.no_latents": True if no_latents else None,

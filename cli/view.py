@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import parse_list
+from geomola.cli.options import Threads, apply_threads, parse_list
 from geomola.cli.usage import bad_value
 
 
@@ -34,6 +34,7 @@ def view(
     clean: bool = typer.Option(False, "--clean", help="drop flying points by statistical outlier removal (open3d)"),
     device: str = typer.Option("cpu", "--device", help="device of the policy / encoder"),
     spawn: bool = typer.Option(False, "--spawn", help="open the rerun viewer on the recording afterwards"),
+    threads: Threads = None,
 ) -> None:
     """Write a rerun recording of one episode: points, posed cameras, end-effector paths, keyposes, gripper,
     instruction. Example: geomola view out/rlbench --episode 0 --max-points 20000 --policy runs/policy"""
@@ -46,6 +47,8 @@ def view(
     check_episode(ds, episode)
     point_filter = make_point_filter(voxel, clean)
     predictions = []
+    if policy is not None or latents is not None:
+        apply_threads(threads)
     if policy is not None:
         predictions = predict_keyposes(geomola.Policy.load(policy, device=device), ds.episode(episode))
     codes = None

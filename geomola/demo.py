@@ -314,17 +314,20 @@ def run_demo(
     overwrite: bool = False,
     log: Log = print,
     show_progress: bool = True,
-    threads: int = 1,
+    threads: int | None = None,
     on_stage: Callable[[StageResult], None] | None = None,
 ) -> DemoResult:
     """Run all seven stages into `out` and write its summary.json (see the module doc).
 
-    `threads`: torch CPU threads. 1 by default: on a loaded 2-core machine two OpenMP threads made
-    a tiny VAE step 20x slower (11 s instead of 0.5 s) by spinning on busy cores.
+    `threads`: torch CPU threads (None: `default_threads()`, which leaves CPUs the load average shows
+    busy to the other jobs: on a loaded 2-core machine two spinning OpenMP threads made a tiny VAE step
+    20x slower, 11 s instead of 0.5 s).
     """
     import torch
 
-    torch.set_num_threads(max(1, int(threads)))
+    from geomola.runs.threads import set_threads
+
+    set_threads(threads)
     out = Path(out)
     prepare_out(out, overwrite)
     scale = QUICK if quick else FULL

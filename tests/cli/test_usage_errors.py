@@ -68,6 +68,17 @@ BAD_VALUES = {
     "view": ["view", "d", "--every", "0"],
     "plot": ["plot", "r", "--log", "wandb"],
 }
+# --threads below 1, on every command that has it (the other arguments filled as above)
+BAD_THREADS = {
+    "pretrain": ["pretrain", "--data", "d", "--out", "r", "--threads", "0"],
+    "train-policy": ["train-policy", "--data", "d", "--out", "r", "--threads", "-1"],
+    "evaluate": ["evaluate", "--policy", "p", "--data", "d", "--threads", "0"],
+    "inspect-codes": ["inspect-codes", "--data", "d", "--latents", "l", "--threads", "0"],
+    "demo": ["demo", "--threads", "-2"],
+    "rollout aloha-sim": ["rollout", "aloha-sim", "--policy", "p", "--threads", "0"],
+    "export webdataset": ["export", "webdataset", "d", "w", "--for", "policy", "--threads", "0"],
+    "view": ["view", "d", "--threads", "0"],
+}
 
 
 def run(entry: list[str], args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
@@ -103,9 +114,14 @@ def test_unknown_option(name, tmp_path):
     assert "--no-such-option" in result.stderr
 
 
-@pytest.mark.parametrize("name", sorted(COMMANDS))
-def test_bad_value(name, tmp_path):
-    args = BAD_VALUES[name]
+def test_every_command_with_threads_has_a_bad_threads_case():
+    assert sorted(BAD_THREADS) == sorted(n for n, c in COMMANDS.items() if any(p.name == "threads" for p in c.params))
+
+
+@pytest.mark.parametrize(
+    "args", [*BAD_VALUES.values(), *BAD_THREADS.values()], ids=[*BAD_VALUES, *(f"{n} --threads" for n in BAD_THREADS)]
+)
+def test_bad_value(args, tmp_path):
     assert_usage_mistake(run(ENTRY_POINTS[0], args, tmp_path), args)
     assert not any(tmp_path.iterdir()), "a refused command wrote nothing"
 

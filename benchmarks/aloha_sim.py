@@ -220,10 +220,12 @@ def main() -> None:
 
     import torch
 
+    from benchmarks._machine import machine_figures, machine_line
     from geomola.cli.options import parse_size
     from geomola.runs.config import parse_override
 
     torch.set_num_threads(args.threads)
+    print(machine_line(), flush=True)
     args.work.mkdir(parents=True, exist_ok=True)
     data, info = record_and_convert(args.work, args.demos, parse_size(args.size))
     latents, pre_s = None, 0.0
@@ -237,6 +239,7 @@ def main() -> None:
             "pretrain_steps": args.pretrain_steps,
             "budget_minutes": args.budget_minutes,
             "threads": args.threads,
+            "machine": machine_figures(),
             "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1],
         }
     }

@@ -28,6 +28,7 @@ import torch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from benchmarks._machine import machine_line  # noqa: E402
 from benchmarks.timing import best_time  # noqa: E402
 
 
@@ -69,6 +70,7 @@ def main() -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    print(machine_line(), flush=True)
 
     from torch.utils.data import DataLoader
 

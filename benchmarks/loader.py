@@ -27,6 +27,8 @@ import time  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
+from benchmarks._machine import machine_line  # noqa: E402
+
 
 def build_sampler(ds, kind: str):
     """The sampler whose samples both paths deliver: frame windows (pretrain) or keypose samples (policy)."""
@@ -63,6 +65,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    print(machine_line(), flush=True)
 
     import geomola
     from geomola.data.sampling import ResumableSampler

@@ -8,12 +8,16 @@ Run `python benchmarks/matmul_flops.py` to print the matmul rate of this machine
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: the repository, for `benchmarks.`
 
 
 def _sync(device: torch.device) -> None:
@@ -62,6 +66,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    from benchmarks._machine import machine_line
+
+    print(machine_line(), flush=True)
     dtype = getattr(torch, args.dtype)
     rate = measure_matmul_flops(args.n, dtype)
     device = "cuda" if torch.cuda.is_available() else "cpu"

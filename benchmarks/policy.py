@@ -33,6 +33,7 @@ from typing import Any  # noqa: E402
 
 import torch  # noqa: E402
 
+from benchmarks._machine import machine_line  # noqa: E402
 from benchmarks.matmul_flops import measure_matmul_flops, measure_step_flops  # noqa: E402
 from benchmarks.timing import best_time  # noqa: E402
 
@@ -182,6 +183,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    print(machine_line(), flush=True)
 
     import geomola
     from tests.fixtures.synthetic import write_synthetic_dataset

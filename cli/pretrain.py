@@ -62,8 +62,8 @@ def pretrain(
     from geomola.train.distributed import cleanup
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
-    apply_threads(threads)
     if evaluate is not None:
+        apply_threads(threads)
         evaluate_pretrain(evaluate, log=console.print)
         return
     if data is None or out is None:
@@ -88,6 +88,7 @@ def pretrain(
     if steps is not None:
         values["train.epochs"] = None
     cfg = command_config("pretrain", preset, config, values, out, resume)
+    apply_threads(threads)
     with run_folder_lock(out):
         run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown

@@ -75,14 +75,15 @@ def rollout_aloha_sim(
     geomola rollout aloha-sim --policy runs/policy --episodes 50 --video runs/videos"""
     from geomola.sim.rollout import Execution, load_policy, policy_env_settings, rollout
 
+    render_size = parse_size(size, "--size")  # a usage mistake before anything runs
     apply_threads(threads)
     execution = Execution(gripper_threshold=gripper_threshold, settle_max_steps=settle_steps)
     pol = load_policy(policy, sampler=sampler, steps=sample_steps)
     settings = policy_env_settings(pol)
     if camera is not None:
         settings["camera"] = camera
-    if size is not None:
-        settings["height"], settings["width"] = parse_size(size, "--size")
+    if render_size is not None:
+        settings["height"], settings["width"] = render_size
     with Progress(
         TextColumn("[bold]rollout {task.description}"),
         BarColumn(),

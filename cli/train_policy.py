@@ -49,7 +49,6 @@ def train_policy(
     from geomola.train.distributed import cleanup
     from geomola.train.policy import run_train_policy
 
-    apply_threads(threads)
     values = dict(parse_override(o) for o in overrides)
     flags = {
         "model.no_latents": True if no_latents else None,
@@ -63,6 +62,7 @@ def train_policy(
     if steps is not None:
         values["train.epochs"] = None
     cfg = command_config("policy", preset, config, values, out, resume)
+    apply_threads(threads)
     with run_folder_lock(out):
         result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown

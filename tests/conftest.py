@@ -1,4 +1,4 @@
-"""Shared test fixtures: the real sample data location and small converted datasets."""
+"""Shared test fixtures: the real sample data location, small converted datasets, a pretended machine (CPUs, load)."""
 
 from __future__ import annotations
 
@@ -44,3 +44,30 @@ def synthetic_dataset(tmp_path_factory) -> Path:
     from tests.fixtures.synthetic import write_synthetic_dataset
 
     return write_synthetic_dataset(tmp_path_factory.mktemp("synthetic") / "ds")
+
+
+@pytest.fixture
+def torch_threads():
+    """Put torch's thread count back after the test."""
+    import torch
+
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
+def machine(monkeypatch):
+    """make(cpus, load, affinity=None, ranks=None): pretend a machine of CPUS CPUs at 1-minute load LOAD, of which
+    this process may use AFFINITY (default all), with RANKS torchrun ranks on it, and no OMP_NUM_THREADS."""
+
+    def make(cpus: int, load: float, affinity: int | None = None, ranks: int | None = None) -> None:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+        if ranks is not None:
+            monkeypatch.setenv("LOCAL_WORLD_SIZE", str(ranks))
+        monkeypatch.setattr(os, "cpu_count", lambda: cpus)
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(affinity or cpus)))
+        monkeypatch.setattr(os, "getloadavg", lambda: (load, load, load))
+
+    return make

@@ -38,14 +38,6 @@ def command(name: str):
 
 
 @pytest.fixture
-def torch_threads():
-    """Put torch's thread count back after the test."""
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture
 def trainers(monkeypatch):
     """The thread count torch had when `pretrain` / `train-policy` would start training (trainers replaced)."""
     import geomola.train.policy as policy
@@ -83,12 +75,9 @@ def test_threads_reach_torch_before_training(trainers, tmp_path, torch_threads):
             assert f"torch {n} thread" in r.output  # the setting is printed
 
 
-def test_without_threads_the_load_decides(trainers, tmp_path, torch_threads, monkeypatch):
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+def test_without_threads_the_load_decides(trainers, tmp_path, torch_threads, machine):
     for load, expected in ((0.1, 2), (1.2, 1)):
-        monkeypatch.setattr(os, "getloadavg", lambda load=load: (load, load, load))
+        machine(cpus=2, load=load)
         r = runner.invoke(app, ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / f"run{load}")])
         assert r.exit_code == 0, r.output
         assert trainers["pretrain"] == expected

@@ -9,29 +9,7 @@ import torch
 
 from geomola.runs import threads
 
-
-@pytest.fixture
-def machine(monkeypatch):
-    """A machine of CPUS CPUs (this process may use AFFINITY of them) at 1-minute load LOAD, no OMP_NUM_THREADS."""
-
-    def make(cpus: int, load: float, affinity: int | None = None, ranks: int | None = None) -> None:
-        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-        monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
-        if ranks is not None:
-            monkeypatch.setenv("LOCAL_WORLD_SIZE", str(ranks))
-        monkeypatch.setattr(os, "cpu_count", lambda: cpus)
-        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(affinity or cpus)))
-        monkeypatch.setattr(os, "getloadavg", lambda: (load, load, load))
-
-    return make
-
-
-@pytest.fixture
-def torch_threads():
-    """Put torch's thread count back after the test."""
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
+# fixtures `machine` (a pretended CPU count, affinity and load) and `torch_threads` are in tests/conftest.py
 
 
 @pytest.mark.parametrize(

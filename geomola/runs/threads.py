@@ -74,7 +74,7 @@ class ThreadSetting:
     load: tuple[float, float, float] | None
 
     def describe(self) -> str:
-        """One line, e.g. 'torch 2 threads (inter-op 2), OpenMP wait passive, load average 1.8 on 2 CPUs'."""
+        """One line: 'torch 2 threads (inter-op 2), OpenMP wait passive, load average 1.81 1.88 1.76 on 2 usable CPUs'."""
         load = "no load average" if self.load is None else "load average " + " ".join(f"{v:.2f}" for v in self.load)
         return (
             f"torch {self.threads} thread{'s' if self.threads != 1 else ''} (inter-op {self.interop_threads}), "

@@ -264,10 +264,12 @@ def main() -> None:
 
     import torch
 
+    from benchmarks._machine import machine_line
     from geomola.cli.options import parse_size
     from geomola.runs.config import parse_override
 
     torch.set_num_threads(args.threads)
+    print(machine_line(), flush=True)
     args.work.mkdir(parents=True, exist_ok=True)
     data, info = record_and_convert(args.work, args.demos, parse_size(args.size))
     latents, pre_s = None, 0.0
@@ -358,11 +360,12 @@ def plot_data_efficiency(rows: list[dict], path: Path) -> Path:
 
 def report(args: argparse.Namespace, info: dict, pre_s: float) -> None:
     """Print the table of every rolled-out policy in --work; write the JSON and the data-efficiency PNG."""
+    from benchmarks._machine import machine_figures, machine_line
+
     policies = collected(args.work)
     print(
         f"\ntransfer-cube, {args.demos} demos recorded, {args.episodes} rollouts on seeds {DEFAULT_SEED}+ "
-        f"(max {args.max_steps} control steps), threads {args.threads}, load average "
-        + " ".join(f"{v:.2f}" for v in os.getloadavg())
+        f"(max {args.max_steps} control steps); {machine_line()}"
     )
     print(
         f"{'policy':16s} {'demos':>5s} {'steps':>6s} {'min':>5s} {'success':>8s} {'95% Wilson':>12s} "
@@ -387,7 +390,7 @@ def report(args: argparse.Namespace, info: dict, pre_s: float) -> None:
             "pretrain_s": pre_s,
             "pretrain_steps": args.pretrain_steps,
             "threads": args.threads,
-            "load_average": list(os.getloadavg()),
+            "machine": machine_figures(),
             "rollout_seeds": [DEFAULT_SEED, DEFAULT_SEED + args.episodes - 1],
         },
         "policies": {

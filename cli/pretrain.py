@@ -8,7 +8,7 @@ from typing import Literal, Optional
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import PresetName, parse_list
+from geomola.cli.options import PresetName, Threads, apply_threads, parse_list
 from geomola.cli.usage import usage_mistake
 
 
@@ -59,6 +59,7 @@ def pretrain(
     log: Optional[Literal["tensorboard"]] = typer.Option(
         None, "--log", help="tensorboard: also log every metric to TensorBoard event files in each stage's folder"
     ),
+    threads: Threads = None,
 ) -> None:
     """Learn geometry-aware motion latents. Example: geomola pretrain --data out/open_drawer --out runs/pt --preset tiny"""
     from geomola.cli.run_lock import run_folder_lock
@@ -67,6 +68,7 @@ def pretrain(
     from geomola.train.pretrain import evaluate_pretrain, run_pretrain
 
     if evaluate is not None:
+        apply_threads(threads)
         evaluate_pretrain(evaluate, log=console.print, moving_threshold_m=moving_threshold)
         return
     if data is None or out is None:
@@ -92,6 +94,7 @@ def pretrain(
     if steps is not None:
         values["train.epochs"] = None
     cfg = command_config("pretrain", preset, config, values, out, resume)
+    apply_threads(threads)
     with run_folder_lock(out):
         run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown

@@ -8,7 +8,7 @@ from typing import Literal, Optional
 import typer
 
 from geomola.cli.console import console
-from geomola.cli.options import PresetName, parse_list
+from geomola.cli.options import PresetName, Threads, apply_threads, parse_list
 
 
 def train_policy(
@@ -41,6 +41,7 @@ def train_policy(
     log: Optional[Literal["tensorboard"]] = typer.Option(
         None, "--log", help="tensorboard: also log every metric to TensorBoard event files in POLICY/tensorboard/"
     ),
+    threads: Threads = None,
 ) -> None:
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
     from geomola.cli.run_lock import run_folder_lock
@@ -61,6 +62,7 @@ def train_policy(
     if steps is not None:
         values["train.epochs"] = None
     cfg = command_config("policy", preset, config, values, out, resume)
+    apply_threads(threads)
     with run_folder_lock(out):
         result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown

@@ -13,8 +13,9 @@
    of the scene tokens, with the 3D rotary frequencies times `--rotary-scale`, on keyframes plus
    every `--dense-stride`-th frame between them) twice, with motion
    latents and without (`--no-latents`), each for
-   `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a short first run
-   measures the step time, then the run is resumed to fill the budget (set-up time counts);
+   `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a throw-away probe
+   run measures the step rate, and one run gets the steps that fit (set-up time counts), or exactly
+   `--policy-steps`;
 5. roll each policy out on `--episodes` episodes with seeds from 100000 (never recorded), and print
    success rates with their 95 % Wilson interval and the distribution of best reward stages (0-4)
    for both (all in the --json file too: rollout.success_wilson_95, rollout.stages).
@@ -42,6 +43,7 @@ sys.path.insert(0, os.path.dirname(_HERE))
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import shutil  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -145,14 +147,22 @@ def training_rate(out: Path) -> float:
 
 
 def train_for_budget(
-    data: Path, out: Path, latents: Path | None, budget_s: float, overrides: dict, first_steps: int = 50
+    data: Path,
+    out: Path,
+    latents: Path | None,
+    budget_s: float,
+    overrides: dict,
+    probe_steps: int = 100,
+    steps: int | None = None,
 ) -> dict:
-    """Train the tiny policy for about `budget_s` seconds of wall time (set-up included), by resuming.
+    """Train the tiny policy once, for `steps` or for as many as fit in `budget_s` of wall time.
 
-    A first short run measures the training rate (steps/s, from metrics.jsonl) and the set-up time
-    (latent codes, dataset, model); the run is then resumed for the steps that fit in what is left.
+    Without `steps`, a throw-away probe run of `probe_steps` (deleted after) measures the training
+    rate (steps/s, from metrics.jsonl) and the set-up time; the one real run then gets the steps that
+    fit in what is left, so its cosine schedule spans the whole run (resuming a finished run for more
+    steps would restart the decay). The set-up and the probe count against the budget.
     """
-    from geomola.runs.config import load_config, load_run_config
+    from geomola.runs.config import load_config
     from geomola.train.policy import run_train_policy
 
     log = lambda m: print(m, flush=True)  # noqa: E731
@@ -160,22 +170,20 @@ def train_for_budget(
     if latents is None:
         values["model.no_latents"] = True
     t0 = time.perf_counter()
-    steps = first_steps
+    if steps is None:
+        probe = out.with_name(out.name + ".probe")
+        shutil.rmtree(probe, ignore_errors=True)
+        cfg = load_config("policy/tiny", None, {**values, "train.steps": probe_steps})
+        run_train_policy(cfg, data, probe, latents=latents, log=log)
+        rate = training_rate(probe)
+        probe_s = time.perf_counter() - t0
+        shutil.rmtree(probe, ignore_errors=True)
+        setup = max(0.0, probe_s - probe_steps / rate)  # codes, dataset, model: paid again by the real run
+        steps = max(10, int(0.97 * (budget_s - probe_s - setup) * rate))
+        log(f"probe: {rate:.1f} steps/s, set-up {setup:.0f} s -> {steps} steps")
     result = run_train_policy(
         load_config("policy/tiny", None, {**values, "train.steps": steps}), data, out, latents=latents, log=log
     )
-    for _ in range(3):
-        rate = training_rate(out)
-        remaining = budget_s - (time.perf_counter() - t0)
-        setup = 15.0  # a resume re-reads the cached codes and rebuilds the model: measured ~5-15 s here
-        more = int(0.97 * (remaining - setup) * rate)
-        if more < 10:
-            break
-        steps += more
-        t1 = time.perf_counter()
-        cfg = load_run_config(out).with_overrides({"train.steps": steps})
-        result = run_train_policy(cfg, data, out, latents=latents, resume=True, log=log)
-        log(f"resumed {more} steps in {time.perf_counter() - t1:.0f} s ({rate:.1f} steps/s measured before)")
     return {
         "steps": result["step"],
         "seconds": time.perf_counter() - t0,
@@ -217,6 +225,9 @@ def main() -> None:
         help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token",
     )
     ap.add_argument("--policy-batch", type=int, default=8)
+    ap.add_argument(
+        "--policy-steps", type=int, help="train each policy for exactly this many steps (default: fill the budget)"
+    )
     ap.add_argument(
         "--dense-stride",
         type=int,
@@ -293,7 +304,9 @@ def main() -> None:
         record = {"demos": n or args.demos, "policy_overrides": policy_overrides, "budget_minutes": args.budget_minutes}
         if not (out / "config.yaml").is_file() or not any(out.glob("checkpoints/*")):
             lat = latents if kind == "with-latents" else None
-            record["training"] = train_for_budget(policy_data, out, lat, 60 * args.budget_minutes, policy_overrides)
+            record["training"] = train_for_budget(
+                policy_data, out, lat, 60 * args.budget_minutes, policy_overrides, steps=args.policy_steps
+            )
         t0 = time.perf_counter()
         summary = roll_out(out, args.episodes, args.max_steps)
         record["rollout_s"] = time.perf_counter() - t0

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
+FIRST_SEED = 100_000
 
 
 def test_replayed_keyposes_hand_the_cube_over_in_every_demo(tmp_path, gl_ok):
@@ -22,7 +23,7 @@ def test_replayed_keyposes_hand_the_cube_over_in_every_demo(tmp_path, gl_ok):
     raw = tmp_path / "raw" / "transfer-cube"
     # seeds 100000, 100003 and 100004 put the cube near the middle of the table (x < 4.5 cm), where the
     # straight keypose line from the grasp to the meeting point once passed under the left fingers
-    record(raw, task="transfer-cube", episodes=6, seed=100_000, height=64, width=64, fps=25)
+    record(raw, task="transfer-cube", episodes=6, seed=FIRST_SEED, height=64, width=64, fps=25)
     convert(AlohaSource(), raw, tmp_path / "data", ConvertOptions(show_progress=False))
     ds = geomola.open_dataset(tmp_path / "data")
     env = AlohaSimEnv("transfer-cube", camera="top", height=64, width=64)
@@ -30,7 +31,7 @@ def test_replayed_keyposes_hand_the_cube_over_in_every_demo(tmp_path, gl_ok):
     try:
         for i, rec in enumerate(ds.episodes):
             states = ds.episode(i)["ee_state"].astype(np.float64)
-            env.reset(int(Path(rec.source_path).stem.split("_")[1]))
+            env.reset(FIRST_SEED + int(Path(rec.source_path).stem.split("_")[1]))  # episode_i: seed FIRST_SEED + i
             current, rewards = env.mocap_target(), [0]
 
             def keep(reward: int) -> bool:

@@ -1,50 +1,65 @@
-"""Conversion speed against the bare decode of the same raw files, and peak memory vs. episode count.
+"""Conversion speed against the bare decode of the same raw files, where each frame's time goes,
+and peak memory vs. episode count.
 
-    python benchmarks/convert.py [--sources rlbench,calvin,aloha] [--repeats 3] [--rss]
+    python benchmarks/convert.py [--sources rlbench,calvin,aloha] [--repeats 3] [--rss] [--json FILE]
 
-For each source, in one run: frames/s of only decoding the raw files the converter reads (the
-floor: PNG/npz/HDF5+JPEG decode and pickle loads), frames/s of `convert` with 1 and 2 jobs, and
-the ratios the issue sets goals for (1 job >= 70 % of the bare decode; 2 jobs >= 1.6x one job).
+For each source, in one run: frames/s of only reading and decoding the raw files the converter
+reads (the floor: PNG/npz/HDF5+JPEG decode and pickle loads), frames/s of `convert` with 1 and 2
+jobs, and the ratios the issue sets goals for (1 job >= 70 % of the bare decode; 2 jobs >= 1.6x
+one job). Then one more run of each, timed per stage (geomola.data.stage_times), prints
+milliseconds per frame per stage beside the floor's own read and decode: with 2 jobs the
+parent's stages and the workers' (summed over both) apart, `wait` being the parent idle on them.
 With --rss, peak RSS of a conversion subprocess for fixtures of 10 and of 100 episodes.
+The load average and thread settings it ran under are printed first.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
-import cv2
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from benchmarks.timing import best_time  # noqa: E402
+from geomola.data.stage_times import STAGES, StageTimes, recording, stage  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data"
+WORKERS = "workers/"
 
 
 def rlbench_bare_decode(raw: Path, cameras=("front",)) -> int:
-    """Decode every PNG and pickle the RLBench converter reads; returns the frame count."""
+    """Read and decode every PNG and pickle the RLBench converter reads; returns the frame count."""
+    import cv2
+
     from geomola.pipelines.safe_pickle import load_restricted
 
     frames = 0
     for ep in sorted(raw.glob("*/episodes/episode*")):
-        obs = load_restricted(ep / "low_dim_obs.pkl")._observations
-        load_restricted(ep / "variation_descriptions.pkl")
+        with stage("read"):
+            obs = load_restricted(ep / "low_dim_obs.pkl")._observations
+            load_restricted(ep / "variation_descriptions.pkl")
         for t in range(len(obs)):
             for cam in cameras:
-                cv2.imread(str(ep / f"{cam}_rgb" / f"{t}.png"))
-                cv2.imread(str(ep / f"{cam}_depth" / f"{t}.png"))
+                for kind in ("rgb", "depth"):
+                    with stage("read"):
+                        data = np.fromfile(ep / f"{cam}_{kind}" / f"{t}.png", np.uint8)
+                    with stage("decode"):
+                        cv2.imdecode(data, cv2.IMREAD_COLOR)
         frames += len(obs)
     return frames
 
 
 def make_source(name: str):
-    """The source object and raw folder for a benchmark, or None if its inputs are missing."""
+    """The source object, raw folder and bare-decode function of a benchmark, or None if its inputs are missing."""
     if name == "rlbench":
         from geomola.pipelines.rlbench import RLBenchSource
 
@@ -61,8 +76,18 @@ def make_source(name: str):
     raise SystemExit(f"unknown source {name}")
 
 
+def timed(fn) -> tuple[StageTimes, float]:
+    """One call of `fn` with its stages recorded; the stage times and the wall time."""
+    times = StageTimes()
+    with recording(times):
+        start = time.perf_counter()
+        fn()
+        wall = time.perf_counter() - start
+    return times, wall
+
+
 def bench_source(name: str, repeats: int) -> dict | None:
-    """Bare decode vs convert with 1 and 2 jobs, for one source."""
+    """Bare decode vs convert with 1 and 2 jobs for one source, then the per-stage times of each."""
     from geomola.pipelines.driver import ConvertOptions, convert
 
     made = make_source(name)
@@ -73,18 +98,53 @@ def bench_source(name: str, repeats: int) -> dict | None:
     n_frames = bare()
     result = {"source": name, "frames": n_frames, "bare_fps": n_frames / best_time(bare, repeats)}
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-{name}-"))
+    runs = {}
     for jobs in (1, 2):
         out = tmp / f"out{jobs}"
 
-        def run():
+        def run(times: StageTimes | None = None, jobs=jobs, out=out):
             shutil.rmtree(out, ignore_errors=True)
-            convert(source, raw, out, ConvertOptions(jobs=jobs, show_progress=False))
+            convert(source, raw, out, ConvertOptions(jobs=jobs, show_progress=False, times=times))
 
         result[f"convert_{jobs}job_fps"] = n_frames / best_time(run, repeats)
-    shutil.rmtree(tmp, ignore_errors=True)
+        runs[jobs] = run
     result["ratio_1job_vs_bare"] = result["convert_1job_fps"] / result["bare_fps"]
     result["speedup_2jobs"] = result["convert_2job_fps"] / result["convert_1job_fps"]
+    floor_times, floor_wall = timed(bare)
+    breakdown = {"floor": (floor_times, floor_wall)}
+    for jobs, run in runs.items():
+        times = StageTimes()
+        start = time.perf_counter()
+        run(times)
+        breakdown[f"{jobs} job"] = (times, time.perf_counter() - start)
+    result["bytes_per_frame"] = _stored_bytes(tmp / "out1") / n_frames
+    shutil.rmtree(tmp, ignore_errors=True)
+    result["ms_per_frame"] = {
+        label: {**{k: 1e3 * v / n_frames for k, v in t.seconds.items()}, "wall": 1e3 * wall / n_frames}
+        for label, (t, wall) in breakdown.items()
+    }
     return result
+
+
+def _stored_bytes(folder: Path) -> int:
+    """Bytes of every file in a dataset folder."""
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def print_breakdown(ms: dict[str, dict[str, float]]) -> None:
+    """Milliseconds per frame per stage: the floor, 1 job, 2 jobs (parent | workers summed)."""
+    names = [s for s in STAGES if any(s in m or WORKERS + s in m for m in ms.values())]
+    names += sorted({k.removeprefix(WORKERS) for m in ms.values() for k in m} - set(names) - {"wall"})
+    print(f"  {'ms per frame':14s} {'floor':>7s} {'1 job':>7s} {'2 jobs: parent':>15s} {'workers':>8s}")
+    for n in names:
+        cells = [ms["floor"].get(n), ms["1 job"].get(n), ms["2 job"].get(n), ms["2 job"].get(WORKERS + n)]
+        print(
+            f"  {n:14s} " + " ".join(f"{'' if c is None else f'{c:.3f}':>{w}s}" for c, w in zip(cells, (7, 7, 15, 8)))
+        )
+    other = [m["wall"] - sum(v for k, v in m.items() if k != "wall" and not k.startswith(WORKERS)) for m in ms.values()]
+    print(f"  {'other':14s} " + " ".join(f"{c:>{w}.3f}" for c, w in zip(other, (7, 7, 15))))
+    walls = [m["wall"] for m in ms.values()]
+    print(f"  {'wall':14s} " + " ".join(f"{c:>{w}.3f}" for c, w in zip(walls, (7, 7, 15))))
 
 
 RSS_CHILD = """
@@ -117,6 +177,12 @@ def bench_rss(name: str, counts=(10, 100)) -> dict:
     return out
 
 
+def load_line() -> str:
+    """The load average and the thread settings, for the record."""
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.2f} (1 min), {five:.2f} (5 min); OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sources", default="rlbench,calvin,aloha")
@@ -124,6 +190,7 @@ def main() -> None:
     ap.add_argument("--rss", action="store_true", help="also measure peak RSS for 10 and 100 episodes")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = ap.parse_args()
+    print(load_line())
     results = []
     for name in args.sources.split(","):
         r = bench_source(name, args.repeats)
@@ -132,7 +199,9 @@ def main() -> None:
         print(
             f"{name:8s} {r['frames']:5d} frames | bare decode {r['bare_fps']:8.1f} fr/s | convert 1 job {r['convert_1job_fps']:7.1f} fr/s "
             f"({r['ratio_1job_vs_bare']:.0%} of bare; goal >= 70%) | 2 jobs {r['convert_2job_fps']:7.1f} fr/s ({r['speedup_2jobs']:.2f}x; goal >= 1.6x)"
+            f" | {r['bytes_per_frame'] / 1e3:.1f} kB stored per frame"
         )
+        print_breakdown(r["ms_per_frame"])
         if args.rss:
             rss = bench_rss(name)
             r["peak_rss_mb"] = rss
@@ -140,6 +209,7 @@ def main() -> None:
                 f"{name:8s} peak RSS: {rss[10]:.0f} MB for 10 episodes, {rss[100]:.0f} MB for 100 episodes (must not grow with the count)"
             )
         results.append(r)
+    print(load_line())
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

@@ -9,6 +9,7 @@ import cv2
 import h5py
 import numpy as np
 
+from geomola.data.stage_times import stage
 from tests.fixtures.aloha_writer import write_aloha_dataset
 from tests.fixtures.calvin_writer import write_calvin_split
 from tests.fixtures.rlbench_writer import write_rlbench_task
@@ -35,7 +36,7 @@ def calvin_bench(n_episodes: int = 4, episode_len: int = 40):
 
     def bare() -> int:
         for path in files:
-            with np.load(path) as z:
+            with stage("read"), np.load(path) as z:
                 for k in CALVIN_KEYS:
                     z[k]
         return len(files)
@@ -54,13 +55,18 @@ def aloha_bench(n_episodes: int = 4, T: int = 50, size=(240, 320)):
     def bare() -> int:
         frames = 0
         for path in files:
-            with h5py.File(path, "r") as f:
+            with stage("read"):
+                f = h5py.File(path, "r")
+            with f:
                 obs = f["observations"]
-                obs["qpos"][:], obs["qvel"][:], f["action"][:]
+                with stage("read"):
+                    obs["qpos"][:], obs["qvel"][:], f["action"][:]
                 images, depth = obs["images"]["top"], obs["images"]["top_depth"]
                 for t in range(images.shape[0]):
-                    cv2.imdecode(images[t], cv2.IMREAD_COLOR)
-                    depth[t]
+                    with stage("read"):
+                        jpeg, _ = images[t], depth[t]
+                    with stage("decode"):
+                        cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
                 frames += images.shape[0]
         return frames
 

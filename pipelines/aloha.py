@@ -25,6 +25,7 @@ import h5py
 import numpy as np
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
+from geomola.data.stage_times import stage
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import RayCache, matrix_to_quat_xyzw, quat_normalize, quat_xyzw_to_matrix
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
@@ -218,6 +219,8 @@ class AlohaSource:
         grip_raw = qpos[:, list(GRIPPER_INDEX)]
         gripper = (arrays["action"][:, list(GRIPPER_INDEX)] > GRIPPER_OPEN_COMMAND).astype(np.float32)
         arm_vel = np.stack([arrays["qvel"][:, s] for s in ARM_JOINTS], axis=1)
+        with stage("keyposes"):
+            keyposes = gripper_stop_keyposes(gripper, arm_vel, **KEYPOSE_PARAMS)
         ctx = _Context(
             path=str(path),
             cameras=cams,
@@ -235,7 +238,7 @@ class AlohaSource:
             task=item.info["task"],
             length=T,
             instructions=self._instructions(item),
-            keyposes=gripper_stop_keyposes(gripper, arm_vel, **KEYPOSE_PARAMS),
+            keyposes=keyposes,
             extra={
                 "file": item.info["rel"],
                 "fps": fps,
@@ -381,7 +384,8 @@ class AlohaSource:
             raise InputError(path, "lacks /observations/ee_pose (asked for with --ee-pose file)")
         from geomola.pipelines.aloha_fk import forward_kinematics
 
-        return _transform_poses(forward_kinematics(qpos), self.calibration.model_to_world_matrix()), "fk"
+        with stage("poses"):
+            return _transform_poses(forward_kinematics(qpos), self.calibration.model_to_world_matrix()), "fk"
 
     def layout(self, first: OpenedEpisode) -> DatasetLayout:
         """Cameras (RGB-D or RGB only), two arms, 14 joints, action and qvel extras, the recording's fps."""
@@ -410,30 +414,36 @@ class AlohaSource:
         rays = RayCache()
         out = []
         try:
-            f = h5py.File(path, "r")
+            with stage("read"):
+                f = h5py.File(path, "r")
         except OSError as exc:
             raise InputError(path, f"cannot be opened as HDF5 (truncated or not an HDF5 file: {exc})") from None
         with f:
             for t in frames:
                 cams = {}
                 for name, cam in context.cameras.items():
-                    raw = _read(f[cam.rgb], t, path, cam.rgb)
-                    rgb = decode_jpeg_rgb(raw, f"{path}:{cam.rgb}[{t}]") if cam.compressed else np.asarray(raw)
+                    with stage("read"):
+                        raw = _read(f[cam.rgb], t, path, cam.rgb)
+                    with stage("decode"):
+                        rgb = decode_jpeg_rgb(raw, f"{path}:{cam.rgb}[{t}]") if cam.compressed else np.asarray(raw)
                     if rgb.shape[:2] != context.shapes[name]:
                         raise InputError(
                             path, f"{cam.rgb}[{t}] is {rgb.shape[:2]}, the episode's frames are {context.shapes[name]}"
                         )
                     pm = None
                     if cam.depth is not None:
-                        d = _read(f[cam.depth], t, path, cam.depth)
-                        if cam.depth_compressed:
-                            d = cv2.imdecode(np.ascontiguousarray(d, np.uint8), cv2.IMREAD_UNCHANGED)
-                            if d is None:
-                                raise InputError(path, f"{cam.depth}[{t}] cannot be decoded")
-                        metres = np.asarray(d, dtype=np.float64) * cam.depth_scale
+                        with stage("read"):
+                            d = _read(f[cam.depth], t, path, cam.depth)
+                        with stage("decode"):
+                            if cam.depth_compressed:
+                                d = cv2.imdecode(np.ascontiguousarray(d, np.uint8), cv2.IMREAD_UNCHANGED)
+                                if d is None:
+                                    raise InputError(path, f"{cam.depth}[{t}] cannot be decoded")
+                            metres = np.asarray(d, dtype=np.float64) * cam.depth_scale
                         if metres.shape != rgb.shape[:2]:
                             raise InputError(path, f"{cam.depth}[{t}] is {metres.shape}, the RGB frame {rgb.shape[:2]}")
-                        pm = rays.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
+                        with stage("backproject"):
+                            pm = rays.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
                     frame = CameraFrame(rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, pointmap=pm)
                     cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
                 out.append(frame_at(context, t, cams))

@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
+from geomola.data.stage_times import stage
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import (
     RayCache,
@@ -474,12 +475,14 @@ class CalvinSource:
             extras=lows,
         )
         lang = info["segment"] is not None
+        with stage("keyposes"):
+            keyposes = self._keyposes(ctx)
         meta = EpisodeMeta(
             source_path=item.path,
             task=info["task"],
             length=len(paths),
             instructions=[info["instruction"]] if lang else [],
-            keyposes=self._keyposes(ctx),
+            keyposes=keyposes,
             lang_embedding=self.annotations(split)["emb"][info["segment"]].copy() if lang else None,
             extra={
                 "split": info["split"],
@@ -532,7 +535,8 @@ class CalvinSource:
         for t in frames:
             path = Path(context.paths[t])
             keys = tuple(f"{kind}_{c}" for c in context.cameras for kind in ("rgb", "depth"))
-            data = _read_npz(path, keys, f"frame {t} of the episode")
+            with stage("read"):
+                data = _read_npz(path, keys, f"frame {t} of the episode")
             cams = {}
             for name, cam in context.cameras.items():
                 rgb, depth = data[f"rgb_{name}"], data[f"depth_{name}"]
@@ -548,7 +552,8 @@ class CalvinSource:
                     )
                 K, c2w = context.intrinsics[name], context.extrinsics[name][t]
                 # Depth at (or beyond) the far plane means the ray hit nothing.
-                pm = rays.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
+                with stage("backproject"):
+                    pm = rays.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
                 frame = CameraFrame(rgb=rgb, intrinsics=K, extrinsics=c2w, pointmap=pm)
                 cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
             out.append(frame_at(context, t, cams))

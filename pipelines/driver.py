@@ -25,6 +25,7 @@ import geomola
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
 from geomola.data.locks import folder_lock
 from geomola.data.memory import heap_fragmentation_limited
+from geomola.data.stage_times import StageTimes, active, recording, stage
 from geomola.data.stats import statistics_from_shards
 from geomola.data.store import EncodedFrame, FrameEncoder, ShardReader, ShardWriter, shard_name
 from geomola.errors import GeomolaError, InputError
@@ -47,6 +48,7 @@ class ConvertOptions:
     episodes_per_shard: int = 16
     show_progress: bool = True
     seed: int = 0
+    times: StageTimes | None = None  # where each stage's wall time goes (benchmarks/convert.py); None: untimed
 
     def __post_init__(self) -> None:
         if self.on_error not in ("fail", "skip"):
@@ -68,27 +70,35 @@ class _Run:
     skipped: list[SkippedInput] = field(default_factory=list)
 
 
-def _decode_task(
-    args: tuple[Source, FrameEncoder, OpenedEpisode, list[int], str | None],
-) -> list[EncodedFrame] | InputError:
-    """Decode a chunk of frames and compress them (in a worker process when --jobs > 1).
-
-    In a worker the compressed images go to a spill file in `spill_dir` and only their offsets
-    travel back: pickling megabytes of image bytes through the pool's pipe cost more than the
-    decoding it parallelised. Bad input comes back as the error object, so the ordered stream
-    of results goes on.
-    """
-    source, encoder, opened, frames, spill_dir = args
+def _decode_chunk(source: Source, encoder: FrameEncoder, opened: OpenedEpisode, frames: list[int]):
+    """Decode a chunk of frames and compress them; bad input comes back as the error object, so
+    the ordered stream of results goes on."""
     try:
         decoded = source.decode_frames(opened.context, frames)
-        encoded = [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
+        return [encoder.encode(f, opened.meta.source_path, t) for f, t in zip(decoded, frames)]
     except InputError as exc:
         return exc
     except Exception as exc:  # noqa: BLE001 - a decoder's own failure (zlib, cv2, OS) is this episode's bad input
         return _foreign(opened.meta.source_path, f"frames {frames[0]}-{frames[-1]} cannot be decoded", exc)
-    if spill_dir is not None:
-        _spill(encoded, Path(spill_dir) / f"{os.getpid()}-{frames[0]}-{uuid.uuid4().hex}.bin")
-    return encoded
+
+
+def _worker_task(
+    args: tuple[Source, FrameEncoder, OpenedEpisode, list[int], str, bool],
+) -> tuple[list[EncodedFrame] | InputError, StageTimes | None]:
+    """_decode_chunk in a worker process (--jobs > 1), with the worker's stage times when timed.
+
+    The compressed images go to a spill file in `spill_dir` and only their offsets travel back:
+    pickling megabytes of image bytes through the pool's pipe cost more than the decoding it
+    parallelised.
+    """
+    source, encoder, opened, frames, spill_dir, timed = args
+    times = StageTimes() if timed else None
+    with recording(times):
+        result = _decode_chunk(source, encoder, opened, frames)
+        if not isinstance(result, InputError):
+            with stage("interprocess"):
+                _spill(result, Path(spill_dir) / f"{os.getpid()}-{frames[0]}-{uuid.uuid4().hex}.bin")
+    return result, times
 
 
 def _spill(frames: list[EncodedFrame], path: Path) -> None:
@@ -123,20 +133,29 @@ def _chunks(opened: OpenedEpisode) -> list[list[int]]:
     return [list(range(i, min(i + FRAMES_PER_TASK, n))) for i in range(0, n, FRAMES_PER_TASK)]
 
 
-def _ordered_results(run: _Run, tasks: Iterator[tuple]) -> Iterator[list[EncodedFrame] | InputError]:
-    """Results of `tasks` in order; with a pool at most 4 tasks per job are in flight (flat memory)."""
+def _ordered_results(run: _Run, tasks: Iterator[tuple], spill: Path) -> Iterator[list[EncodedFrame] | InputError]:
+    """Results of `tasks` (source, encoder, opened episode, frames) in order; with a pool at most
+    4 tasks per job are in flight (flat memory), their images spilled into files in `spill`."""
     if run.pool is None:
-        yield from map(_decode_task, tasks)
+        yield from (_decode_chunk(*task) for task in tasks)
         return
     pending: deque = deque()
     window = 4 * run.opts.jobs
+    times = active()
 
     def result(async_result) -> list[EncodedFrame] | InputError:
-        value = async_result.get()
-        return value if isinstance(value, InputError) else _unspill(value)
+        with stage("wait"):
+            value, worker_times = async_result.get()
+        if worker_times is not None:
+            times.merge(worker_times, prefix="workers/")
+        if isinstance(value, InputError):
+            return value
+        with stage("interprocess"):
+            return _unspill(value)
 
     for task in tasks:
-        pending.append(run.pool.apply_async(_decode_task, (task,)))
+        with stage("interprocess"):
+            pending.append(run.pool.apply_async(_worker_task, ((*task, str(spill), times is not None),)))
         if len(pending) >= window:
             yield result(pending.popleft())
     while pending:
@@ -251,7 +270,8 @@ def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
     """Open an episode; under --on-error skip a bad one is recorded and None returned."""
     try:
         try:
-            opened = run.source.open_episode(item)
+            with stage("read"):  # low-dim data; the source times its keyposes apart
+                opened = run.source.open_episode(item)
         except InputError:
             raise
         except Exception as exc:  # noqa: BLE001 - a reader's own failure (zlib, OS, h5py) is this episode's bad input
@@ -281,9 +301,8 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
                 progress.advance(task)
             else:
                 opened_items.append((item, opened))
-        spill = None if run.pool is None else str(writer.tmp_path)
         stream = _ordered_results(
-            run, ((run.source, run.encoder, op, c, spill) for _, op in opened_items for c in _chunks(op))
+            run, ((run.source, run.encoder, op, c) for _, op in opened_items for c in _chunks(op)), writer.tmp_path
         )
         for item, opened in opened_items:
             remaining = [len(_chunks(opened))]
@@ -335,7 +354,8 @@ def _finish(run: _Run, plan: dict) -> Manifest:
             run.out, "no episode could be converted: " + "; ".join(f"{s.path}: {s.reason}" for s in skipped[:5])
         )
     names = [*LOW_DIM_ARRAYS, *(f"extras/{e}" for e in run.layout.extras)]
-    statistics = statistics_from_shards(readers, names)
+    with stage("statistics"):
+        statistics = statistics_from_shards(readers, names)
     layout = run.layout
     manifest = Manifest(
         source=run.source.name,
@@ -357,7 +377,8 @@ def _finish(run: _Run, plan: dict) -> Manifest:
         shards=shards,
         skipped=skipped,
     )
-    _atomic_write_json(run.out / MANIFEST_NAME, manifest.model_dump(mode="json"))
+    with stage("write"):
+        _atomic_write_json(run.out / MANIFEST_NAME, manifest.model_dump(mode="json"))
     (run.out / PLAN_NAME).unlink()
     return manifest
 
@@ -373,7 +394,7 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
     if not raw.exists():
         raise InputError(raw, "does not exist")
     check_paths(raw, out)
-    with folder_lock(out, "conversion"), heap_fragmentation_limited():
+    with folder_lock(out, "conversion"), heap_fragmentation_limited(), recording(opts.times):
         recover_swap(out, MANIFEST_NAME)
         try:
             items = source.discover(raw)

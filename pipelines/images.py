@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from geomola.data.frames import CameraFrame
+from geomola.data.stage_times import stage
 from geomola.errors import InputError
 from geomola.geometry import scale_intrinsics
 
@@ -16,12 +17,15 @@ cv2.setNumThreads(1)  # converters parallelise over processes; nested threads on
 
 def read_image(path: Path) -> np.ndarray:
     """An 8-bit image file as RGB (H, W, 3) uint8; InputError when missing or undecodable."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        if not Path(path).is_file():
-            raise InputError(path, "is missing")
-        raise InputError(path, "cannot be decoded (truncated or not an image)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    with stage("read"):
+        try:
+            data = np.fromfile(path, np.uint8)
+        except FileNotFoundError:
+            raise InputError(path, "is missing") from None
+        except OSError as exc:
+            raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
+    with stage("decode"):
+        return decode_image_bytes(data, path)
 
 
 def png_size(path: Path) -> tuple[int, int]:

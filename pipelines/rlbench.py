@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
+from geomola.data.stage_times import stage
 from geomola.errors import InputError
 from geomola.geometry import RayCache, decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
@@ -137,13 +138,15 @@ class RLBenchSource:
         ctx = self._context(ep_dir, observations)
         gripper = ctx.gripper[:, 0]
         velocities = np.stack([_field(o, "joint_velocities", ep_dir, i, (7,)) for i, o in enumerate(observations)])
+        with stage("keyposes"):
+            keyposes = peract_keyposes(gripper, velocities, **KEYPOSE_PARAMS)
         meta = EpisodeMeta(
             source_path=str(ep_dir),
             task=item.info["task"],
             length=n,
             instructions=instructions,
             variation=variation,
-            keyposes=peract_keyposes(gripper, velocities, **KEYPOSE_PARAMS),
+            keyposes=keyposes,
         )
         return OpenedEpisode(meta=meta, context=ctx)
 
@@ -250,13 +253,17 @@ class RLBenchSource:
             cams = {}
             for cam in context.cameras:
                 rgb_png, depth_png = ep / f"{cam}_rgb" / f"{t}.png", ep / f"{cam}_depth" / f"{t}.png"
-                rgb = read_image(rgb_png)
-                d01 = decode_rlbench_depth_png(read_image(depth_png))
-                if d01.shape != rgb.shape[:2]:
-                    raise _size_mismatch(ep, cam, t, rgb.shape[:2], d01.shape)
-                metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
+                rgb, depth_rgb = read_image(rgb_png), read_image(depth_png)
+                with stage("decode"):
+                    d01 = decode_rlbench_depth_png(depth_rgb)
+                    if d01.shape != rgb.shape[:2]:
+                        raise _size_mismatch(ep, cam, t, rgb.shape[:2], d01.shape)
+                    metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
                 # A pixel at the far plane saw nothing: it has no valid point.
-                pm = rays.backproject(metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0)
+                with stage("backproject"):
+                    pm = rays.backproject(
+                        metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0
+                    )
                 frame = CameraFrame(
                     rgb=rgb, intrinsics=context.intrinsics[cam][t], extrinsics=context.extrinsics[cam][t], pointmap=pm
                 )

@@ -23,6 +23,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 
 from geomola.data.checksums import CRC_BYTES, ChecksumMismatch, has_chunk_checksums, seal, unseal
 from geomola.data.frames import EpisodeMeta, Frame
+from geomola.data.stage_times import stage
 from geomola.errors import InputError
 from geomola.schemas.models import CameraSpec, EpisodeRecord, ShardMeta
 
@@ -124,9 +125,11 @@ class FrameEncoder:
                 raise InputError(source, f"frame {index}: {name} has shape {value.shape}, expected {shape}")
             value = _as_dtype(value, dtype)
             if is_image_array(name):
-                images[name] = seal(self._blosc.encode(value))  # zarr's crc32c codec layout
+                with stage("compress"):
+                    images[name] = seal(self._blosc.encode(value))  # zarr's crc32c codec layout
                 if name.endswith("/pointmap"):
-                    samples.append(self._sample(value, source, index))
+                    with stage("statistics"):
+                        samples.append(self._sample(value, source, index))
             else:
                 low_dim[name] = value
         scene = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
@@ -149,12 +152,13 @@ def _as_dtype(value: np.ndarray, dtype: str) -> np.ndarray:
     in slices small enough to stay single-threaded (loader workers and converters run in parallel)."""
     if {str(value.dtype), dtype} != {"float16", "float32"}:
         return np.ascontiguousarray(value, dtype=dtype)
-    flat = np.ascontiguousarray(value).reshape(-1)
-    out = np.empty(flat.shape, dtype)
-    src, dst = torch.from_numpy(flat), torch.from_numpy(out)
-    for i in range(0, flat.size, _TORCH_SERIAL_ELEMENTS):
-        dst[i : i + _TORCH_SERIAL_ELEMENTS].copy_(src[i : i + _TORCH_SERIAL_ELEMENTS])
-    return out.reshape(value.shape)
+    with stage("half"):
+        flat = np.ascontiguousarray(value).reshape(-1)
+        out = np.empty(flat.shape, dtype)
+        src, dst = torch.from_numpy(flat), torch.from_numpy(out)
+        for i in range(0, flat.size, _TORCH_SERIAL_ELEMENTS):
+            dst[i : i + _TORCH_SERIAL_ELEMENTS].copy_(src[i : i + _TORCH_SERIAL_ELEMENTS])
+        return out.reshape(value.shape)
 
 
 def half_to_float(value: np.ndarray) -> np.ndarray:
@@ -201,10 +205,11 @@ class ShardWriter:
             offset += len(c)
         index_bytes = index.tobytes()
         path = self._block_file(name, block)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as f:
-            f.write(b"".join(chunks))
-            f.write(seal(index_bytes))
+        with stage("write"):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "wb") as f:
+                f.write(b"".join(chunks))
+                f.write(seal(index_bytes))
 
     def _read_block(self, name: str, block: int, count: int) -> list[bytes]:
         """The first `count` inner chunks of a written block (to roll back into its middle)."""
@@ -279,6 +284,10 @@ class ShardWriter:
 
     def close(self, skipped: list | None = None) -> ShardMeta:
         """Write the last block, the array metadata and the episode records; rename into place."""
+        with stage("write"):
+            return self._close(skipped)
+
+    def _close(self, skipped: list | None) -> ShardMeta:
         if self.num_frames % self.block:
             for name in self.image_names:
                 self._write_block(name, self.blocks_written, self.pending[name])

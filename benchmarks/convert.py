@@ -100,11 +100,10 @@ def bench_source(name: str, repeats: int) -> dict | None:
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-{name}-"))
     runs = {}
     for jobs in (1, 2):
-        out = tmp / f"out{jobs}"
+        outs = iter(tmp / f"out{jobs}-{i}" for i in range(1_000_000))  # a fresh folder per run: no removal timed
 
-        def run(times: StageTimes | None = None, jobs=jobs, out=out):
-            shutil.rmtree(out, ignore_errors=True)
-            convert(source, raw, out, ConvertOptions(jobs=jobs, show_progress=False, times=times))
+        def run(times: StageTimes | None = None, jobs=jobs, outs=outs):
+            convert(source, raw, next(outs), ConvertOptions(jobs=jobs, show_progress=False, times=times))
 
         result[f"convert_{jobs}job_fps"] = n_frames / best_time(run, repeats)
         runs[jobs] = run
@@ -117,7 +116,7 @@ def bench_source(name: str, repeats: int) -> dict | None:
         start = time.perf_counter()
         run(times)
         breakdown[f"{jobs} job"] = (times, time.perf_counter() - start)
-    result["bytes_per_frame"] = _stored_bytes(tmp / "out1") / n_frames
+    result["bytes_per_frame"] = _stored_bytes(tmp / "out1-0") / n_frames
     shutil.rmtree(tmp, ignore_errors=True)
     result["ms_per_frame"] = {
         label: {**{k: 1e3 * v / n_frames for k, v in t.seconds.items()}, "wall": 1e3 * wall / n_frames}
@@ -145,6 +144,75 @@ def print_breakdown(ms: dict[str, dict[str, float]]) -> None:
     print(f"  {'other':14s} " + " ".join(f"{c:>{w}.3f}" for c, w in zip(other, (7, 7, 15))))
     walls = [m["wall"] for m in ms.values()]
     print(f"  {'wall':14s} " + " ".join(f"{c:>{w}.3f}" for c, w in zip(walls, (7, 7, 15))))
+
+
+SHUFFLES = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}
+CODECS = [  # (cname, clevel, shuffle): the store's default first
+    ("lz4", 5, "shuffle"),
+    ("lz4", 1, "shuffle"),
+    ("lz4", 5, "bitshuffle"),
+    ("lz4", 9, "bitshuffle"),
+    ("zstd", 1, "shuffle"),
+    ("zstd", 1, "bitshuffle"),
+    ("zstd", 3, "bitshuffle"),
+    ("blosclz", 5, "shuffle"),
+]
+
+
+def bench_codecs(name: str, repeats: int, threads=(1, 2)) -> list[dict]:
+    """Compress and decompress time per frame and stored size of each codec in CODECS (and blosc thread
+    count), on the RGB and half-precision pointmaps `convert` stores for this source's benchmark inputs."""
+    import numcodecs
+
+    from geomola.data.store import ShardReader, is_image_array
+    from geomola.pipelines.driver import ConvertOptions, convert
+
+    made = make_source(name)
+    if made is None:
+        return []
+    source, raw, _ = made
+    out = Path(tempfile.mkdtemp(prefix=f"codecs-{name}-"))
+    convert(source, raw, out / "data", ConvertOptions(show_progress=False))
+    frames: dict[str, list[np.ndarray]] = {}
+    for shard in sorted((out / "data" / "shards").iterdir()):
+        reader = ShardReader(shard)
+        for key, _ in reader.group.members(max_depth=None):
+            if is_image_array(key) and hasattr(reader.group[key], "shape"):
+                frames.setdefault(key.removeprefix("cameras/"), []).extend(reader.read(key, slice(None)))
+    shutil.rmtree(out, ignore_errors=True)
+    rows = []
+    before = numcodecs.blosc.get_nthreads()
+    try:
+        for cname, clevel, shuffle in CODECS:
+            for n_threads in threads:
+                numcodecs.blosc.set_nthreads(n_threads)
+                codec = numcodecs.Blosc(cname=cname, clevel=clevel, shuffle=SHUFFLES[shuffle])
+                row = {"codec": f"{cname} {clevel} {shuffle}", "threads": n_threads}
+                for key, values in frames.items():
+                    encoded = [codec.encode(v) for v in values]
+                    enc_s = best_time(lambda: [codec.encode(v) for v in values], repeats)
+                    dec_s = best_time(lambda: [codec.decode(e) for e in encoded], repeats)
+                    raw_bytes = sum(v.nbytes for v in values)
+                    row[key] = {
+                        "ratio": sum(len(e) for e in encoded) / raw_bytes,
+                        "compress_ms": 1e3 * enc_s / len(values),
+                        "decompress_ms": 1e3 * dec_s / len(values),
+                    }
+                rows.append(row)
+    finally:
+        numcodecs.blosc.set_nthreads(before)
+    return rows
+
+
+def print_codecs(name: str, rows: list[dict]) -> None:
+    """One line per codec and thread count: stored fraction and ms per frame, per image array."""
+    for row in rows:
+        cells = [
+            f"{k}: {v['ratio']:.3f} of raw, {v['compress_ms']:.3f} ms in, {v['decompress_ms']:.3f} ms out"
+            for k, v in row.items()
+            if isinstance(v, dict)
+        ]
+        print(f"  {name:8s} {row['codec']:22s} {row['threads']} thr | " + " | ".join(cells))
 
 
 RSS_CHILD = """
@@ -189,10 +257,16 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--rss", action="store_true", help="also measure peak RSS for 10 and 100 episodes")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    ap.add_argument("--codecs", action="store_true", help="only compare compressors on each source's stored images")
     args = ap.parse_args()
     print(load_line())
     results = []
-    for name in args.sources.split(","):
+    if args.codecs:
+        for name in args.sources.split(","):
+            rows = bench_codecs(name, args.repeats)
+            print_codecs(name, rows)
+            results.append({"source": name, "codecs": rows})
+    for name in [] if args.codecs else args.sources.split(","):
         r = bench_source(name, args.repeats)
         if r is None:
             continue

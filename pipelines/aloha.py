@@ -42,6 +42,7 @@ ARM_JOINTS = (slice(0, 6), slice(7, 13))
 KEYPOSE_PARAMS = {"stop_delta": 0.1, "threshold": 0.5, "min_gap": 5}
 EE_SOURCES = ("auto", "file", "fk")
 _NUM = re.compile(r"(\d+)")
+_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 def depth_paths(cam: str) -> tuple[str, str]:
@@ -411,7 +412,6 @@ class AlohaSource:
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
         """Decode RGB (JPEG or plain) and depth of `frames` into RGB, world pointmaps and cameras."""
         path = Path(context.path)
-        rays = RayCache()
         out = []
         try:
             with stage("read"):
@@ -419,35 +419,54 @@ class AlohaSource:
         except OSError as exc:
             raise InputError(path, f"cannot be opened as HDF5 (truncated or not an HDF5 file: {exc})") from None
         with f:
-            for t in frames:
-                cams = {}
-                for name, cam in context.cameras.items():
-                    with stage("read"):
-                        raw = _read(f[cam.rgb], t, path, cam.rgb)
+            with stage("read"):  # each dataset's frames in one read: h5py costs ~0.1 ms per call
+                data = {
+                    key: _read_frames(f[key], frames, path, key)
+                    for cam in context.cameras.values()
+                    for key in (cam.rgb, cam.depth)
+                    if key is not None
+                }
+        for i, t in enumerate(frames):
+            cams = {}
+            for name, cam in context.cameras.items():
+                raw = data[cam.rgb][i]
+                with stage("decode"):
+                    rgb = decode_jpeg_rgb(raw, f"{path}:{cam.rgb}[{t}]") if cam.compressed else np.asarray(raw)
+                if rgb.shape[:2] != context.shapes[name]:
+                    raise InputError(
+                        path, f"{cam.rgb}[{t}] is {rgb.shape[:2]}, the episode's frames are {context.shapes[name]}"
+                    )
+                pm = None
+                if cam.depth is not None:
                     with stage("decode"):
-                        rgb = decode_jpeg_rgb(raw, f"{path}:{cam.rgb}[{t}]") if cam.compressed else np.asarray(raw)
-                    if rgb.shape[:2] != context.shapes[name]:
-                        raise InputError(
-                            path, f"{cam.rgb}[{t}] is {rgb.shape[:2]}, the episode's frames are {context.shapes[name]}"
-                        )
-                    pm = None
-                    if cam.depth is not None:
-                        with stage("read"):
-                            d = _read(f[cam.depth], t, path, cam.depth)
-                        with stage("decode"):
-                            if cam.depth_compressed:
-                                d = cv2.imdecode(np.ascontiguousarray(d, np.uint8), cv2.IMREAD_UNCHANGED)
-                                if d is None:
-                                    raise InputError(path, f"{cam.depth}[{t}] cannot be decoded")
-                            metres = np.asarray(d, dtype=np.float64) * cam.depth_scale
-                        if metres.shape != rgb.shape[:2]:
-                            raise InputError(path, f"{cam.depth}[{t}] is {metres.shape}, the RGB frame {rgb.shape[:2]}")
-                        with stage("backproject"):
-                            pm = rays.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
-                    frame = CameraFrame(rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, pointmap=pm)
-                    cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
-                out.append(frame_at(context, t, cams))
+                        metres = _depth_metres(data[cam.depth][i], cam, path, t)
+                    if metres.shape != rgb.shape[:2]:
+                        raise InputError(path, f"{cam.depth}[{t}] is {metres.shape}, the RGB frame {rgb.shape[:2]}")
+                    with stage("backproject"):
+                        pm = _RAYS.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
+                frame = CameraFrame(rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, pointmap=pm)
+                cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
+            out.append(frame_at(context, t, cams))
         return out
+
+
+def _depth_metres(d: np.ndarray, cam: _Camera, path: Path, t: int) -> np.ndarray:
+    """One frame's depth in metres (float depth at scale 1 as it is: the float64 round trip changes nothing)."""
+    if cam.depth_compressed:
+        d = cv2.imdecode(np.ascontiguousarray(d, np.uint8), cv2.IMREAD_UNCHANGED)
+        if d is None:
+            raise InputError(path, f"{cam.depth}[{t}] cannot be decoded")
+    if cam.depth_scale == 1.0 and np.issubdtype(d.dtype, np.floating):
+        return d
+    return np.asarray(d, dtype=np.float64) * cam.depth_scale
+
+
+def _read_frames(ds: h5py.Dataset, frames: Sequence[int], path: Path, where: str) -> Sequence[np.ndarray]:
+    """ds's rows `frames`: one sliced read when they are consecutive (the driver's chunks), else one per frame."""
+    lo = frames[0] if len(frames) else 0
+    if list(frames) == list(range(lo, lo + len(frames))):
+        return _read(ds, slice(lo, lo + len(frames)), path, where)
+    return [_read(ds, t, path, where) for t in frames]
 
 
 def _read(ds: h5py.Dataset, index: Any, path: Path, where: str) -> np.ndarray:

@@ -52,6 +52,7 @@ KEYPOSE_METHODS = {
     "gripper-stop": ("gripper_stop", {"stop_delta": 0.1, "threshold": 0.5, "min_gap": 5}),
 }
 _FRAME = re.compile(r"episode_(\d+)\.npz$")
+_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 @dataclass(frozen=True)
@@ -530,7 +531,6 @@ class CalvinSource:
     # ------------------------------------------------------------------ decode
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
         """Read RGB and depth of `frames`, deproject to world pointmaps with each frame's camera."""
-        rays = RayCache()
         out = []
         for t in frames:
             path = Path(context.paths[t])
@@ -553,7 +553,7 @@ class CalvinSource:
                 K, c2w = context.intrinsics[name], context.extrinsics[name][t]
                 # Depth at (or beyond) the far plane means the ray hit nothing.
                 with stage("backproject"):
-                    pm = rays.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
+                    pm = _RAYS.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
                 frame = CameraFrame(rgb=rgb, intrinsics=K, extrinsics=c2w, pointmap=pm)
                 cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
             out.append(frame_at(context, t, cams))

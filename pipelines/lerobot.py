@@ -35,6 +35,7 @@ from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 DEPTH_KEYS = ("observation.depth.{cam}", "observation.images.{cam}_depth")
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 @dataclass
@@ -445,7 +446,6 @@ class LeRobotSource:
             k: _VIDEO.frames(Path(p), first, context.length, lo, hi, context.fps, self._video_size(context, k))
             for k, (p, first) in context.videos.items()
         }
-        rays = RayCache()
         out = []
         for t in frames:
             i = t - lo
@@ -469,7 +469,7 @@ class LeRobotSource:
                 elif c.depth_key:
                     d = video[c.depth_key][i][..., 0] if c.depth_kind == "video" else np.asarray(cols[c.depth_key][i])
                     metres = np.asarray(d, np.float64).reshape(c.size) * c.depth_scale
-                    pm = rays.backproject(metres, K, c2w)
+                    pm = _RAYS.backproject(metres, K, c2w)
                 cams[name] = CameraFrame(rgb=np.asarray(rgb, np.uint8), intrinsics=K, extrinsics=c2w, pointmap=pm)
             out.append(frame_at(context, t, cams))
         return out

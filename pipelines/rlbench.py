@@ -7,6 +7,7 @@ converted from RLBench's negative-focal convention to OpenCV with camera-to-worl
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ CAMERAS = ("front", "left_shoulder", "right_shoulder", "overhead", "wrist")
 RLBENCH_FPS = 20.0  # RLBench records at the simulator's 20 Hz control rate (dt = 0.05 s)
 _NUM = re.compile(r"(\d+)$")
 KEYPOSE_PARAMS = {"stop_delta": 0.1, "stop_buffer": 4}
+_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 def _number(name: str) -> int:
@@ -111,6 +113,22 @@ class RLBenchSource:
                         )
                     )
         return items
+
+    def input_files(self, item: EpisodeInput) -> list[Path]:
+        """The files a conversion of the episode reads (what a resume checks for changes): its pickles
+        and the PNGs of the converted cameras; the other cameras' and the masks' (10x more) are not read."""
+        ep_dir = Path(item.path)
+        names = ("low_dim_obs.pkl", "variation_descriptions.pkl", "variation_number.pkl")
+        files = [ep_dir / n for n in names] + [ep_dir.parent.parent / "variation_descriptions.pkl"]
+        for cam in self.cameras:
+            for kind in ("rgb", "depth"):
+                folder = ep_dir / f"{cam}_{kind}"
+                try:
+                    pngs = sorted(e.name for e in os.scandir(folder) if e.name.endswith(".png"))
+                except OSError:  # missing: open_episode names it
+                    pngs = []
+                files.extend(folder / n for n in pngs)
+        return files
 
     def open_episode(self, item: EpisodeInput) -> OpenedEpisode:
         """Read the demo pickle and descriptions, and check that every PNG is there."""
@@ -247,7 +265,6 @@ class RLBenchSource:
     def decode_frames(self, context: _Context, frames: Sequence[int]) -> list[Frame]:
         """Decode RGB and depth PNGs of `frames` into RGB, pointmaps and cameras."""
         ep = Path(context.episode_dir)
-        rays = RayCache()
         out = []
         for t in frames:
             cams = {}
@@ -261,7 +278,7 @@ class RLBenchSource:
                     metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
                 # A pixel at the far plane saw nothing: it has no valid point.
                 with stage("backproject"):
-                    pm = rays.backproject(
+                    pm = _RAYS.backproject(
                         metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0
                     )
                 frame = CameraFrame(

@@ -150,8 +150,9 @@ _TORCH_SERIAL_ELEMENTS = 32768  # below torch's parallel grain size: one thread,
 def _as_dtype(value: np.ndarray, dtype: str) -> np.ndarray:
     """C-contiguous `value` in `dtype`; float16 <-> float32 goes through torch (5-8x numpy's speed),
     in slices small enough to stay single-threaded (loader workers and converters run in parallel)."""
-    if {str(value.dtype), dtype} != {"float16", "float32"}:
-        return np.ascontiguousarray(value, dtype=dtype)
+    want = np.dtype(dtype)
+    if want == value.dtype or {want.char, value.dtype.char} != {"e", "f"}:  # not float16 <-> float32
+        return np.ascontiguousarray(value, dtype=want)
     with stage("half"):
         flat = np.ascontiguousarray(value).reshape(-1)
         out = np.empty(flat.shape, dtype)
@@ -208,7 +209,7 @@ class ShardWriter:
         with stage("write"):
             path.parent.mkdir(parents=True, exist_ok=True)
             with open(path, "wb") as f:
-                f.write(b"".join(chunks))
+                f.writelines(chunks)  # no joined copy of the block: a fresh mapping of megabytes to fault in
                 f.write(seal(index_bytes))
 
     def _read_block(self, name: str, block: int, count: int) -> list[bytes]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -146,38 +147,52 @@ def calvin_deproject_reference(depth: Any, fov_y_deg: float, view_matrix: Any) -
 class RayCache:
     """World-frame ray directions per (K, c2w, size), reused across frames of a static camera.
 
-    Back-projection then costs one multiply-add per coordinate: points = depth * rays + origin.
-    Gives the same points as backproject_np up to float32 rounding.
+    Back-projection then costs one multiply-add per coordinate: points = depth * rays + origin,
+    done per coordinate plane (a broadcast over the trailing 3 runs numpy's inner loop 3 elements
+    at a time: 2.5x slower). Gives the same points as backproject_np up to float32 rounding. The
+    least recently used entry goes when `max_entries` are held (a moving camera fills the cache
+    without evicting a static one that is used every frame).
     """
 
     def __init__(self, max_entries: int = 8):
         self.max_entries = max_entries
-        self._cache: dict[bytes, np.ndarray] = {}
+        self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
 
-    def rays(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int) -> np.ndarray:
-        """(H, W, 3) float32 world directions with unit camera-z component."""
+    def _planar(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int) -> np.ndarray:
+        """(3, H, W) float32 world directions with unit camera-z component, one plane per axis."""
         K64, E64 = np.asarray(K, np.float64), np.asarray(c2w, np.float64)
         key = K64.tobytes() + E64[:3, :3].tobytes() + bytes(f"{height}x{width}", "ascii")
-        rays = self._cache.get(key)
-        if rays is None:
+        planar = self._cache.get(key)
+        if planar is None:
             v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
             grid = np.stack([u, v, np.ones_like(u)], axis=-1)
             rays = (grid @ (E64[:3, :3] @ _inverse_intrinsics(NP, K64)).T).astype(np.float32)
+            planar = np.ascontiguousarray(np.moveaxis(rays, -1, 0))
             if len(self._cache) >= self.max_entries:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[key] = rays
-        return rays
+                self._cache.popitem(last=False)
+            self._cache[key] = planar
+        else:
+            self._cache.move_to_end(key)
+        return planar
+
+    def rays(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int) -> np.ndarray:
+        """(H, W, 3) float32 world directions with unit camera-z component."""
+        return np.moveaxis(self._planar(K, c2w, height, width), 0, -1)
 
     def backproject(
         self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, valid: np.ndarray | None = None
     ) -> np.ndarray:
         """Pointmap (H, W, 3) float32 of one depth image; NaN where invalid (as backproject_np)."""
         depth = np.asarray(depth, np.float32)
-        rays = self.rays(K, c2w, *depth.shape)
+        planar = self._planar(K, c2w, *depth.shape)
         ok = np.isfinite(depth) & (depth > 0)
         if valid is not None:
             ok &= valid
-        points = depth[..., None] * rays
-        points += np.asarray(c2w, np.float32)[:3, 3]
-        points[~ok] = np.nan
+        depth = np.where(ok, depth, np.float32(np.nan))  # NaN depth gives NaN points
+        origin = np.asarray(c2w, np.float32)[:3, 3]
+        points = np.empty((*depth.shape, 3), np.float32)
+        for axis in range(3):
+            coord = points[..., axis]
+            np.multiply(depth, planar[axis], out=coord)
+            coord += origin[axis]
         return points

@@ -63,8 +63,9 @@ def test_a_conversion_reports_its_stages(tmp_path, jobs):
     times = StageTimes()
     convert(AlohaSource(), raw, tmp_path / "out", ConvertOptions(jobs=jobs, show_progress=False, times=times))
     prefix = "" if jobs == 1 else "workers/"
-    for name in ("read", "decode", "backproject", "half", "compress", "statistics"):
+    for name in ("decode", "backproject", "half", "compress", "statistics"):
         assert times.calls[prefix + name] >= 20, name  # every frame passes each stage
+    assert times.calls[prefix + "read"] >= 4  # the file's frames are read a chunk at a time
     for name in ("write", "keyposes", "statistics"):
         assert times.calls[name] >= 1
     if jobs == 2:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from geomola.schemas.models import ArrayStats, Bounds, Statistics
@@ -43,12 +45,37 @@ def workspace_bounds(ee_pose: np.ndarray) -> Bounds:
 
 def scene_bounds(points: np.ndarray) -> Bounds:
     """Robust box of the scene: the 1st and 99th percentile of sampled valid points per axis."""
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    if pts.shape[0] == 0:
-        return Bounds(lo=[-1.0] * 3, hi=[1.0] * 3)
-    lo, hi = np.quantile(pts, SCENE_QUANTILES, axis=0)
-    return Bounds(lo=lo.tolist(), hi=hi.tolist())
+    pts = np.asarray(points).reshape(-1, 3)
+    valid = np.isfinite(pts).all(axis=1)
+    return _bounds_by_axis(lambda axis: pts[valid, axis])
+
+
+def _bounds_by_axis(column: Callable[[int], np.ndarray]) -> Bounds:
+    """The SCENE_QUANTILES box of the valid points whose coordinates on each axis `column(axis)` gives.
+
+    One axis at a time in float64, the points kept in their own dtype: a third of the memory of
+    converting them all (the peak of a conversion otherwise grew with its episodes).
+    """
+    lo, hi = [], []
+    for axis in range(3):
+        values = np.asarray(column(axis)).astype(np.float64)
+        if values.size == 0:
+            return Bounds(lo=[-1.0] * 3, hi=[1.0] * 3)
+        q = np.quantile(values, SCENE_QUANTILES, overwrite_input=True)
+        lo.append(float(q[0]))
+        hi.append(float(q[1]))
+        del values
+    return Bounds(lo=lo, hi=hi)
+
+
+def _shards_scene_column(readers: list, stride: int, axis: int) -> np.ndarray:
+    """One coordinate of the valid scene samples of every shard (every `stride`-th point), read shard by shard."""
+    parts = []
+    for r in readers:
+        pts = r.read_part("scene_sample", slice(None, None, stride))
+        parts.append(pts[np.isfinite(pts).all(axis=1), axis])
+        del pts
+    return np.concatenate(parts) if parts else np.zeros(0, np.float32)
 
 
 MAX_SCENE_POINTS = 1_000_000
@@ -58,7 +85,8 @@ def statistics_from_shards(readers: list, names: list[str]) -> Statistics:
     """Statistics of a dataset read from its shards one array at a time.
 
     Peak memory is one low-dim array over the whole dataset (exact quantiles need every value)
-    plus at most MAX_SCENE_POINTS scene points, strided evenly over the shards' samples.
+    plus one coordinate of at most MAX_SCENE_POINTS scene points, strided evenly over the shards'
+    samples (read once per axis).
     """
     stats = {}
     bounds = None
@@ -70,16 +98,11 @@ def statistics_from_shards(readers: list, names: list[str]) -> Statistics:
         del values
     total = sum(r.array("scene_sample").shape[0] for r in readers)
     stride = max(1, -(-total // MAX_SCENE_POINTS))
-    scene = (
-        np.concatenate([r.read_part("scene_sample", slice(None, None, stride)) for r in readers])
-        if readers
-        else np.zeros((0, 3))
-    )
     return Statistics(
         arrays=stats,
         workspace_bounds=bounds,
-        scene_bounds=scene_bounds(scene),
-        scene_points_sampled=int(scene.shape[0]),
+        scene_bounds=_bounds_by_axis(lambda axis: _shards_scene_column(readers, stride, axis)),
+        scene_points_sampled=sum(len(range(0, r.array("scene_sample").shape[0], stride)) for r in readers),
     )
 
 

@@ -125,6 +125,25 @@ def bench_source(name: str, repeats: int) -> dict | None:
     return result
 
 
+def bench_frames_per_task(name: str, repeats: int, sizes: list[int]) -> dict[int, float]:
+    """Frames/s of a 1-job conversion per number of frames decoded per call (and per worker task)."""
+    from geomola.pipelines.driver import ConvertOptions, convert
+
+    made = make_source(name)
+    if made is None:
+        return {}
+    source, raw, bare = made
+    n_frames = bare()
+    tmp = Path(tempfile.mkdtemp(prefix=f"fpt-{name}-"))
+    outs = iter(tmp / f"out{i}" for i in range(1_000_000))
+    fps = {}
+    for size in sizes:
+        opts = ConvertOptions(show_progress=False, frames_per_task=size)
+        fps[size] = n_frames / best_time(lambda: convert(source, raw, next(outs), opts), repeats)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return fps
+
+
 def _stored_bytes(folder: Path) -> int:
     """Bytes of every file in a dataset folder."""
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
@@ -258,6 +277,7 @@ def main() -> None:
     ap.add_argument("--rss", action="store_true", help="also measure peak RSS for 10 and 100 episodes")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     ap.add_argument("--codecs", action="store_true", help="only compare compressors on each source's stored images")
+    ap.add_argument("--frames-per-task", help="only compare these frames per decode call, e.g. 4,8,16,32 (1 job)")
     args = ap.parse_args()
     print(load_line())
     results = []
@@ -266,7 +286,13 @@ def main() -> None:
             rows = bench_codecs(name, args.repeats)
             print_codecs(name, rows)
             results.append({"source": name, "codecs": rows})
-    for name in [] if args.codecs else args.sources.split(","):
+    if args.frames_per_task:
+        sizes = [int(v) for v in args.frames_per_task.split(",")]
+        for name in args.sources.split(","):
+            fps = bench_frames_per_task(name, args.repeats, sizes)
+            print(f"{name:8s} 1 job, frames per task: " + ", ".join(f"{k}: {v:.1f} fr/s" for k, v in fps.items()))
+            results.append({"source": name, "frames_per_task_fps": fps})
+    for name in [] if args.codecs or args.frames_per_task else args.sources.split(","):
         r = bench_source(name, args.repeats)
         if r is None:
             continue

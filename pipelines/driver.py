@@ -49,12 +49,13 @@ class ConvertOptions:
     show_progress: bool = True
     seed: int = 0
     times: StageTimes | None = None  # where each stage's wall time goes (benchmarks/convert.py); None: untimed
+    frames_per_task: int = FRAMES_PER_TASK  # frames decoded per call (and per task sent to a worker)
 
     def __post_init__(self) -> None:
         if self.on_error not in ("fail", "skip"):
             raise GeomolaError(f"--on-error must be 'fail' or 'skip', not {self.on_error!r}")
-        if self.jobs < 1 or self.episodes_per_shard < 1:
-            raise GeomolaError("--jobs and --episodes-per-shard must be at least 1")
+        if self.jobs < 1 or self.episodes_per_shard < 1 or self.frames_per_task < 1:
+            raise GeomolaError("--jobs, --episodes-per-shard and frames per task must be at least 1")
 
 
 @dataclass
@@ -127,10 +128,10 @@ def _unspill(frames: list[EncodedFrame]) -> list[EncodedFrame]:
     return frames
 
 
-def _chunks(opened: OpenedEpisode) -> list[list[int]]:
-    """An episode's frames split into decode tasks."""
+def _chunks(opened: OpenedEpisode, size: int) -> list[list[int]]:
+    """An episode's frames split into decode tasks of `size` frames."""
     n = opened.meta.length
-    return [list(range(i, min(i + FRAMES_PER_TASK, n))) for i in range(0, n, FRAMES_PER_TASK)]
+    return [list(range(i, min(i + size, n))) for i in range(0, n, size)]
 
 
 def _ordered_results(run: _Run, tasks: Iterator[tuple], spill: Path) -> Iterator[list[EncodedFrame] | InputError]:
@@ -301,11 +302,14 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
                 progress.advance(task)
             else:
                 opened_items.append((item, opened))
+        size = run.opts.frames_per_task
         stream = _ordered_results(
-            run, ((run.source, run.encoder, op, c) for _, op in opened_items for c in _chunks(op)), writer.tmp_path
+            run,
+            ((run.source, run.encoder, op, c) for _, op in opened_items for c in _chunks(op, size)),
+            writer.tmp_path,
         )
         for item, opened in opened_items:
-            remaining = [len(_chunks(opened))]
+            remaining = [len(_chunks(opened, size))]
 
             def frames() -> Iterator[EncodedFrame]:
                 while remaining[0]:

@@ -83,18 +83,19 @@ class ViperXForwardKinematics:
         q = np.asarray(qpos, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 14:
             raise ValueError(f"qpos must be (T, 14) in ALOHA's layout, got {q.shape}")
-        out = np.zeros((len(q), 2, 7))
+        links = np.zeros((len(q), 2, 4, 4))  # gripper_link poses; the rest of the math batched over frames
+        links[..., 3, 3] = 1.0
         for t in range(len(q)):
             for a in range(2):
                 self.data.qpos[self._qadr[a]] = q[t, 7 * a : 7 * a + 6]
             self._mujoco.mj_kinematics(self.model, self.data)
             for a, body in enumerate(self._body):
-                T = np.eye(4)
-                T[:3, :3] = self.data.xmat[body].reshape(3, 3)
-                T[:3, 3] = self.data.xpos[body]
-                T = T @ self._tool[a]
-                out[t, a, :3] = T[:3, 3]
-                out[t, a, 3:] = matrix_to_quat_xyzw(T[:3, :3])
+                links[t, a, :3, :3] = self.data.xmat[body].reshape(3, 3)
+                links[t, a, :3, 3] = self.data.xpos[body]
+        tools = links @ np.stack(self._tool)
+        out = np.zeros((len(q), 2, 7))
+        out[..., :3] = tools[..., :3, 3]
+        out[..., 3:] = matrix_to_quat_xyzw(tools[..., :3, :3])
         return out
 
 

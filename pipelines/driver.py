@@ -267,23 +267,57 @@ def _skipped(item: EpisodeInput, exc: InputError) -> SkippedInput:
     return SkippedInput(path=item.path, reason=exc.problem if same else f"{exc.path}: {exc.problem}")
 
 
-def _open(run: _Run, item: EpisodeInput) -> OpenedEpisode | None:
-    """Open an episode; under --on-error skip a bad one is recorded and None returned."""
+def _try_open(source: Source, item: EpisodeInput) -> OpenedEpisode | InputError:
+    """An episode opened and checked, or the InputError saying why it cannot be."""
     try:
-        try:
-            with stage("read"):  # low-dim data; the source times its keyposes apart
-                opened = run.source.open_episode(item)
-        except InputError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - a reader's own failure (zlib, OS, h5py) is this episode's bad input
-            raise _foreign(item.path, "cannot be read", exc) from None
+        with stage("read"):  # low-dim data; the source times its keyposes apart
+            opened = source.open_episode(item)
         check_finite(opened)
         return opened
     except InputError as exc:
-        if run.opts.on_error == "fail":
-            raise
-        run.skipped.append(_skipped(item, exc))
-        return None
+        return exc
+    except Exception as exc:  # noqa: BLE001 - a reader's own failure (zlib, OS, h5py) is this episode's bad input
+        return _foreign(item.path, "cannot be read", exc)
+
+
+def _open_task(args: tuple[EpisodeInput, bool]) -> tuple[OpenedEpisode | InputError, StageTimes | None]:
+    """_try_open in a worker process with the source it was forked with, and the worker's stage times when timed."""
+    item, timed = args
+    times = StageTimes() if timed else None
+    with recording(times):
+        return _try_open(_WORKER_SOURCE[0], item), times
+
+
+_WORKER_SOURCE: list[Source] = []  # in a worker process: the conversion's source, inherited at fork
+
+
+def _init_worker(source: Source) -> None:
+    """Keep the source a worker was forked with (its caches too: CALVIN's annotations are not re-read)."""
+    _WORKER_SOURCE[:] = [source]
+
+
+def _opened(run: _Run, items: list[EpisodeInput]) -> list[OpenedEpisode | InputError]:
+    """The episodes opened in order: in the pool when there is one (reading low-dim data is a quarter
+    of a CALVIN frame's work: done in the parent it held two jobs far below twice one)."""
+    if run.pool is None:
+        return [_try_open(run.source, it) for it in items]
+    times = active()
+    results = []
+    for value, worker_times in run.pool.map(_open_task, [(it, times is not None) for it in items]):
+        if worker_times is not None:
+            times.merge(worker_times, prefix="workers/")
+        results.append(value)
+    return results
+
+
+def _kept(run: _Run, item: EpisodeInput, opened: OpenedEpisode | InputError) -> OpenedEpisode | None:
+    """An opened episode; a failed one raises, or under --on-error skip is recorded and None returned."""
+    if not isinstance(opened, InputError):
+        return opened
+    if run.opts.on_error == "fail":
+        raise opened
+    run.skipped.append(_skipped(item, opened))
+    return None
 
 
 def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progress: Progress, task) -> None:
@@ -296,8 +330,8 @@ def _write_shard(run: _Run, shard_index: int, items: list[EpisodeInput], progres
     first_skip = len(run.skipped)
     try:
         opened_items = []
-        for item in items:
-            opened = _open(run, item)
+        for item, result in zip(items, _opened(run, items)):
+            opened = _kept(run, item, result)
             if opened is None:
                 progress.advance(task)
             else:
@@ -422,7 +456,7 @@ def _convert_into(
     by_key = {it.key: it for it in items}
     try:
         for item in items:  # the layout comes from the first episode that opens
-            first = _open(run, item)
+            first = _kept(run, item, _try_open(source, item))
             if first is not None:
                 try:
                     run.layout = source.layout(first)
@@ -440,7 +474,7 @@ def _convert_into(
         run.skipped.clear()
         (work / "shards").mkdir(exist_ok=True)
         if opts.jobs > 1:
-            run.pool = mp.get_context("fork").Pool(opts.jobs)
+            run.pool = mp.get_context("fork").Pool(opts.jobs, initializer=_init_worker, initargs=(source,))
         with Progress(
             TextColumn(f"convert {source.name}"),
             BarColumn(),

@@ -306,6 +306,14 @@ def test_mismatched_lengths_and_skip(tmp_path):
     assert "mismatched lengths" in manifest.skipped[0].reason
 
 
+def test_an_episode_failing_to_open_in_a_worker_fails_the_conversion_naming_it(tmp_path):
+    raw = write_aloha_dataset(tmp_path / "raw", n_episodes=3, T=6, ee_pose=True)
+    write_aloha_episode(raw / "episode_2.hdf5", T=6, image_frames=5, ee_pose=True)
+    with pytest.raises(InputError, match="mismatched lengths") as err:
+        convert(AlohaSource(), raw, tmp_path / "ds", ConvertOptions(show_progress=False, jobs=2))
+    assert str(raw / "episode_2.hdf5") in str(err.value) and not (tmp_path / "ds").exists()
+
+
 def test_missing_qpos_names_the_dataset(tmp_path):
     raw = write_aloha_dataset(tmp_path / "raw", n_episodes=1, T=3, ee_pose=True)
     with h5py.File(raw / "episode_0.hdf5", "a") as f:

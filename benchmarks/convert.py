@@ -2,6 +2,8 @@
 and peak memory vs. episode count.
 
     python benchmarks/convert.py [--sources rlbench,calvin,aloha] [--repeats 3] [--rss] [--json FILE]
+    python benchmarks/convert.py --codecs            # compressors side by side on the stored images
+    python benchmarks/convert.py --frames-per-task 4,8,16,32
 
 For each source, in one run: frames/s of only reading and decoding the raw files the converter
 reads (the floor: PNG/npz/HDF5+JPEG decode and pickle loads), frames/s of `convert` with 1 and 2
@@ -9,7 +11,10 @@ jobs, and the ratios the issue sets goals for (1 job >= 70 % of the bare decode;
 one job). Then one more run of each, timed per stage (geomola.data.stage_times), prints
 milliseconds per frame per stage beside the floor's own read and decode: with 2 jobs the
 parent's stages and the workers' (summed over both) apart, `wait` being the parent idle on them.
-With --rss, peak RSS of a conversion subprocess for fixtures of 10 and of 100 episodes.
+With --rss, peak RSS of a conversion subprocess for fixtures of 10 and of 100 episodes. --codecs
+prints, per blosc compressor, level, shuffle and thread count, the stored fraction and the compress and
+decompress time per frame of each source's RGB and float16 pointmaps; --frames-per-task the 1-job
+frames/s per number of frames decoded per call.
 The load average and thread settings it ran under are printed first.
 """
 

@@ -96,8 +96,10 @@ def _preset_factory(name: str) -> Callable[[], PretrainConfig]:
 
 
 # policy-only changes to the shared optimiser settings: on the 10-demo ALOHA fit (issue 14) cosine
-# decay took the median error at the fixed keyposes from 0.10-0.38 cm to 0.02-0.07 cm
-POLICY_OPTIM: dict[str, dict[str, Any]] = {"tiny": {"schedule": "cosine"}}
+# decay took the median error at the fixed keyposes from 0.10-0.38 cm to 0.02-0.07 cm; without a
+# warm-up, lr 1e-3 from the first step left the pose above the cube at one constant guess in four of
+# four runs (right arm 6-14 cm off on its own training demos), 500 warm-up steps fit it (0.43/1.05 cm)
+POLICY_OPTIM: dict[str, dict[str, Any]] = {"tiny": {"schedule": "cosine", "warmup_steps": 500}}
 
 
 def _factory(name: str) -> Callable[[], PolicyRunConfig]:

@@ -1,6 +1,7 @@
 """Fit first: the tiny policy learns its own training demos at every keypose, the pose above the
-cube included (issue 14, item 1). Slow: records 10 scripted transfer-cube demos at 64x64, trains
-the tiny no-latents policy on one thread and evaluates it on its training episodes."""
+cube included (issue 14, item 1: median below 1 cm and p90 below 2 cm at every index). Slow:
+records 10 scripted transfer-cube demos at 64x64, trains the tiny no-latents policy on one thread
+and evaluates it on its training episodes."""
 
 from __future__ import annotations
 
@@ -53,5 +54,10 @@ def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
     }
     print(f"per keypose index (median, p90) cm: {table}")  # pytest -s shows it
     assert len(table) >= 9  # start -> first keypose, ..., the pose above the cube (1), the grasp (2), ...
-    worst = max(m.position_error_cm_median for m in report.per_keypose.values())
-    assert worst < 1.5, table
+    # issue 14's bar at every index, the pose above the cube included: measured 0.43 / 1.05 cm there and
+    # at most 0.09 / 0.34 cm elsewhere; without the preset's lr warm-up the right arm's pose above the
+    # cube stayed one constant guess (median 1.3 cm over both arms, p90 13 cm), which the old bar
+    # (median < 1.5 cm) let through
+    worst_median = max(m.position_error_cm_median for m in report.per_keypose.values())
+    worst_p90 = max(m.position_error_cm_p90 for m in report.per_keypose.values())
+    assert worst_median < 1.0 and worst_p90 < 2.0, table

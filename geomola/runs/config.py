@@ -40,7 +40,7 @@ class OptimConfig(Section):
     eps: float = Field(1e-8, gt=0)
     grad_clip: float | None = Field(1.0, description="max global grad norm; None or 0 disables clipping")
     schedule: Literal["constant", "cosine", "linear"] = "constant"
-    warmup_steps: int = Field(0, ge=0)
+    warmup_steps: int = Field(0, ge=0, description="linear lr warm-up steps (at most a quarter of the run)")
 
 
 class TrainConfig(Section):

@@ -57,10 +57,14 @@ def build_optimizer(params: Iterable[Any], cfg: OptimConfig) -> torch.optim.Opti
 
 
 class LrFactor:
-    """Multiplier of the base lr at a step: linear warm-up, then constant, cosine or linear decay to 0."""
+    """Multiplier of the base lr at a step: linear warm-up, then constant, cosine or linear decay to 0.
+
+    The warm-up takes at most a quarter of the run, so that a short run of a preset (a test, a smoke
+    run of a few dozen steps) is not all warm-up."""
 
     def __init__(self, schedule: str, warmup_steps: int, total_steps: int):
-        self.schedule, self.warmup_steps, self.total_steps = schedule, warmup_steps, total_steps
+        self.schedule, self.total_steps = schedule, total_steps
+        self.warmup_steps = min(warmup_steps, max(0, total_steps) // 4)
 
     def __call__(self, step: int) -> float:
         if step < self.warmup_steps:

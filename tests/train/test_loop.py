@@ -127,6 +127,16 @@ def test_hooks_see_every_step_and_epochs_mode(tmp_path):
     assert result.epoch == 1 and result.step == 6
 
 
+def test_warmup_is_at_most_a_quarter_of_the_run():
+    from geomola.train.loop import LrFactor
+
+    short = LrFactor("cosine", 500, 20)  # the tiny policy preset's 500 steps in a 20-step run: 5 steps
+    assert [short(s) for s in range(5)] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0])
+    assert short(5) == pytest.approx(1.0)
+    long = LrFactor("cosine", 500, 4000)
+    assert long(499) == pytest.approx(1.0) and long(249) == pytest.approx(0.5)
+
+
 def test_warmup_then_cosine_schedule(tmp_path):
     cfg = _cfg(steps=10, ckpt_every=100)
     cfg.optim.schedule, cfg.optim.warmup_steps = "cosine", 2

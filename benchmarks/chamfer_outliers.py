@@ -70,7 +70,13 @@ def main() -> None:
         return
     m = run.cfg
     windows = FrameWindowDataset(
-        ds, episodes, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=run.stride
+        ds,
+        episodes,
+        window=m.window,
+        cameras=list(m.cameras),
+        image_size=tuple(m.image_size),
+        stride=run.stride,
+        future=run.future,
     )
     idx = [int(i) for i in np.linspace(0, len(windows) - 1, min(args.windows, len(windows))).round()]
     res = future_chamfer(run.model, windows, idx, steps=args.steps, max_points=args.max_points, **clean)

@@ -53,7 +53,13 @@ def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
     cfg = fill_from_dataset(load_config(f"pretrain/{name}"), ds)
     m = cfg.latent_config()
     windows = FrameWindowDataset(
-        ds, None, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=cfg.options.stride
+        ds,
+        None,
+        window=m.window,
+        cameras=list(m.cameras),
+        image_size=tuple(m.image_size),
+        stride=cfg.options.stride,
+        future=cfg.options.future,
     )
     return m, windows
 

@@ -52,7 +52,9 @@ def print_report(report) -> None:
         "cumulative",
         "consistency",
         "random",
-        f"motion over next {report.motion.horizon} frames",
+        f"motion to the next keypose (~{report.motion.horizon} frames)"
+        if report.motion.future == "keypose"
+        else f"motion over next {report.motion.horizon} frames",
     ):
         tuples.add_column(
             col, justify="left" if col in ("tuple",) or col.startswith("motion") else "right", no_wrap=col == "tuple"

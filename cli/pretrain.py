@@ -20,7 +20,10 @@ def pretrain(
     ),
     out: Path = typer.Option(None, "--out", help="run folder to create (or resume)"),
     evaluate: Path = typer.Option(
-        None, "--eval", help="evaluate the future prediction of this finished run again (no training)"
+        None,
+        "--eval",
+        help="evaluate the future prediction of this finished run again (no training); "
+        "with --data: on every episode of that converted dataset, writing nothing",
     ),
     val_episodes: float = typer.Option(
         None, "--val-episodes", help="held-out episodes: a fraction (< 1) or a count, by a seeded split"
@@ -69,7 +72,7 @@ def pretrain(
 
     if evaluate is not None:
         apply_threads(threads)
-        evaluate_pretrain(evaluate, log=console.print, moving_threshold_m=moving_threshold)
+        evaluate_pretrain(evaluate, log=console.print, moving_threshold_m=moving_threshold, data=data)
         return
     if data is None or out is None:
         usage_mistake("needs --data OUT and --out RUN (or --eval RUN)")

@@ -122,7 +122,13 @@ class LabelingMotion(_Strict):
 class MotionSection(_Strict):
     """Code to motion, for every position and the most frequent tuples."""
 
-    horizon: int = Field(gt=0, description="frames from t to the end of the motion, t + horizon")
+    horizon: int = Field(
+        gt=0,
+        description="frames from t to the end of the motion, t + horizon (keypose futures: the mean span, rounded)",
+    )
+    future: Literal["stride", "keypose"] = Field(
+        "stride", description="the run's options.future: motion over w * stride frames, or to the next keypose"
+    )
     frames: int = Field(ge=0, description="frames whose horizon ends inside their episode: the only ones counted here")
     min_distance_m: float = Field(description="frames moving less have no direction and no consistency vote")
     consistency_definition: str

@@ -1,4 +1,8 @@
-"""Frame windows for motion-latent pretraining: past o^{t-w+1..t} and future o^{t+1..t+w} of every frame t.
+"""Frame windows for motion-latent pretraining: w past and w future frames of every frame t.
+
+The past is o^{t-(w-1)s}, ..., o^t (s = stride). The future is either the next w frames at the
+same stride (`future="stride"`: o^{t+s}, ..., o^{t+ws}) or w frames spread evenly up to the
+episode's next keypose, the pose the policy predicts (`future="keypose"`, see `keypose_future`).
 
 `FrameWindowDataset` is a map-style dataset over a global index of (episode, t), one entry per
 frame of the chosen episodes. Windows that run over an episode's start or end repeat the edge
@@ -42,17 +46,51 @@ def denormalize_points(x: np.ndarray | torch.Tensor, lo: Sequence[float], hi: Se
     return (x + 1.0) * 0.5 * span + lo_a
 
 
+FUTURES = ("stride", "keypose")
+
+
+def next_keypose(t: int, length: int, keyposes: Sequence[int]) -> int:
+    """The first keypose after frame t, or the episode's last frame when t is at or after the last keypose."""
+    later = [int(k) for k in keyposes if t < int(k) < length]
+    return min(later) if later else length - 1
+
+
+def keypose_future(t: int, length: int, window: int, keyposes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Future frame indices of anchor t spread evenly over (t, k] (k = `next_keypose`) and their real-frame masks.
+
+    future_i = t + ceil(i (k - t) / w), i = 1..w, so the last is k; a gap shorter than w repeats
+    frames (real ones, mask True). At the episode's last frame there is no future: w repeats, mask False.
+    """
+    gap = next_keypose(t, length, keyposes) - t
+    if gap <= 0:
+        return np.full(window, length - 1), np.zeros(window, bool)
+    steps = -(-gap * np.arange(1, window + 1) // window)
+    return t + steps, np.ones(window, bool)
+
+
 def window_frames(
-    t: int, length: int, window: int, stride: int = 1
+    t: int,
+    length: int,
+    window: int,
+    stride: int = 1,
+    future: str = "stride",
+    keyposes: Sequence[int] = (),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Past and future frame indices of anchor t (edge-clamped) and their real-frame masks.
 
-    past = t-(w-1)s, ..., t-s, t; future = t+s, ..., t+ws (s = stride); mask False where clamped.
+    past = t-(w-1)s, ..., t-s, t (s = stride); future="stride": t+s, ..., t+ws; future="keypose":
+    w frames spread over (t, next keypose] (`keypose_future`). Masks are False where clamped.
     """
+    if future not in FUTURES:
+        raise ConfigError(f"future must be one of {FUTURES}, got {future!r}")
     past = t + stride * np.arange(-(window - 1), 1)
-    future = t + stride * np.arange(1, window + 1)
-    real_past, real_future = past >= 0, future < length
-    return np.clip(past, 0, length - 1), np.clip(future, 0, length - 1), real_past, real_future
+    real_past = past >= 0
+    if future == "keypose":
+        fut, real_future = keypose_future(t, length, window, keyposes)
+    else:
+        fut = t + stride * np.arange(1, window + 1)
+        real_future = fut < length
+    return np.clip(past, 0, length - 1), np.clip(fut, 0, length - 1), real_past, real_future
 
 
 def _resize(frames: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
@@ -86,8 +124,8 @@ class FrameWindowDataset(TorchDataset):
 
     Item keys (w = window; shapes for a single camera, a list of cameras adds a camera axis after w):
       rgb_past, rgb_future            float32 (w, 3, H, W) in [-1, 1]
-      pointmap_past, pointmap_future  float32 (w, 3, H, W), XYZ normalised to [-1, 1] by
-                                      ds.statistics.scene_bounds (clipped), 0 where invalid
+      pointmap_past, pointmap_future  float32 (w, 3, H, W), XYZ normalised to [-1, 1] by `bounds`
+                                      (lo, hi; default ds.statistics.scene_bounds), clipped, 0 where invalid
       valid_past, valid_future        bool (w, 1, H, W): the pixel has a valid point
       pad_past, pad_future            bool (w,): True for a real frame, False for an edge repeat
       ee_state_past, ee_state_future  float32 (w, n_arms, 8): xyz, quaternion xyzw, gripper
@@ -106,10 +144,14 @@ class FrameWindowDataset(TorchDataset):
         stride: int = 1,
         rgb: bool = True,
         pointmap: bool = True,
+        future: str = "stride",
+        bounds: tuple[Sequence[float], Sequence[float]] | None = None,
     ):
         if window < 1 or stride < 1:
             raise ConfigError(f"window ({window}) and stride ({stride}) must be >= 1")
-        self.ds, self.window, self.stride = ds, int(window), int(stride)
+        if future not in FUTURES:
+            raise ConfigError(f"future must be one of {FUTURES}, got {future!r}")
+        self.ds, self.window, self.stride, self.future = ds, int(window), int(stride), future
         self.with_rgb, self.with_pointmap = rgb, pointmap
         self.episodes = list(range(len(ds))) if episodes is None else [int(e) for e in episodes]
         bad = [e for e in self.episodes if not 0 <= e < len(ds)]
@@ -128,8 +170,9 @@ class FrameWindowDataset(TorchDataset):
             self.size = sizes.pop()
         else:
             self.size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-        bounds = ds.statistics.scene_bounds
-        self.lo, self.hi = list(bounds.lo), list(bounds.hi)
+        if bounds is None:
+            bounds = (ds.statistics.scene_bounds.lo, ds.statistics.scene_bounds.hi)
+        self.lo, self.hi = [float(v) for v in bounds[0]], [float(v) for v in bounds[1]]
         lengths = [ds.episodes[e].length for e in self.episodes]
         self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         first = ds.episode(self.episodes[0]).lang_embedding
@@ -149,6 +192,11 @@ class FrameWindowDataset(TorchDataset):
         k = int(np.searchsorted(self._starts, index, side="right") - 1)
         return self.episodes[k], int(index - self._starts[k])
 
+    def frame_indices(self, episode: int, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`window_frames` of frame t of dataset episode `episode` under this dataset's stride and future."""
+        rec = self.ds.episodes[episode]
+        return window_frames(t, rec.length, self.window, self.stride, self.future, rec.keyposes)
+
     def _camera_arrays(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Per-frame (F, [n_cams,] 3, H, W) RGB / pointmap / validity arrays for the read frames."""
         out: dict[str, list[np.ndarray]] = {"rgb": [], "pointmap": [], "valid": []}
@@ -165,7 +213,7 @@ class FrameWindowDataset(TorchDataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         episode, t = self.locate(int(index))
         rec = self.ds.episodes[episode]
-        past, future, real_past, real_future = window_frames(t, rec.length, self.window, self.stride)
+        past, future, real_past, real_future = self.frame_indices(episode, t)
         frames, inverse = np.unique(np.concatenate([past, future]), return_inverse=True)
         arrays = self.ds.read_frames(episode, frames, self._names)
         per_frame = self._camera_arrays(arrays)

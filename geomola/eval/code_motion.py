@@ -66,6 +66,15 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
 
 def episode_motion(ee_pose: np.ndarray, gripper: np.ndarray, horizon: int) -> FrameMotion:
     """Motion from each frame t to t + horizon (clamped) of one episode: ee_pose (L, A, 7) xyz+xyzw, gripper (L, A)."""
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    t = np.arange(len(ee_pose))
+    return motion_to(ee_pose, gripper, np.minimum(t + horizon, len(ee_pose) - 1), t + horizon < len(ee_pose))
+
+
+def motion_to(ee_pose: np.ndarray, gripper: np.ndarray, ends: np.ndarray, complete: np.ndarray) -> FrameMotion:
+    """Motion from each frame t to frame ends[t] of one episode (ee_pose (L, A, 7), gripper (L, A));
+    `complete` (L,) marks the frames whose end is a real frame, not an edge repeat."""
     ee_pose = np.asarray(ee_pose, np.float64)
     gripper = np.asarray(gripper, np.float64)
     if ee_pose.ndim == 2:
@@ -74,17 +83,16 @@ def episode_motion(ee_pose: np.ndarray, gripper: np.ndarray, horizon: int) -> Fr
         gripper = gripper[:, None]
     if ee_pose.ndim != 3 or ee_pose.shape[-1] != 7 or gripper.shape != ee_pose.shape[:2]:
         raise ValueError(f"ee_pose must be (L, A, 7) and gripper (L, A); got {ee_pose.shape} and {gripper.shape}")
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    length = ee_pose.shape[0]
-    t = np.arange(length)
-    t2 = np.minimum(t + horizon, length - 1)
+    t = np.arange(ee_pose.shape[0])
+    t2 = np.asarray(ends, np.int64)
+    if t2.shape != t.shape:
+        raise ValueError(f"ends must be one frame index per frame ({t.shape}), got {t2.shape}")
     q_rel = quat_multiply_xyzw(ee_pose[t2, :, 3:], quat_conjugate_xyzw(ee_pose[t, :, 3:]))
     return FrameMotion(
         translation=ee_pose[t2, :, :3] - ee_pose[t, :, :3],
         rotvec=quat_to_rotvec(q_rel),
         gripper_change=gripper[t2] - gripper[t],
-        complete=t + horizon < length,
+        complete=np.asarray(complete, bool),
     )
 
 

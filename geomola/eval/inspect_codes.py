@@ -2,8 +2,9 @@
 
 Assignments (the hard code tuple of every frame) come from `geomola.runs.codes`, cached in the
 run folder; every frame is encoded with its episode's first instruction paraphrase.
-Code to motion uses the end-effector motion over horizon = w * stride frames (the span the
-model's future window covers), counting only frames whose horizon ends inside the episode.
+Code to motion uses the end-effector motion from t to the last frame of the run's future window
+(t + w * stride, or the next keypose with `options.future=keypose`), counting only frames whose
+window ends on a real frame of the episode.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from geomola.data.dataset import Dataset, open_dataset
 from geomola.data.sampling import split_episodes
+from geomola.data.windows import window_frames
 from geomola.errors import ConfigError
 from geomola.eval import code_motion as cm
 from geomola.eval import codebook_stats as cs
@@ -48,13 +50,30 @@ def select_episodes(n_episodes: int, which: EpisodeSet, val: float, seed: int) -
     return chosen
 
 
-def frame_motions(ds: Dataset, episodes: Sequence[int], horizon: int) -> cm.FrameMotion:
-    """End-effector motion of every frame of `episodes` over `horizon` frames, concatenated in episode order."""
-    parts = []
+def future_ends(
+    length: int, keyposes: Sequence[int], window: int, stride: int, future: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Last future frame of every frame's window (`window_frames`) in one episode, and whether it is a real frame."""
+    last = [window_frames(t, length, window, stride, future, keyposes) for t in range(length)]
+    return np.array([f[1][-1] for f in last], np.int64), np.array([f[3][-1] for f in last], bool)
+
+
+def frame_motions(
+    ds: Dataset, episodes: Sequence[int], window: int, stride: int = 1, future: str = "stride"
+) -> tuple[cm.FrameMotion, int]:
+    """End-effector motion of every frame of `episodes` to the end of its future window, concatenated in
+    episode order, and the horizon: w * stride, or the mean frames to the end (rounded) with keypose futures."""
+    parts, spans = [], []
     for e in episodes:
-        ep = ds.episode(e)
-        parts.append(cm.episode_motion(ep["ee_pose"], ep["gripper"], horizon))
-    return cm.FrameMotion.concatenate(parts)
+        ep, rec = ds.episode(e), ds.episodes[e]
+        ends, real = future_ends(rec.length, rec.keyposes, window, stride, future)
+        parts.append(cm.motion_to(ep["ee_pose"], ep["gripper"], ends, real))
+        spans.append((ends - np.arange(rec.length))[real])
+    span = np.concatenate(spans)
+    horizon = window * stride
+    if future == "keypose":
+        horizon = max(1, round(float(span.mean()))) if span.size else 1
+    return cm.FrameMotion.concatenate(parts), horizon
 
 
 def _nan_to_none(value: Any) -> Any:
@@ -171,6 +190,7 @@ def build_report(
         },
         "motion": {
             "horizon": horizon,
+            "future": run.future,
             "frames": sum(c.count for c in positions[0].codes),
             "min_distance_m": min_distance,
             "consistency_definition": CONSISTENCY_DEFINITION,
@@ -224,8 +244,7 @@ def inspect_codes(
     seconds = time.perf_counter() - t0
     codes = np.concatenate([per_ep[e] for e in episodes])
     tasks = np.concatenate([[ds.episodes[e].task] * ds.episodes[e].length for e in episodes])
-    horizon = run.window * run.stride
-    motion = frame_motions(ds, episodes, horizon)
+    motion, horizon = frame_motions(ds, episodes, run.window, run.stride, run.future)
     stats, positions, tuples = analyse(codes, tasks, motion, run.num_codes, top_k, permutations, seed, min_distance)
 
     transfer_dict = None

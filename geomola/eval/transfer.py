@@ -119,7 +119,13 @@ def transfer_tuple(
     picks = pick_scenes(lengths, scenes, (w - 1) * stride)
     scene_eps = sorted({episodes[p] for p, _ in picks})
     windows = FrameWindowDataset(
-        ds, episodes=scene_eps, window=w, stride=stride, cameras=list(cfg.cameras), image_size=tuple(cfg.image_size)
+        ds,
+        episodes=scene_eps,
+        window=w,
+        stride=stride,
+        future=run.future,
+        cameras=list(cfg.cameras),
+        image_size=tuple(cfg.image_size),
     )
     starts = np.concatenate([[0], np.cumsum([ds.episodes[e].length for e in scene_eps])])
     items = [windows[int(starts[scene_eps.index(episodes[p])] + t)] for p, t in picks]

@@ -73,6 +73,7 @@ class LoadedRun:
     val_episodes: float = 0.1
     val_seed: int = 0
     stride: int = 1
+    future: str = "stride"
 
     @property
     def cfg(self) -> LatentModelConfig:
@@ -98,7 +99,7 @@ class LoadedRun:
 def load_run(run_dir: str | Path, device: str | torch.device | None = None) -> LoadedRun:
     """Rebuild a `geomola pretrain` run's latent model at its latest checkpoint, frozen, in eval mode.
 
-    The checkpoint step, the val split and the window stride come from the run's stage-latents folder.
+    The checkpoint step, the val split and the window stride and future come from the run's stage-latents folder.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -123,6 +124,7 @@ def load_run(run_dir: str | Path, device: str | torch.device | None = None) -> L
         val_episodes=float(cfg.data.val_episodes),
         val_seed=int(cfg.data.val_seed),
         stride=int(cfg.options.stride),
+        future=cfg.options.future,
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from typing import Literal
 
 from pydantic import Field, field_validator
 
@@ -25,7 +26,13 @@ class PretrainOptions(Section):
     )
     cache_latents: bool = Field(False, description="encode every frame once with the frozen VAEs for stage latents")
     vae_run: str | None = Field(None, description="run folder whose vae/ to use in stage latents (default: this run's)")
-    stride: int = Field(1, ge=1, description="frames between consecutive window frames")
+    stride: int = Field(
+        1, ge=1, description="frames between consecutive window frames (the past; the future too with future=stride)"
+    )
+    future: Literal["stride", "keypose"] = Field(
+        "stride",
+        description="future frames: 'stride' = the next w at the stride, 'keypose' = w spread up to the next keypose",
+    )
     calib_frames: int = Field(512, gt=0, description="frames used to measure the latent shift/scale")
     eval_windows: int = Field(32, gt=0, description="windows per split in the future-prediction evaluation")
     eval_batch: int = Field(8, gt=0)

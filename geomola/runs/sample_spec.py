@@ -36,6 +36,7 @@ def pretrain_spec(cfg: PretrainConfig) -> dict[str, Any]:
         "image_size": list(m.image_size),
         "window": int(m.window),
         "stride": int(cfg.options.stride),
+        "future": cfg.options.future,
         "val_episodes": cfg.data.val_episodes,
         "val_seed": cfg.data.val_seed,
     }

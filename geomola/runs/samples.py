@@ -62,23 +62,30 @@ def fill_pretrain_from_dataset(cfg: PretrainConfig, ds: Dataset | ExportedDatase
 
 
 def frame_windows(
-    ds: Dataset, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int
+    ds: Dataset, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int = 1, future: str = "stride"
 ) -> FrameWindowDataset:
-    """Frame windows of `episodes` at the model's image size, with a camera axis."""
+    """Frame windows of `episodes` at the model's image size and normalisation box, with a camera axis."""
     return FrameWindowDataset(
-        ds, episodes, window=window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=stride
+        ds,
+        episodes,
+        window=window,
+        cameras=list(m.cameras),
+        image_size=tuple(m.image_size),
+        stride=stride,
+        future=future,
+        bounds=(m.bounds_lo, m.bounds_hi),
     )
 
 
 def pretrain_sets(
     cfg: PretrainConfig, ds: Dataset, split: Split | None = None
 ) -> tuple[FrameWindowDataset, FrameWindowDataset | None]:
-    """Stage-latents frame windows (w frames, options.stride apart) of the train and held-out episodes
+    """Stage-latents frame windows (options.stride and options.future) of the train and held-out episodes
     of a config filled from `ds` (`split` defaults to the run's own)."""
-    m = cfg.latent_config()
+    m, opts = cfg.latent_config(), cfg.options
     train_eps, val_eps = split if split is not None else run_split(cfg, len(ds))
-    train = frame_windows(ds, train_eps, m, m.window, cfg.options.stride)
-    return train, (frame_windows(ds, val_eps, m, m.window, cfg.options.stride) if val_eps else None)
+    train = frame_windows(ds, train_eps, m, m.window, opts.stride, opts.future)
+    return train, (frame_windows(ds, val_eps, m, m.window, opts.stride, opts.future) if val_eps else None)
 
 
 # ----------------------------------------------------------------------------- policy

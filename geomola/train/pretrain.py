@@ -19,7 +19,7 @@ from geomola.data.dataset import Dataset as ConvertedDataset
 from geomola.data.dataset import open_dataset
 from geomola.data.wds_meta import ExportedDataset, open_export
 from geomola.data.wds_shards import is_webdataset_path
-from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
+from geomola.data.windows import FrameWindowDataset, collate_windows
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M
@@ -223,9 +223,7 @@ class CachedLatentWindows(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         item = self.windows[index]
         ep = int(item["episode"])
-        past, future, _, _ = window_frames(
-            int(item["frame"]), self.windows.ds.episodes[ep].length, self.windows.window, self.windows.stride
-        )
+        past, future, _, _ = self.windows.frame_indices(ep, int(item["frame"]))
         base = self.starts[ep]
         for branch, arr in self.cache.items():
             item[f"latent_{branch}_past"] = torch.from_numpy(np.asarray(arr[base + past], np.float32))
@@ -391,8 +389,8 @@ def _beside_copy_last(r: dict, key: str) -> str:
 def log_future(report: dict, num_codes: int, log: Callable[[str], None]) -> None:
     """Per split: future pointmaps over all and over moving pixels beside copying the last frame
     (raw and through the pointmap VAE), RGB beside copy-last; then the codebook."""
-    for split in ("train", "val"):
-        r = report.get(split)
+    for split in [k for k in report if k != "codebook"]:
+        r = report[split]
         if r and "pm_l1_mm" in r:
             log(
                 f"future pointmaps ({split}): L1 {_beside_copy_last(r, 'pm_l1_mm')}; "
@@ -415,11 +413,14 @@ def evaluate_pretrain(
     log: Callable[[str], None] = print,
     moving_threshold_m: float | None = None,
     write: bool = True,
+    data: str | Path | None = None,
 ) -> dict:
     """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again.
 
     moving_threshold_m overrides the run's `options.moving_threshold_m`; with write=False nothing is
-    written into the run (no eval.json, no pictures), only logged and returned.
+    written into the run (no eval.json, no pictures), only logged and returned. `data` (`--eval RUN
+    --data OTHER`): evaluate on every episode of another converted dataset instead (split "other"),
+    with the run's windows and normalisation box; nothing is written.
     """
     if moving_threshold_m is not None and not moving_threshold_m > 0:
         raise ConfigError(f"the moving-pixel threshold must be > 0 metres, got {moving_threshold_m}")
@@ -428,16 +429,18 @@ def evaluate_pretrain(
     if not isinstance(cfg, PretrainConfig):
         raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
     model = load_latent_model(run)
-    ds = open_dataset(resolve_saved_path(cfg.data.path, run))
+    ds = open_dataset(resolve_saved_path(cfg.data.path, run) if data is None else data)
     train_eps, val_eps = run_split(cfg, len(ds))
+    splits = (("train", train_eps), ("val", val_eps)) if data is None else (("other", list(range(len(ds)))),)
+    write = write and data is None
     m, opts = cfg.latent_config(), cfg.options
     threshold = opts.moving_threshold_m if moving_threshold_m is None else moving_threshold_m
     report = {}
-    for split, eps in (("train", train_eps), ("val", val_eps)):
+    for split, eps in splits:
         if eps:
             report[split] = future_metrics(
                 model,
-                frame_windows(ds, eps, m, m.window, opts.stride),
+                frame_windows(ds, eps, m, m.window, opts.stride, opts.future),
                 opts.eval_windows,
                 opts.eval_batch,
                 opts.eval_steps,
@@ -450,7 +453,7 @@ def evaluate_pretrain(
     if write:
         future_figures.write_future_figures(
             model,
-            frame_windows(ds, val_eps or train_eps, m, m.window, opts.stride),
+            frame_windows(ds, val_eps or train_eps, m, m.window, opts.stride, opts.future),
             run / LATENT_DIR / future_figures.FUTURES_DIR,
             steps=opts.eval_steps,
             split="val" if val_eps else "train",

@@ -15,6 +15,9 @@ from geomola.data.windows import (
     FrameWindowDataset,
     collate_windows,
     denormalize_points,
+    encoder_rgb,
+    keypose_future,
+    next_keypose,
     normalize_points,
     window_frames,
 )
@@ -40,6 +43,51 @@ def test_window_frames_known_answer():
     past, future, rp, rf = window_frames(8, 10, 3, stride=2)
     assert past.tolist() == [4, 6, 8] and future.tolist() == [9, 9, 9]
     assert rf.tolist() == [False, False, False] and rp.all()
+
+
+def test_keypose_future_known_answers():
+    keys = [3, 9, 15]  # 15 lies outside a 12-frame episode and is ignored
+    assert [next_keypose(t, 12, keys) for t in (0, 2, 3, 8, 9, 10, 11)] == [3, 3, 9, 9, 11, 11, 11]
+    cases = {  # t: (future, real) with w = 3 in a 12-frame episode
+        0: ([1, 2, 3], [True] * 3),  # gap 3: one frame apart, ending on the keypose
+        3: ([5, 7, 9], [True] * 3),  # at a keypose: spread up to the next one
+        4: ([6, 8, 9], [True] * 3),  # gap 5: ceil(5/3, 10/3, 15/3) = 2, 4, 5
+        8: ([9, 9, 9], [True] * 3),  # gap 1 < w: the keypose repeated, a real frame
+        9: ([10, 11, 11], [True] * 3),  # at the last keypose: up to the episode's last frame
+        11: ([11, 11, 11], [False] * 3),  # the last frame has no future
+    }
+    for t, (future, real) in cases.items():
+        got, mask = keypose_future(t, 12, 3, keys)
+        assert got.tolist() == future and mask.tolist() == real, t
+    assert keypose_future(0, 12, 3, [])[0].tolist() == [4, 8, 11]  # no keyposes: spread to the last frame
+    assert keypose_future(2, 12, 1, keys)[0].tolist() == [3]
+
+
+def test_window_frames_keypose_future_keeps_the_strided_past():
+    past, future, rp, rf = window_frames(3, 12, 3, stride=2, future="keypose", keyposes=[3, 9])
+    assert past.tolist() == [0, 1, 3] and rp.tolist() == [False, True, True]
+    assert future.tolist() == [5, 7, 9] and rf.all()
+    same = window_frames(3, 12, 3, stride=2, future="stride", keyposes=[3, 9])
+    assert same[1].tolist() == [5, 7, 9] and window_frames(3, 12, 3, stride=2)[1].tolist() == [5, 7, 9]
+    assert window_frames(5, 12, 2, stride=1, future="keypose", keyposes=[9])[1].tolist() == [7, 9]
+    with pytest.raises(ConfigError, match="future"):
+        window_frames(3, 12, 3, future="keyframe")
+
+
+def test_dataset_serves_the_keypose_frames(ds):
+    assert list(ds.episodes[1].keyposes) == [3, 8, 9]  # the fixture's keyposes at length 10
+    wd = FrameWindowDataset(ds, [1], window=3, cameras="front", stride=2, future="keypose")
+    states = np.asarray(ds.episode(1)["ee_state"], np.float32)
+    rgb = encoder_rgb(np.stack([ds.episode(1).rgb("front", f) for f in range(10)]), (16, 20))
+    for t, past, future, real in ((4, [0, 2, 4], [6, 7, 8], [True] * 3), (9, [5, 7, 9], [9, 9, 9], [False] * 3)):
+        item = wd[t]
+        assert item["frame"] == t and item["pad_future"].tolist() == real
+        np.testing.assert_array_equal(item["ee_state_past"].numpy(), states[past])
+        np.testing.assert_array_equal(item["ee_state_future"].numpy(), states[future])
+        np.testing.assert_allclose(item["rgb_future"].numpy(), rgb[future])
+    assert wd.frame_indices(1, 8)[1].tolist() == [9, 9, 9]
+    with pytest.raises(ConfigError, match="future"):
+        FrameWindowDataset(ds, [1], window=3, cameras="front", future="next")
 
 
 def test_points_normalise_and_back():

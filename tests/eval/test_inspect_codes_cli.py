@@ -47,6 +47,16 @@ def test_window1_encoding_equals_the_models_own_window_batch(dataset, run):
     batch["instruction"] = [ds.episodes[1].instructions[0]] * len(windows)
     np.testing.assert_array_equal(codes, run.model.encode_codes(batch).numpy())
     assert codes.shape == (10, 4) and codes.min() >= 0 and codes.max() < 8
+    # the encoder reads the current frame only: a run's stride and future window do not change the
+    # codes, so the policy's window-1 codes are those of the pretraining windows whatever their frames
+    for stride, future in ((3, "stride"), (2, "keypose")):
+        other = FrameWindowDataset(
+            ds, [1], window=run.window, cameras=["front"], image_size=(16, 16), stride=stride, future=future
+        )
+        batch = collate_windows([other[i] for i in range(len(other))])
+        assert not torch.equal(batch["rgb_past"][:, 0], windows[0]["rgb_past"][0].expand_as(batch["rgb_past"][:, 0]))
+        batch["instruction"] = [ds.episodes[1].instructions[0]] * len(other)
+        np.testing.assert_array_equal(codes, run.model.encode_codes(batch).numpy())
 
 
 def test_assignments_are_cached_and_read_back(dataset, run):
@@ -61,6 +71,30 @@ def test_assignments_are_cached_and_read_back(dataset, run):
     assert encoded3 == 10
     other = rl.LoadedRun(run.path, step=8, model=run.model)
     assert rc.cache_path(other, ds) != path  # another checkpoint step, another file
+
+
+def test_future_ends_known_answers():
+    keys = [3, 8, 9]  # the synthetic fixture's keyposes at length 10
+    ends, real = ic.future_ends(10, keys, 2, 1, "keypose")
+    assert ends.tolist() == [3, 3, 3, 8, 8, 8, 8, 8, 9, 9] and real.tolist() == [True] * 9 + [False]
+    ends, real = ic.future_ends(10, keys, 2, 3, "stride")
+    assert ends.tolist() == [6, 7, 8, 9, 9, 9, 9, 9, 9, 9] and real.tolist() == [True] * 4 + [False] * 6
+
+
+def test_keypose_run_reports_motion_to_the_next_keypose(dataset, run, tmp_path):
+    ds = open_dataset(dataset)
+    motion, horizon = ic.frame_motions(ds, [0, 1], run.window, 1, "keypose")
+    assert horizon == 2  # spans 3, 2, 1, 5, 4, 3, 2, 1, 1 frames: mean 2.4
+    pose = np.asarray(ds.episode(1)["ee_pose"], np.float64)
+    ends = [3, 3, 3, 8, 8, 8, 8, 8, 9, 9]
+    np.testing.assert_allclose(motion.translation[10:], pose[ends, :, :3] - pose[:, :, :3])
+    assert motion.complete.sum() == 18
+    keyed = rl.LoadedRun(run.path, step=7, model=run.model, future="keypose")
+    res = ic.inspect_codes(dataset, keyed, "all", json_path=tmp_path / "k.json", show_progress=False)
+    doc = json.loads((tmp_path / "k.json").read_text())
+    jsonschema.validate(doc, load_schema("inspect_report.schema.json"))
+    assert doc["motion"]["future"] == "keypose" and doc["motion"]["frames"] == 4 * 9
+    assert res.report.motion.horizon == 2
 
 
 def test_val_split_is_the_pretraining_split():
@@ -132,7 +166,8 @@ def test_inspect_report_validates_and_plots_are_pngs(dataset, run, tmp_path):
         _check_png(Path(p))
     # the report's code-to-motion rows agree with the episodes' own end-effector motion
     ds = open_dataset(dataset)
-    motion = ic.frame_motions(ds, range(4), run.window)
+    motion, horizon = ic.frame_motions(ds, range(4), run.window)
+    assert horizon == run.window and doc["motion"]["horizon"] == horizon and doc["motion"]["future"] == "stride"
     row = res.motion_positions[0].codes[0]
     mask = (res.codes[:, 0] == row.codes[0]) & motion.complete  # frames whose horizon stays in the episode
     assert doc["motion"]["frames"] == 4 * (10 - run.window) and row.count == mask.sum()

@@ -72,6 +72,31 @@ def test_presets_and_overrides():
         load_config("pretrain/tiny", None, {"model.branches": ["depth"]})
 
 
+def test_window_options_are_settings():
+    cfg = load_config("pretrain/aloha", None, {"options.stride": 5, "options.future": "keypose"})
+    assert (cfg.options.stride, cfg.options.future) == (5, "keypose")
+    assert load_config("pretrain/aloha").options.future == "stride"
+    with pytest.raises(ConfigError, match="future"):
+        load_config("pretrain/tiny", None, {"options.future": "keyframe"})
+    with pytest.raises(ConfigError, match="stride"):
+        load_config("pretrain/tiny", None, {"options.stride": 0})
+
+
+def test_cached_latents_follow_the_window_frames(ds):
+    """CachedLatentWindows picks the cached latents of the frames the window dataset serves (keypose futures too)."""
+    cfg = fill_from_dataset(load_config("pretrain/tiny"), ds)
+    m = cfg.latent_config()
+    starts = {e: 8 * e for e in range(3)}
+    cache = {"pointmap": np.arange(24, dtype=np.float32).reshape(24, 1, 1, 1, 1)}  # latent = global frame index
+    windows = frame_windows(ds, [1, 2], m, 2, stride=3, future="keypose")
+    assert list(ds.episodes[2].keyposes) == [3, 6, 7]  # the fixture's keyposes at length 8
+    item = CachedLatentWindows(windows, cache, starts)[8 + 3]  # episode 2, t = 3
+    past, future, _, real = windows.frame_indices(2, 3)
+    assert past.tolist() == [0, 3] and future.tolist() == [5, 6] and real.all()
+    assert item["latent_pointmap_past"].flatten().tolist() == [16 + f for f in past]
+    assert item["latent_pointmap_future"].flatten().tolist() == [16 + f for f in future]
+
+
 def test_model_fields_come_from_the_dataset(ds):
     cfg = fill_from_dataset(load_config("pretrain/tiny"), ds)
     m = cfg.latent_config()

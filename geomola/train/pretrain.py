@@ -430,8 +430,12 @@ def evaluate_pretrain(
         raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
     model = load_latent_model(run)
     ds = open_dataset(resolve_saved_path(cfg.data.path, run) if data is None else data)
-    train_eps, val_eps = run_split(cfg, len(ds))
-    splits = (("train", train_eps), ("val", val_eps)) if data is None else (("other", list(range(len(ds)))),)
+    if data is None:
+        train_eps, val_eps = run_split(cfg, len(ds))
+        splits = (("train", train_eps), ("val", val_eps))
+    else:
+        train_eps, val_eps = list(range(len(ds))), []
+        splits = (("other", train_eps),)
     write = write and data is None
     m, opts = cfg.latent_config(), cfg.options
     threshold = opts.moving_threshold_m if moving_threshold_m is None else moving_threshold_m

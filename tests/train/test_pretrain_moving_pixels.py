@@ -89,3 +89,19 @@ def test_cli_eval_takes_the_threshold(run):
     assert "moving pixels" in res.output
     ev = json.loads((run / LATENT_DIR / "eval.json").read_text())
     assert ev["train"]["moving_threshold_m"] == ev["val"]["moving_threshold_m"] == 0.02
+
+
+def test_eval_on_other_demos_writes_nothing(run, tmp_path):
+    """`--eval RUN --data OTHER`: every episode of another dataset, one "other" split, the run folder untouched."""
+    other = write_synthetic_dataset(tmp_path / "other", n_episodes=2, length=8, size=(32, 32), seed=5)
+    before = (run / LATENT_DIR / "eval.json").read_text()
+    lines: list[str] = []
+    report = evaluate_pretrain(run, log=lines.append, data=other)
+    assert set(report) == {"other", "codebook"}
+    r = report["other"]
+    assert r["copy_last_pm_l1_static_mm"] == pytest.approx(0.0, abs=0.05) and r["copy_last_pm_l1_moving_mm"] > 5.0
+    assert (run / LATENT_DIR / "eval.json").read_text() == before
+    assert any(line.startswith("future pointmaps (other)") for line in lines), lines
+    wrist = write_synthetic_dataset(tmp_path / "wrist", n_episodes=1, length=8, cameras=("wrist",), seed=5)
+    with pytest.raises(ConfigError, match="no camera"):
+        evaluate_pretrain(run, log=lines.append, data=wrist)

@@ -49,6 +49,12 @@ def denormalize_points(x: np.ndarray | torch.Tensor, lo: Sequence[float], hi: Se
 FUTURES = ("stride", "keypose")
 
 
+def check_future(future: str) -> None:
+    """ConfigError unless `future` names a way to pick the future frames (`FUTURES`)."""
+    if future not in FUTURES:
+        raise ConfigError(f"future must be one of {FUTURES}, got {future!r}")
+
+
 def next_keypose(t: int, length: int, keyposes: Sequence[int]) -> int:
     """The first keypose after frame t, or the episode's last frame when t is at or after the last keypose."""
     later = [int(k) for k in keyposes if t < int(k) < length]
@@ -81,8 +87,7 @@ def window_frames(
     past = t-(w-1)s, ..., t-s, t (s = stride); future="stride": t+s, ..., t+ws; future="keypose":
     w frames spread over (t, next keypose] (`keypose_future`). Masks are False where clamped.
     """
-    if future not in FUTURES:
-        raise ConfigError(f"future must be one of {FUTURES}, got {future!r}")
+    check_future(future)
     past = t + stride * np.arange(-(window - 1), 1)
     real_past = past >= 0
     if future == "keypose":
@@ -149,8 +154,7 @@ class FrameWindowDataset(TorchDataset):
     ):
         if window < 1 or stride < 1:
             raise ConfigError(f"window ({window}) and stride ({stride}) must be >= 1")
-        if future not in FUTURES:
-            raise ConfigError(f"future must be one of {FUTURES}, got {future!r}")
+        check_future(future)
         self.ds, self.window, self.stride, self.future = ds, int(window), int(stride), future
         self.with_rgb, self.with_pointmap = rgb, pointmap
         self.episodes = list(range(len(ds))) if episodes is None else [int(e) for e in episodes]

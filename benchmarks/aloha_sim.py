@@ -12,7 +12,8 @@
 4. train the `tiny` policy (at `--policy-image-size`, batch `--policy-batch`, keeping `--fps-ratio`
    of the scene tokens, with the 3D rotary frequencies times `--rotary-scale`, on keyframes plus
    every `--dense-stride`-th frame between them) twice, with motion
-   latents and without (`--no-latents`), each for
+   latents (condition `latents`, the default with a pretraining run: the codes instead of the
+   instruction) and without (`--no-latents`: condition `language`), each for
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a throw-away probe
    run measures the step rate, and one run gets the steps that fit (set-up time counts), or exactly
    `--policy-steps`;

@@ -9,6 +9,7 @@ import typer
 
 from geomola.cli.console import console
 from geomola.cli.options import PresetName, Threads, apply_threads, parse_list
+from geomola.cli.usage import usage_mistake
 
 
 def train_policy(
@@ -21,6 +22,12 @@ def train_policy(
     latents: Path = typer.Option(None, "--latents", help="pretraining run folder (frozen encoder + codebook)"),
     no_latents: bool = typer.Option(
         False, "--no-latents", help="condition on the instruction only (3D Diffuser Actor baseline)"
+    ),
+    condition: Optional[Literal["latents", "language", "both"]] = typer.Option(
+        None,
+        "--condition",
+        help="what the policy attends to: latents (the motion latents, the paper's; default with --latents), "
+        "language (the instruction; default with --no-latents) or both",
     ),
     preset: PresetName = typer.Option("tiny", "--preset", help="tiny, rlbench, calvin or aloha"),
     backbone: Optional[Literal["cnn", "clip-rn50"]] = typer.Option(
@@ -46,12 +53,15 @@ def train_policy(
     """Train the 3D diffusion policy. Example: geomola train-policy --data out/open_drawer --latents runs/pt --out runs/policy"""
     from geomola.cli.run_lock import run_folder_lock
     from geomola.runs.config import command_config, parse_override
+    from geomola.runs.layout import POLICY_LATENT_DIR
     from geomola.train.distributed import cleanup
     from geomola.train.policy import run_train_policy
 
+    check_condition(condition, no_latents, latents)
     values = dict(parse_override(o) for o in overrides)
     flags = {
         "model.no_latents": True if no_latents else None,
+        "model.condition": condition,
         "model.backbone": backbone,
         "model.backbone_weights": None if backbone_weights is None else str(backbone_weights.resolve()),
         "model.cameras": parse_list(cameras) or None,
@@ -62,6 +72,11 @@ def train_policy(
     if steps is not None:
         values["train.epochs"] = None
     cfg = command_config("policy", preset, config, values, out, resume)
+    model = cfg.model.with_default_condition()
+    own_copy = resume and (out / POLICY_LATENT_DIR).is_dir()  # a resumed run's copy of its pretraining run
+    if model.reads_latents and latents is None and not cfg.options.latents and not own_copy:
+        hint = "" if condition else "; or pass --no-latents"
+        usage_mistake(f"--condition {model.conditioning} needs --latents RUN (a pretraining run){hint}")
     apply_threads(threads)
     with run_folder_lock(out):
         result = run_train_policy(cfg, data, out, latents=latents, resume=resume, log=console.print)
@@ -71,6 +86,15 @@ def train_policy(
         f"policy trained to step {result['step']} -> {out}"
         + (f"; validation loss {val['loss']:.4f}" if "loss" in val else "")
     )
+
+
+def check_condition(condition: str | None, no_latents: bool, latents: Path | None) -> None:
+    """Refuse --condition against --no-latents / --latents (a usage mistake, exit 2)."""
+    if no_latents and condition in ("latents", "both"):
+        usage_mistake(f"--no-latents contradicts --condition {condition} (which reads motion latents)")
+    if latents is not None and (no_latents or condition == "language"):
+        flag = "--no-latents" if no_latents else "--condition language"
+        usage_mistake(f"--latents RUN is unused with {flag}: drop one of them")
 
 
 def register(app: typer.Typer) -> None:

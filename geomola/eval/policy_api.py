@@ -172,9 +172,11 @@ class Policy:
             history_valid=torch.from_numpy(valid)[None],
             instruction=[instruction],
         )
-        if m.lang_dim:
+        if m.sentence_dim:
             if observation.get("lang_embedding") is None:
-                raise InputError(None, f"this policy reads a {m.lang_dim}-d sentence embedding: give 'lang_embedding'")
+                raise InputError(
+                    None, f"this policy reads a {m.sentence_dim}-d sentence embedding: give 'lang_embedding'"
+                )
             batch["lang_embedding"] = torch.as_tensor(np.asarray(observation["lang_embedding"], np.float32))[None]
         if self.latent_run is not None:
             batch["latent_codes"] = self.encode_codes(observation, instruction)

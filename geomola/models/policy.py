@@ -4,13 +4,16 @@ Tokens: the noisy trajectory (normalised position + 6D rotation per horizon step
 proprioception (current end-effector pose and gripper, and the previous keyposes), and scene
 tokens (backbone features lifted to 3D with the pointmap, subsampled by farthest point
 sampling). All of them attend to each other with the 3D rotary relative encoding, then
-cross-attend to the motion-latent code embeddings and the instruction; the diffusion step enters
+cross-attend to a memory of a null token and the conditions `PolicyConfig.condition` names: the
+motion-latent code embeddings ("latents", the paper's), the instruction ("language") or both; the
+diffusion step enters
 by adaptive layer norm (with the proprioception, as in 3D Diffuser Actor). The position and
 rotation heads give the noise epsilon (directly, or via the clean sample with `head_output=
 "sample"`, the default: see PolicyConfig) and a gripper logit (positive = open, the dataset's 1);
 the loss is lambda_p L1_p + lambda_r L1_r + lambda_g BCE, the L1 terms on the noise or, with
-`loss_target="sample"` (the tiny preset), on the clean sample itself. `no_latents=True` is the
-instruction-only baseline (3D Diffuser Actor) with no latent parameters.
+`loss_target="sample"` (the tiny preset), on the clean sample itself. Condition "language" (or
+`no_latents=True`) is the instruction-only baseline (3D Diffuser Actor) with no latent parameters;
+"latents" has no instruction parameters and reads no instruction or sentence embedding.
 """
 
 from __future__ import annotations
@@ -100,11 +103,12 @@ class Policy3D(nn.Module):
         self.arm_embed = nn.Embedding(cfg.n_arms, d)
         self.proprio_in = mlp(10, d, d)
         self.proprio_slot = nn.Embedding(1 + cfg.history, d)
-        self.word_embed = nn.Embedding(cfg.vocab_buckets, d, padding_idx=0)
-        self.word_pos = nn.Embedding(cfg.max_instruction_tokens, d)
+        if cfg.reads_language:  # registered in this order since before `condition`: resumed optimisers match
+            self.word_embed = nn.Embedding(cfg.vocab_buckets, d, padding_idx=0)
+            self.word_pos = nn.Embedding(cfg.max_instruction_tokens, d)
         self.null_cond = nn.Parameter(torch.zeros(1, 1, d))
-        self.lang_proj = nn.Linear(cfg.lang_dim, d) if cfg.lang_dim > 0 else None
-        if not cfg.no_latents:
+        self.lang_proj = nn.Linear(cfg.sentence_dim, d) if cfg.sentence_dim > 0 else None
+        if cfg.reads_latents:
             self.latent_proj = nn.Linear(cfg.latent_dim, d)
             self.latent_slot = nn.Embedding(cfg.n_latents, d)
             # frozen copy of the pretraining run's codebook: codes -> embeddings (saved with the policy)
@@ -130,8 +134,8 @@ class Policy3D(nn.Module):
 
     def set_codebook(self, codebook: torch.Tensor) -> None:
         """Copy the frozen motion-latent codebook (K, code_dim) used to embed batch['latent_codes']."""
-        if self.config.no_latents:
-            raise ConfigError("a no_latents policy has no codebook")
+        if not self.config.reads_latents:
+            raise ConfigError(f"a policy conditioned on {self.config.conditioning!r} has no codebook")
         if tuple(codebook.shape) != tuple(self.latent_codebook.shape):
             raise ConfigError(
                 f"codebook of shape {tuple(codebook.shape)}, policy expects "
@@ -214,25 +218,17 @@ class Policy3D(nn.Module):
         return tok.flatten(1, 2), pos.flatten(1, 2), valid.flatten(1, 2), summary
 
     def condition_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cross-attention memory: a null token, the motion-latent embeddings and the instruction."""
+        """Cross-attention memory (B, 1 + ..., D) and its validity: a null token, then per `conditioning`
+        the instruction's word tokens (and the sentence embedding's token) and the code embeddings."""
         dev = self._device()
         b = batch["ee_state"].shape[0]
-        texts = batch.get("instruction") or [""] * b
-        if isinstance(texts, str):
-            texts = [texts]
-        ids, ids_valid = hash_tokens(list(texts), self.config.max_instruction_tokens, self.config.vocab_buckets)
-        ids, ids_valid = ids.to(dev), ids_valid.to(dev)
-        parts = [self.null_cond.expand(b, 1, -1), self.word_embed(ids) + self.word_pos.weight[None, : ids.shape[1]]]
-        valids = [torch.ones(b, 1, dtype=torch.bool, device=dev), ids_valid]
-        if self.lang_proj is not None:
-            emb = batch.get("lang_embedding")
-            if emb is None:
-                raise InputError(
-                    None, f"policy built with lang_dim={self.config.lang_dim} needs batch['lang_embedding']"
-                )
-            parts.append(self.lang_proj(emb.float().to(dev))[:, None])
-            valids.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
-        if not self.config.no_latents:
+        parts = [self.null_cond.expand(b, 1, -1)]
+        valids = [torch.ones(b, 1, dtype=torch.bool, device=dev)]
+        if self.config.reads_language:
+            tokens, valid = self.language_tokens(batch, b)
+            parts += tokens
+            valids += valid
+        if self.config.reads_latents:
             lat = self.latent_embeddings(batch)
             if lat.shape[1:] != (self.config.n_latents, self.config.latent_dim):
                 raise InputError(
@@ -243,6 +239,27 @@ class Policy3D(nn.Module):
             parts.append(self.latent_proj(lat.float().to(dev)) + self.latent_slot.weight[None])
             valids.append(torch.ones(b, lat.shape[1], dtype=torch.bool, device=dev))
         return torch.cat(parts, dim=1), torch.cat(valids, dim=1)
+
+    def language_tokens(self, batch: dict[str, Any], b: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The instruction's word tokens (B, max_instruction_tokens, D), and the sentence embedding's
+        token (B, 1, D) when the policy reads one, with their validity masks."""
+        dev = self._device()
+        texts = batch.get("instruction") or [""] * b
+        if isinstance(texts, str):
+            texts = [texts]
+        ids, ids_valid = hash_tokens(list(texts), self.config.max_instruction_tokens, self.config.vocab_buckets)
+        ids, ids_valid = ids.to(dev), ids_valid.to(dev)
+        parts = [self.word_embed(ids) + self.word_pos.weight[None, : ids.shape[1]]]
+        valids = [ids_valid]
+        if self.lang_proj is not None:
+            emb = batch.get("lang_embedding")
+            if emb is None:
+                raise InputError(
+                    None, f"policy built with lang_dim={self.config.lang_dim} needs batch['lang_embedding']"
+                )
+            parts.append(self.lang_proj(emb.float().to(dev))[:, None])
+            valids.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
+        return parts, valids
 
     def encode_context(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         """Everything that does not change across denoising steps, computed once per batch."""

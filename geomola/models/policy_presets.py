@@ -14,6 +14,8 @@ from typing import Any
 
 from geomola.errors import ConfigError
 
+CONDITIONS = ("latents", "language", "both")
+
 
 @dataclass
 class PolicyConfig:
@@ -44,7 +46,14 @@ class PolicyConfig:
     rotary_scale: float = 1.0
     # add an MLP embedding of each scene token's normalised 3D position to its features
     scene_position_embedding: bool = False
-    # conditioning
+    # conditioning: what the cross-attention memory holds besides a null token. "latents": the motion-latent
+    # code embeddings only, as the paper (Sec. 3.3: motion latents *instead of* the raw instruction);
+    # "language": the instruction only (3D Diffuser Actor; no latent parameters); "both": codes and
+    # instruction. None (unset): the conditioning of runs saved before the choice existed, "both", or
+    # "language" with no_latents; `geomola train-policy` sets it ("latents" with a pretraining run).
+    condition: str | None = None
+    # the older switch, kept in step with `condition`: True means "language" (set either one; after
+    # construction no_latents is True exactly when the resolved conditioning is "language")
     no_latents: bool = False
     n_latents: int = 4  # n_s code positions per observation
     latent_dim: int = 32  # code dimension
@@ -103,10 +112,48 @@ class PolicyConfig:
             raise ConfigError("loss_target 'sample' needs head_output 'sample' (the heads must give the clean sample)")
         if not 0.0 < self.fps_ratio <= 1.0:
             raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
+        if self.condition not in (None, *CONDITIONS):
+            raise ConfigError(f"policy condition must be one of {CONDITIONS}, got {self.condition!r}")
+        if self.no_latents and self.condition in ("latents", "both"):
+            raise ConfigError(
+                f"no_latents contradicts condition {self.condition!r} (which reads motion latents); "
+                "set condition 'language' or drop no_latents"
+            )
+        self.no_latents = not self.reads_latents
         if self.image_size % self.feature_stride:
             raise ConfigError(
                 f"image_size {self.image_size} must be a multiple of feature_stride {self.feature_stride}"
             )
+
+    @property
+    def conditioning(self) -> str:
+        """The resolved conditioning: `condition`, or for configs without one, "language" with
+        no_latents and "both" without (what the policy attended to before the choice existed)."""
+        if self.condition is not None:
+            return self.condition
+        return "language" if self.no_latents else "both"
+
+    @property
+    def reads_latents(self) -> bool:
+        """Whether the policy takes motion-latent codes (conditioning "latents" or "both")."""
+        return self.conditioning in ("latents", "both")
+
+    @property
+    def reads_language(self) -> bool:
+        """Whether the policy takes the instruction (conditioning "language" or "both")."""
+        return self.conditioning in ("language", "both")
+
+    @property
+    def sentence_dim(self) -> int:
+        """Size of the sentence embedding the policy reads as one token (0: none, also with "latents")."""
+        return self.lang_dim if self.reads_language else 0
+
+    def with_default_condition(self) -> PolicyConfig:
+        """This config with `condition` chosen when unset, as a new run gets it: "latents" (the paper's),
+        or "language" with no_latents."""
+        if self.condition is not None:
+            return self
+        return self.replace(condition="language" if self.no_latents else "latents")
 
     def betas(self) -> tuple[float, float]:
         """(beta_start, beta_end) of the linear schedules, derived from the step count when unset."""

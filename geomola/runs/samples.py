@@ -151,7 +151,7 @@ def fill_policy_from_dataset(
         n_arms=int(ds.manifest.n_arms),
         workspace_lo=[float(v) for v in b.lo],
         workspace_hi=[float(v) for v in b.hi],
-        lang_dim=int(np.asarray(lang).shape[-1]) if (lang is not None and cfg.model.lang_dim) else 0,
+        lang_dim=int(np.asarray(lang).shape[-1]) if (lang is not None and cfg.model.sentence_dim) else 0,
     )
     if run is not None:
         codebook = run.model.nsvq.codebook

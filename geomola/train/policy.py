@@ -21,6 +21,7 @@ from geomola.data.wds_shards import is_webdataset_path
 from geomola.errors import ConfigError
 from geomola.models.policy import Policy3D
 from geomola.runs.checkpoint import seed_everything
+from geomola.runs.config import CONFIG_NAME
 from geomola.runs.latent_run import copy_latent_run, load_run, policy_latent_run
 from geomola.runs.layout import POLICY_LATENT_DIR, stored_path
 from geomola.runs.policy_config import PolicyRunConfig
@@ -49,19 +50,25 @@ def run_train_policy(
 ) -> dict[str, Any]:
     """Train the policy on the dataset at data_path into the run folder out; returns the last metrics.
 
-    The pretraining run is `latents`, else the run folder's own copy (out/latent_run/, on resume),
+    A fresh run without `model.condition` gets the default (`PolicyConfig.with_default_condition`:
+    "latents", or "language" with no_latents); a resumed one keeps what its config.yaml says. The
+    pretraining run is `latents`, else the run folder's own copy (out/latent_run/, on resume),
     else `options.latents`; what rebuilds it is copied into out/latent_run/.
     """
     out = Path(out)
+    if not (resume and (out / CONFIG_NAME).is_file()):  # a resumed run saved before `condition` keeps "both"
+        cfg = cfg.model_copy(update={"model": cfg.model.with_default_condition()})
     dist.init_distributed(cfg.train.device)
     wds = is_webdataset_path(str(data_path))  # webdataset shards of `geomola export webdataset --for policy`
     ds = open_export(str(data_path)) if wds else open_dataset(data_path)
     source = None
-    if cfg.model.no_latents:
+    if not cfg.model.reads_latents:
         latents = None
     elif latents is None:
         if cfg.options.latents is None and not (out / POLICY_LATENT_DIR).is_dir():
-            raise ConfigError("the latent-conditioned policy needs --latents RUN (or pass --no-latents)")
+            raise ConfigError(
+                f"the policy conditioned on {cfg.model.conditioning!r} needs --latents RUN (or pass --no-latents)"
+            )
         source = policy_latent_run(out, cfg.options.latents)
     else:
         source = Path(latents)
@@ -86,8 +93,8 @@ def run_train_policy(
         del run
     log(
         f"policy: {len(train_set)} training samples from {len(train_eps)} episodes, "
-        f"{0 if val_set is None else len(val_set)} validation samples; "
-        f"{'no latents' if cfg.model.no_latents else 'latents from ' + str(cfg.options.latents)}"
+        f"{0 if val_set is None else len(val_set)} validation samples; conditioned on {cfg.model.conditioning}"
+        + (f" (latents from {cfg.options.latents})" if cfg.model.reads_latents else "")
     )
 
     def loss_fn(batch: dict, step: int):

@@ -80,6 +80,18 @@ BAD_THREADS = {
     "view": ["view", "d", "--threads", "0"],
 }
 
+# Options that parse one by one but contradict each other (or lack what they need): (arguments, words of the error)
+POLICY = ["train-policy", "--data", "d", "--out", "r"]
+CONTRADICTIONS = {
+    "no-latents vs condition latents": ([*POLICY, "--no-latents", "--condition", "latents"], "contradicts"),
+    "no-latents vs condition both": ([*POLICY, "--no-latents", "--condition", "both"], "contradicts"),
+    "condition both without a run": ([*POLICY, "--condition", "both"], "--condition both needs --latents"),
+    "condition latents without a run": ([*POLICY, "--condition", "latents"], "--condition latents needs --latents"),
+    "default latents without a run": (POLICY, "--condition latents needs --latents"),
+    "condition language with a run": ([*POLICY, "--condition", "language", "--latents", "l"], "unused"),
+    "no-latents with a run": ([*POLICY, "--no-latents", "--latents", "l"], "unused"),
+}
+
 
 def run(entry: list[str], args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
     """Run the CLI in TMP_PATH (so a mistake that slipped through writes nothing elsewhere)."""
@@ -134,6 +146,14 @@ def test_missing_required_parameter(name, tmp_path):
     result = run(ENTRY_POINTS[0], args, tmp_path)
     assert_usage_mistake(result, args)
     assert "Missing" in result.stderr
+
+
+@pytest.mark.parametrize("args, words", CONTRADICTIONS.values(), ids=list(CONTRADICTIONS))
+def test_contradicting_options(args, words, tmp_path):
+    result = run(ENTRY_POINTS[0], args, tmp_path)
+    assert_usage_mistake(result, args)
+    assert words in result.stderr
+    assert not any(tmp_path.iterdir()), "a refused command wrote nothing"
 
 
 def test_pretrain_without_data_is_a_usage_mistake(tmp_path):

@@ -235,3 +235,98 @@ def test_crop_to_workspace_keeps_only_tokens_inside_the_widened_bounds():
     model = Policy3D(tiny(crop_to_workspace=True, fps_ratio=0.75))  # 48 picks from 32 usable tokens
     _, _, valid = model.scene_tokens(batch["rgb"], pm, batch["valid"])
     assert valid.shape == (1, 48) and int(valid.sum()) == 32
+
+
+# ----------------------------------------------------------------------------- condition (issue 15)
+LANGUAGE_PARAMS = ("word_embed", "word_pos", "lang_proj")
+LATENT_PARAMS = ("latent_proj", "latent_slot")
+
+
+def _top_names(model: Policy3D) -> set[str]:
+    """First components of the parameter and buffer names (module attributes)."""
+    return {n.split(".")[0] for n, _ in [*model.named_parameters(), *model.named_buffers()]}
+
+
+@pytest.mark.parametrize(
+    "condition, language, latents",
+    [("latents", False, True), ("language", True, False), ("both", True, True)],
+)
+def test_each_condition_has_exactly_its_parameters(condition, language, latents):
+    names = _top_names(Policy3D(tiny(condition=condition, lang_dim=16)))
+    assert {"null_cond", "blocks"} <= names
+    assert all((p in names) == language for p in LANGUAGE_PARAMS), names
+    assert all((p in names) == latents for p in (*LATENT_PARAMS, "latent_codebook")), names
+
+
+@pytest.mark.parametrize(
+    "condition, expected", [("latents", 1 + 4), ("language", 1 + 24 + 1), ("both", 1 + 24 + 1 + 4)]
+)
+def test_cross_attention_memory_holds_the_tokens_of_the_condition(condition, expected):
+    """null token + n_s = 4 code tokens and/or max_instruction_tokens = 24 word tokens + 1 sentence token."""
+    model = Policy3D(tiny(condition=condition, lang_dim=16))
+    batch = make_batch(b=2)
+    batch["lang_embedding"] = torch.randn(2, 16)
+    if condition == "latents":  # it needs neither the instruction nor the sentence embedding
+        del batch["instruction"], batch["lang_embedding"]
+    if condition == "language":
+        del batch["latents"]
+    cond, valid = model.condition_tokens(batch)
+    assert cond.shape == (2, expected, 48) and valid.shape == (2, expected)
+    words = len("open the drawer".split())
+    assert int(valid[0].sum()) == expected - (24 - words if condition != "latents" else 0)
+
+
+def _heads_out(model: Policy3D, batch: dict) -> torch.Tensor:
+    """All head outputs at fixed noisy inputs and step, as one vector."""
+    g = torch.Generator().manual_seed(5)
+    pos, rot = torch.randn(2, 1, 1, 3, generator=g), torch.randn(2, 1, 1, 6, generator=g)
+    with torch.no_grad():
+        out = model.heads(model.encode_context(batch), pos, rot, torch.tensor([3, 11]))
+    return torch.cat([o.flatten() for o in out])
+
+
+@pytest.mark.parametrize(
+    "condition, reads_words, reads_codes", [("latents", False, True), ("language", True, False), ("both", True, True)]
+)
+def test_the_output_depends_on_what_the_condition_reads(condition, reads_words, reads_codes):
+    torch.manual_seed(0)
+    model = Policy3D(tiny(condition=condition, lang_dim=16)).eval()
+    for p in model.parameters():  # the zero-ish init of the conditioning paths would hide small effects
+        p.data.add_(torch.randn_like(p) * 0.05)
+    batch = make_batch(b=2)
+    batch["lang_embedding"] = torch.randn(2, 16)
+    base = _heads_out(model, batch)
+    other_words = {**batch, "instruction": ["stack the blocks", "push the button"]}
+    other_sentence = {**batch, "lang_embedding": torch.randn(2, 16)}
+    other_codes = {**batch, "latents": torch.randn(2, 4, 32)}
+    for changed, reads in ((other_words, reads_words), (other_sentence, reads_words), (other_codes, reads_codes)):
+        diff = float((_heads_out(model, changed) - base).abs().max())
+        assert (diff > 1e-4) if reads else (diff == 0.0), (condition, diff)
+
+
+def test_loss_falls_with_condition_latents_and_no_instruction():
+    torch.manual_seed(0)
+    batch = make_batch()
+    del batch["instruction"]
+    model = Policy3D(tiny(condition="latents"))
+    before = fixed_loss(model, batch)
+    train(model, batch, 60, lr=2e-3)
+    after = fixed_loss(model, batch)
+    assert after < 0.5 * before, (before, after)
+
+
+def test_condition_and_no_latents_resolve_to_one_conditioning():
+    from geomola.errors import ConfigError
+    from geomola.models.policy_presets import PolicyConfig
+
+    # configs saved before `condition` existed: both with latents, language with no_latents
+    assert PolicyConfig.from_dict({"no_latents": False}).conditioning == "both"
+    assert PolicyConfig.from_dict({"no_latents": True}).conditioning == "language"
+    # a new run's default, and no_latents kept in step with the condition
+    assert tiny().with_default_condition().conditioning == "latents"
+    assert tiny(no_latents=True).with_default_condition().condition == "language"
+    assert tiny(condition="language").no_latents is True and tiny(condition="both").no_latents is False
+    with pytest.raises(ConfigError, match="contradicts"):
+        tiny(no_latents=True, condition="latents")
+    with pytest.raises(ConfigError, match="condition must be one of"):
+        tiny(condition="words")

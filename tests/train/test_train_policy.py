@@ -142,6 +142,67 @@ def test_latent_policy_without_latents_is_a_clear_error(synthetic_dataset, tmp_p
         tp.run_train_policy(_cfg(2), synthetic_dataset, tmp_path / "p", log=lambda s: None)
 
 
+@pytest.mark.parametrize(
+    "model, with_latents, saved",
+    [({}, True, "latents"), ({"no_latents": True}, False, "language"), ({"condition": "both"}, True, "both")],
+)
+def test_a_saved_run_round_trips_its_condition(synthetic_dataset, tmp_path, latent_folder, model, with_latents, saved):
+    """The default with a pretraining run is "latents", with no_latents "language"; Policy.load rebuilds it."""
+    out = tmp_path / "policy"
+    latents = latent_folder if with_latents else None
+    tp.run_train_policy(_cfg(2, **model), synthetic_dataset, out, latents=latents, log=lambda s: None)
+    assert load_config(None, out / "config.yaml").model.condition == saved
+    policy = Policy.load(out, device="cpu")
+    assert policy.model.config.conditioning == saved
+    assert hasattr(policy.model, "word_embed") == (saved != "latents")
+    assert hasattr(policy.model, "latent_proj") == (saved != "language")
+    obs = _frame_obs(geomola.open_dataset(synthetic_dataset), 1, 2)
+    if saved == "latents":  # the policy itself reads no instruction (the frozen encoder still may)
+        assert policy.model.condition_tokens(policy_batch(policy, obs))[0].shape[1] == 1 + 4
+    assert policy.act(obs)["position"].shape == (1, 1, 3)
+
+
+def policy_batch(policy: Policy, obs: dict) -> dict:
+    """The model batch `act` builds for one observation, without an instruction."""
+    from geomola.eval.policy_api import policy_inputs
+
+    batch = policy_inputs(obs, policy.cameras, policy.model.config.image_size)
+    batch["ee_state"] = torch.as_tensor(obs["ee_state"])[None]
+    batch["latent_codes"] = policy.encode_codes(obs, obs["instruction"])
+    return batch
+
+
+@pytest.mark.parametrize(
+    "model, with_latents, legacy", [({"condition": "both"}, True, "both"), ({}, False, "language")]
+)
+def test_run_folders_saved_before_condition_load_as_they_were(
+    synthetic_dataset, tmp_path, latent_folder, model, with_latents, legacy
+):
+    """A config.yaml without model.condition (runs before issue 15): "both" with latents, "language" without."""
+    import yaml
+
+    out = tmp_path / "policy"
+    if not with_latents:
+        model = {"no_latents": True}
+    tp.run_train_policy(
+        _cfg(2, **model), synthetic_dataset, out, latents=latent_folder if with_latents else None, log=lambda s: None
+    )
+    obs = _frame_obs(geomola.open_dataset(synthetic_dataset), 1, 2)
+    want = Policy.load(out, device="cpu", seed=1).act(obs)
+    data = yaml.safe_load((out / "config.yaml").read_text())
+    del data["model"]["condition"]
+    (out / "config.yaml").write_text(yaml.safe_dump(data))
+    old = Policy.load(out, device="cpu", seed=1)  # the checkpoint loads into the same parameters
+    assert old.model.config.condition is None and old.model.config.conditioning == legacy
+    got = old.act(obs)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key])
+    # resuming it keeps the old conditioning (its checkpoint has those parameters)
+    cfg = load_config(None, out / "config.yaml").with_overrides({"train.steps": 3})
+    assert tp.run_train_policy(cfg, synthetic_dataset, out, resume=True, log=lambda s: None)["step"] == 3
+    assert load_config(None, out / "config.yaml").model.conditioning == legacy
+
+
 def test_cli_train_policy_and_evaluate(synthetic_dataset, tmp_path):
     from geomola.cli.app import app
 

@@ -13,10 +13,12 @@ from geomola.cli.usage import usage_mistake
 
 
 def pretrain(
-    data: str = typer.Option(
+    data: list[str] = typer.Option(
         None,
         "--data",
-        help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern)",
+        help="converted dataset folder, or a webdataset export (its folder, index.json path/URL, or a shard pattern); "
+        "repeat for several converted datasets (more demos, videos without actions): trained on together, "
+        "held-out episodes taken from each",
     ),
     out: Path = typer.Option(None, "--out", help="run folder to create (or resume)"),
     evaluate: Path = typer.Option(
@@ -71,7 +73,7 @@ def pretrain(
         apply_threads(threads)
         evaluate_pretrain(evaluate, log=console.print, moving_threshold_m=moving_threshold)
         return
-    if data is None or out is None:
+    if not data or out is None:
         usage_mistake("needs --data OUT and --out RUN (or --eval RUN)")
     values = dict(parse_override(o) for o in overrides)
     flags = {

@@ -96,14 +96,18 @@ def statistics_from_shards(readers: list, names: list[str]) -> Statistics:
         if name == "ee_pose":
             bounds = workspace_bounds(values)
         del values
+    scene, sampled = scene_bounds_of_shards(readers)
+    return Statistics(arrays=stats, workspace_bounds=bounds, scene_bounds=scene, scene_points_sampled=sampled)
+
+
+def scene_bounds_of_shards(readers: list) -> tuple[Bounds, int]:
+    """The scene box of the shards' scene samples together (at most MAX_SCENE_POINTS of them, strided
+    evenly) and how many points it saw: one dataset's at conversion, several datasets' for a
+    pretraining run on all of them (the same quantiles over the union of their samples)."""
     total = sum(r.array("scene_sample").shape[0] for r in readers)
     stride = max(1, -(-total // MAX_SCENE_POINTS))
-    return Statistics(
-        arrays=stats,
-        workspace_bounds=bounds,
-        scene_bounds=_bounds_by_axis(lambda axis: _shards_scene_column(readers, stride, axis)),
-        scene_points_sampled=sum(len(range(0, r.array("scene_sample").shape[0], stride)) for r in readers),
-    )
+    bounds = _bounds_by_axis(lambda axis: _shards_scene_column(readers, stride, axis))
+    return bounds, sum(len(range(0, r.array("scene_sample").shape[0], stride)) for r in readers)
 
 
 def compute_statistics(arrays: dict[str, np.ndarray], scene_points: np.ndarray) -> Statistics:

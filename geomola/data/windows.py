@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import default_collate
 
+from geomola.data.union import scene_bounds_of
 from geomola.errors import ConfigError
 
 
@@ -86,8 +87,8 @@ class FrameWindowDataset(TorchDataset):
 
     Item keys (w = window; shapes for a single camera, a list of cameras adds a camera axis after w):
       rgb_past, rgb_future            float32 (w, 3, H, W) in [-1, 1]
-      pointmap_past, pointmap_future  float32 (w, 3, H, W), XYZ normalised to [-1, 1] by
-                                      ds.statistics.scene_bounds (clipped), 0 where invalid
+      pointmap_past, pointmap_future  float32 (w, 3, H, W), XYZ normalised to [-1, 1] by `bounds`
+                                      (lo, hi; default the dataset's scene box), clipped, 0 where invalid
       valid_past, valid_future        bool (w, 1, H, W): the pixel has a valid point
       pad_past, pad_future            bool (w,): True for a real frame, False for an edge repeat
       ee_state_past, ee_state_future  float32 (w, n_arms, 8): xyz, quaternion xyzw, gripper
@@ -106,6 +107,7 @@ class FrameWindowDataset(TorchDataset):
         stride: int = 1,
         rgb: bool = True,
         pointmap: bool = True,
+        bounds: tuple[Sequence[float], Sequence[float]] | None = None,
     ):
         if window < 1 or stride < 1:
             raise ConfigError(f"window ({window}) and stride ({stride}) must be >= 1")
@@ -117,19 +119,21 @@ class FrameWindowDataset(TorchDataset):
             raise ConfigError(f"{ds.path}: episode indices {bad or '(none)'} not in 0..{len(ds) - 1}")
         self.single_camera = isinstance(cameras, str)
         self.cameras = [cameras] if isinstance(cameras, str) else list(cameras or ds.camera_names)
-        specs = {c.name: (c.height, c.width) for c in ds.manifest.cameras}
-        unknown = [c for c in self.cameras if c not in specs]
+        unknown = [c for c in self.cameras if c not in ds.camera_names]
         if unknown:
-            raise ConfigError(f"{ds.path}: no camera {unknown}; the dataset has {list(specs)}")
+            raise ConfigError(f"{ds.path}: no camera {unknown}; the dataset has {list(ds.camera_names)}")
         if image_size is None:
+            specs = {c.name: (c.height, c.width) for c in ds.manifest.cameras}
             sizes = {specs[c] for c in self.cameras}
             if len(sizes) > 1:
                 raise ConfigError(f"{ds.path}: cameras {self.cameras} differ in size {sorted(sizes)}; set image_size")
             self.size = sizes.pop()
         else:
             self.size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-        bounds = ds.statistics.scene_bounds
-        self.lo, self.hi = list(bounds.lo), list(bounds.hi)
+        if bounds is None:
+            box = scene_bounds_of(ds)
+            bounds = (box.lo, box.hi)
+        self.lo, self.hi = [float(v) for v in bounds[0]], [float(v) for v in bounds[1]]
         lengths = [ds.episodes[e].length for e in self.episodes]
         self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         first = ds.episode(self.episodes[0]).lang_embedding

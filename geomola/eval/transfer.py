@@ -119,7 +119,13 @@ def transfer_tuple(
     picks = pick_scenes(lengths, scenes, (w - 1) * stride)
     scene_eps = sorted({episodes[p] for p, _ in picks})
     windows = FrameWindowDataset(
-        ds, episodes=scene_eps, window=w, stride=stride, cameras=list(cfg.cameras), image_size=tuple(cfg.image_size)
+        ds,
+        episodes=scene_eps,
+        window=w,
+        stride=stride,
+        cameras=list(cfg.cameras),
+        image_size=tuple(cfg.image_size),
+        bounds=(cfg.bounds_lo, cfg.bounds_hi),
     )
     starts = np.concatenate([[0], np.cumsum([ds.episodes[e].length for e in scene_eps])])
     items = [windows[int(starts[scene_eps.index(episodes[p])] + t)] for p, t in picks]
@@ -131,7 +137,7 @@ def transfer_tuple(
     own = model.encode_codes(batch).cpu().numpy()
     pred = model.predict_future(batch, codes=code_t, steps=steps, generator=gen)
 
-    lo, hi = ds.statistics.scene_bounds.lo, ds.statistics.scene_bounds.hi
+    lo, hi = cfg.bounds_lo, cfg.bounds_hi
     single = windows.single_camera
     cur_pm = batch["pointmap_past"][:, -1] if single else batch["pointmap_past"][:, -1, 0]
     cur_valid = (batch["valid_past"][:, -1] if single else batch["valid_past"][:, -1, 0])[:, 0].numpy()

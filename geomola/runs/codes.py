@@ -65,7 +65,16 @@ def _read_cache(path: Path, ds: Dataset, run: LoadedRun) -> np.ndarray | None:
     expected = (int(episode_offsets(ds)[-1]), run.positions)
     if codes.shape != expected or meta.get("manifest_sha256") != manifest_sha256(ds) or meta.get("step") != run.step:
         return None
+    own = ds.statistics.scene_bounds  # caches written before the bounds were recorded used the dataset's own box
+    used = meta.get("pointmap_bounds", [*own.lo, *own.hi])
+    if not np.allclose(used, pointmap_bounds(run), rtol=0, atol=1e-9):
+        return None
     return codes.astype(np.int64)
+
+
+def pointmap_bounds(run: LoadedRun) -> list[float]:
+    """The scene box (lo then hi) the run's encoder normalises pointmaps by: its pretraining data's."""
+    return [float(v) for v in (*run.cfg.bounds_lo, *run.cfg.bounds_hi)]
 
 
 def _write_cache(path: Path, codes: np.ndarray, ds: Dataset, run: LoadedRun) -> None:
@@ -76,6 +85,7 @@ def _write_cache(path: Path, codes: np.ndarray, ds: Dataset, run: LoadedRun) -> 
         "step": run.step,
         "num_codes": run.num_codes,
         "positions": run.positions,
+        "pointmap_bounds": pointmap_bounds(run),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.npz")
@@ -115,8 +125,13 @@ def encode_frames(
 ) -> dict[int, np.ndarray]:
     """Hard codes (length, n_s) of every frame of `episodes`, encoded in batches with a progress bar."""
     cfg = run.cfg
-    windows = FrameWindowDataset(
-        ds, episodes=list(episodes), window=1, cameras=list(cfg.cameras), image_size=tuple(cfg.image_size)
+    windows = FrameWindowDataset(  # normalised as in pretraining (its box may span more datasets than `ds`)
+        ds,
+        episodes=list(episodes),
+        window=1,
+        cameras=list(cfg.cameras),
+        image_size=tuple(cfg.image_size),
+        bounds=(cfg.bounds_lo, cfg.bounds_hi),
     )
     loader = DataLoader(
         windows, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_windows

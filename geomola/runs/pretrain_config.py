@@ -9,7 +9,7 @@ from pydantic import Field, field_validator
 from geomola.errors import ConfigError
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M
 from geomola.models.pretrain_presets import LatentModelConfig, check_latent_config
-from geomola.runs.config import OptimConfig, RunConfig, Section, TrainConfig
+from geomola.runs.config import DataConfig, OptimConfig, RunConfig, Section, TrainConfig
 
 PRETRAIN_KIND = "pretrain"
 
@@ -37,14 +37,34 @@ class PretrainOptions(Section):
     )
 
 
+class PretrainDataConfig(DataConfig):
+    """The datasets of a pretraining run: `path` and any `more_paths` (`pretrain --data A --data B`), all
+    learnt from (frames only: datasets without a policy's labels are fine); held out per dataset."""
+
+    more_paths: list[str] = Field(
+        default_factory=list, description="further converted datasets whose windows pretraining also trains on"
+    )
+
+    def all_paths(self) -> list[str]:
+        """Every dataset of the run, the first one (`path`) first."""
+        return [p for p in [self.path, *self.more_paths] if p is not None]
+
+
 class PretrainConfig(RunConfig):
     """Root config of `geomola pretrain`: `optim`/`train` drive stage latents, `vae_*` the VAEs."""
 
     kind: str = PRETRAIN_KIND
     model: LatentModelConfig = Field(default_factory=LatentModelConfig)
+    data: PretrainDataConfig = Field(default_factory=PretrainDataConfig)
     vae_optim: OptimConfig = Field(default_factory=lambda: OptimConfig(lr=1e-4))
     vae_train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=20000))
     options: PretrainOptions = Field(default_factory=PretrainOptions)
+
+    @field_validator("data", mode="before")
+    @classmethod
+    def _widen_data(cls, value: object) -> object:
+        """Take a common `DataConfig` (the presets' sections) as the pretraining data section."""
+        return value.model_dump() if isinstance(value, DataConfig) else value
 
     @field_validator("model")
     @classmethod

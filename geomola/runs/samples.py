@@ -2,8 +2,9 @@
 evaluator and the webdataset exporter alike, plus the dataset-derived model fields they need.
 
 `pretrain_sets(cfg, ds)` gives stage latents' frame windows (the VAE stage reads their current
-frame); `policy_sets(cfg, ds, run, augment)` gives the policy's keypose samples with their
-motion-latent codes. Both split episodes with the run's seeded `data` section.
+frame), over one dataset or a `DatasetUnion` of several (`pretrain --data A --data B`);
+`policy_sets(cfg, ds, run, augment)` gives the policy's keypose samples with their motion-latent
+codes. Both split episodes with the run's seeded `data` section (pretraining: in each dataset).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from torch.utils.data import Dataset as TorchDataset
 from geomola.data.dataset import Dataset
 from geomola.data.keypose_samples import KeyposeSampleDataset
 from geomola.data.sampling import split_episodes
+from geomola.data.union import DatasetUnion, dataset_parts, scene_bounds_of
 from geomola.data.wds_meta import ExportedDataset
 from geomola.data.windows import FrameWindowDataset
 from geomola.errors import ConfigError
@@ -37,21 +39,65 @@ def run_split(cfg: PretrainConfig | PolicyRunConfig, n_episodes: int) -> Split:
 
 
 # ----------------------------------------------------------------------------- pretraining
-def fill_pretrain_from_dataset(cfg: PretrainConfig, ds: Dataset | ExportedDataset) -> PretrainConfig:
-    """Model fields that come from the data: cameras, scene bounds, the text encoder's inputs."""
-    m = cfg.latent_config()
-    cams = tuple(m.cameras) or (ds.camera_names[0],)
-    missing = [c for c in cams if c not in ds.camera_names]
-    if missing:
-        raise ConfigError(f"{ds.path}: no camera {missing}; the dataset has {ds.camera_names} (set model.cameras)")
-    b = ds.statistics.scene_bounds
+PretrainData = Dataset | ExportedDataset | DatasetUnion
+
+
+def pretrain_split(cfg: PretrainConfig, ds: PretrainData) -> Split:
+    """(train, held-out) episodes of a pretraining run: the seeded split of each dataset on its own
+    (`data.val_episodes` a fraction of each, or a count from each), numbered as in the union."""
+    train, val, offset = [], [], 0
+    for part in dataset_parts(ds):
+        t, v = run_split(cfg, len(part))
+        train += [offset + e for e in t]
+        val += [offset + e for e in v]
+        offset += len(part)
+    return train, val
+
+
+def _sentence_dim(ds: Dataset | ExportedDataset) -> int | None:
+    """Size of the sentence embeddings a dataset stores (None: none)."""
     lang = ds.episode(0).lang_embedding
+    return None if lang is None else int(np.asarray(lang).shape[-1])
+
+
+def check_parts_agree(parts: list, cams: tuple[str, ...]) -> None:
+    """ConfigError naming the first dataset that lacks a camera used, or differs from the first one in
+    what pretraining windows carry: the number of arms, the size of stored sentence embeddings."""
+    for part in parts:
+        missing = [c for c in cams if c not in part.camera_names]
+        if missing:
+            why = "set model.cameras" + ("; every dataset needs the cameras used" if len(parts) > 1 else "")
+            raise ConfigError(f"{part.path}: no camera {missing}; the dataset has {part.camera_names} ({why})")
+    first = parts[0]
+    for part in parts[1:]:
+        if part.manifest.n_arms != first.manifest.n_arms:
+            raise ConfigError(
+                f"{part.path}: {part.manifest.n_arms} arm(s), {first.path} has {first.manifest.n_arms} "
+                "(windows of several datasets need the same state size)"
+            )
+    dims = [(p, _sentence_dim(p)) for p in parts]
+    ref = next(((p, d) for p, d in dims if d is not None), None)
+    for part, dim in dims:
+        if dim is not None and dim != ref[1]:
+            raise ConfigError(f"{part.path}: {dim}-d sentence embeddings, {ref[0].path} stores {ref[1]}-d ones")
+
+
+def fill_pretrain_from_dataset(cfg: PretrainConfig, ds: PretrainData) -> PretrainConfig:
+    """Model fields that come from the data: cameras, scene bounds (over all datasets of a union), the
+    text encoder's inputs; a union's datasets must agree on what the windows carry (`check_parts_agree`)."""
+    m = cfg.latent_config()
+    parts = dataset_parts(ds)
+    cams = tuple(m.cameras) or (parts[0].camera_names[0],)
+    check_parts_agree(parts, cams)
+    b = scene_bounds_of(ds)
+    dims = [_sentence_dim(p) for p in parts]
     text = m.text
-    text.kind = resolve_text_kind(text, lang is not None)
+    text.kind = resolve_text_kind(text, all(d is not None for d in dims))  # auto: stored only when all have them
     if text.kind == "stored":
-        if lang is None:
-            raise ConfigError(f"{ds.path}: text encoder 'stored' but the dataset stores no sentence embeddings")
-        text.stored_dim = int(np.asarray(lang).shape[-1])
+        lacking = next((p for p, d in zip(parts, dims) if d is None), None)
+        if lacking is not None:
+            raise ConfigError(f"{lacking.path}: text encoder 'stored' but the dataset stores no sentence embeddings")
+        text.stored_dim = int(dims[0])
     if text.kind == "builtin" and not text.vocab:
         text.vocab = WordTokenizer.from_texts(
             [s for e in ds.episodes for s in (list(e.instructions) or [e.task])]
@@ -62,21 +108,28 @@ def fill_pretrain_from_dataset(cfg: PretrainConfig, ds: Dataset | ExportedDatase
 
 
 def frame_windows(
-    ds: Dataset, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int
+    ds: Dataset | DatasetUnion, episodes: Sequence[int], m: LatentModelConfig, window: int, stride: int
 ) -> FrameWindowDataset:
-    """Frame windows of `episodes` at the model's image size, with a camera axis."""
+    """Frame windows of `episodes` at the model's image size, with a camera axis, pointmaps normalised
+    by the model's scene box (a union's is over all its datasets)."""
     return FrameWindowDataset(
-        ds, episodes, window=window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=stride
+        ds,
+        episodes,
+        window=window,
+        cameras=list(m.cameras),
+        image_size=tuple(m.image_size),
+        stride=stride,
+        bounds=(m.bounds_lo, m.bounds_hi),
     )
 
 
 def pretrain_sets(
-    cfg: PretrainConfig, ds: Dataset, split: Split | None = None
+    cfg: PretrainConfig, ds: Dataset | DatasetUnion, split: Split | None = None
 ) -> tuple[FrameWindowDataset, FrameWindowDataset | None]:
     """Stage-latents frame windows (w frames, options.stride apart) of the train and held-out episodes
-    of a config filled from `ds` (`split` defaults to the run's own)."""
+    of a config filled from `ds` (`split` defaults to the run's own, `pretrain_split`)."""
     m = cfg.latent_config()
-    train_eps, val_eps = split if split is not None else run_split(cfg, len(ds))
+    train_eps, val_eps = split if split is not None else pretrain_split(cfg, ds)
     train = frame_windows(ds, train_eps, m, m.window, cfg.options.stride)
     return train, (frame_windows(ds, val_eps, m, m.window, cfg.options.stride) if val_eps else None)
 

@@ -2,6 +2,10 @@
 `latents` (the motion-latent model over the frozen VAEs), on the shared Trainer.
 
 The run folder's layout is `geomola.runs.layout`'s; its config is `geomola.runs.PretrainConfig`.
+Several converted datasets (`--data A --data B`: more demos, or videos the policy never gets) are
+read as one `geomola.data.union.DatasetUnion`: the VAEs and the latent model train on the windows
+of all of them, pointmaps are normalised by the scene box over all of them, and each dataset is
+split into train and held-out episodes on its own (`geomola.runs.samples.pretrain_split`).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from geomola.data.dataset import Dataset as ConvertedDataset
-from geomola.data.dataset import open_dataset
+from geomola.data.union import DatasetUnion, open_datasets
 from geomola.data.wds_meta import ExportedDataset, open_export
 from geomola.data.wds_shards import is_webdataset_path
 from geomola.data.windows import FrameWindowDataset, collate_windows, window_frames
@@ -40,7 +44,7 @@ from geomola.runs.latent_run import load_latent_model, load_vaes, vae_folder
 from geomola.runs.layout import CACHE_DIR, LATENT_DIR, VAE_DIR, resolve_saved_path, stored_path
 from geomola.runs.pretrain_config import PretrainConfig, PretrainOptions
 from geomola.runs.sample_spec import check_spec, pretrain_spec
-from geomola.runs.samples import fill_pretrain_from_dataset, frame_windows, pretrain_sets, run_split
+from geomola.runs.samples import PretrainData, fill_pretrain_from_dataset, frame_windows, pretrain_sets, pretrain_split
 from geomola.train import distributed as dist
 from geomola.train import future_figures
 from geomola.train.loop import Trainer
@@ -143,7 +147,7 @@ def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, n: int, dev: torc
 
 def run_vae_stage(
     cfg: PretrainConfig,
-    ds: ConvertedDataset | ExportedDataset,
+    ds: PretrainData,
     out: Path,
     train_eps: list[int],
     val_eps: list[int],
@@ -235,9 +239,10 @@ class CachedLatentWindows(Dataset):
 
 @torch.no_grad()
 def build_latent_cache(
-    model: LatentModel, ds: ConvertedDataset, out: Path, log: Callable[[str], None] = print
+    model: LatentModel, ds: ConvertedDataset | DatasetUnion, out: Path, log: Callable[[str], None] = print
 ) -> tuple[dict, dict]:
-    """Encode every frame of every episode once per branch into RUN/latent_cache/<branch>.npy (float16)."""
+    """Encode every frame of every episode once per branch into RUN/latent_cache/<branch>.npy (float16);
+    a cache of another frame count (other datasets) is encoded again."""
     folder = out / CACHE_DIR
     m = model.cfg
     starts, total = {}, 0
@@ -245,7 +250,8 @@ def build_latent_cache(
         starts[i] = total
         total += rec.length
     meta_path = folder / "index.json"
-    if dist.is_main() and not meta_path.is_file():
+    cached = json.loads(meta_path.read_text()).get("frames") if meta_path.is_file() else None
+    if dist.is_main() and cached != total:
         folder.mkdir(parents=True, exist_ok=True)
         frames = frame_windows(ds, list(range(len(ds))), m, 1, 1)
         arrays = {}
@@ -307,7 +313,7 @@ def future_metrics(
 
 def run_latent_stage(
     cfg: PretrainConfig,
-    ds: ConvertedDataset | ExportedDataset,
+    ds: PretrainData,
     out: Path,
     train_eps: list[int],
     val_eps: list[int],
@@ -428,8 +434,8 @@ def evaluate_pretrain(
     if not isinstance(cfg, PretrainConfig):
         raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
     model = load_latent_model(run)
-    ds = open_dataset(resolve_saved_path(cfg.data.path, run))
-    train_eps, val_eps = run_split(cfg, len(ds))
+    ds = open_datasets([resolve_saved_path(p, run) for p in cfg.data.all_paths()])
+    train_eps, val_eps = pretrain_split(cfg, ds)
     m, opts = cfg.latent_config(), cfg.options
     threshold = opts.moving_threshold_m if moving_threshold_m is None else moving_threshold_m
     report = {}
@@ -465,27 +471,58 @@ def _stored_options(opts: PretrainOptions) -> PretrainOptions:
     return opts.model_copy(update={"init_vae": stored_path(opts.init_vae), "vae_run": stored_path(opts.vae_run)})
 
 
+def open_pretrain_data(data_paths: Sequence[str | Path]) -> PretrainData:
+    """The dataset(s) of a pretraining run: one converted dataset or webdataset export, or the union of
+    several converted datasets (an export cannot be one of several)."""
+    paths = [str(p) for p in data_paths]
+    exports = [p for p in paths if is_webdataset_path(p)]
+    if exports and len(paths) > 1:
+        raise ConfigError(
+            f"{exports[0]}: a webdataset export cannot be one of several --data (give converted datasets)"
+        )
+    return open_export(paths[0]) if exports else open_datasets(paths)
+
+
+def log_datasets(ds: PretrainData, val_eps: list[int], log: Callable[[str], None]) -> None:
+    """One line per dataset of a union: its episodes and how many are held out."""
+    if not isinstance(ds, DatasetUnion):
+        return
+    held = set(val_eps)
+    log(f"pretraining on {len(ds.parts)} datasets, {len(ds)} episodes:")
+    for part, start in zip(ds.parts, ds.offsets):
+        n_val = sum(1 for e in range(int(start), int(start) + len(part)) if e in held)
+        log(f"  {part.path}: {len(part)} episodes, {n_val} held out")
+
+
 def run_pretrain(
     cfg: PretrainConfig,
-    data_path: str | Path,
+    data_path: str | Path | Sequence[str | Path],
     out: str | Path,
     stage: Literal["all", "vae", "latents"] = "all",
     resume: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict:
-    """Run the pretraining stage(s) on the dataset at data_path into the run folder out."""
+    """Run the pretraining stage(s) on the dataset(s) at data_path into the run folder out.
+
+    Several paths: the union of those converted datasets; config.yaml records them as `data.path`
+    (the first) and `data.more_paths`.
+    """
     if stage not in STAGES:
         raise ConfigError(f"stage must be one of {STAGES}, got {stage!r}")
     out = Path(out)
+    paths = [data_path] if isinstance(data_path, (str, Path)) else list(data_path)
+    if not paths:
+        raise ConfigError("pretraining needs at least one dataset")
     dist.init_distributed(cfg.train.device)
-    ds = open_export(str(data_path)) if is_webdataset_path(str(data_path)) else open_dataset(data_path)
+    ds = open_pretrain_data(paths)
     saved = out / CONFIG_NAME
     if saved.is_file() and stage != "latents" and not resume and (out / VAE_DIR).exists():
         raise ConfigError(f"{out}: already holds a pretraining run; pass --resume or choose a new folder")
+    stored = [stored_path(p) for p in paths]
     cfg = fill_pretrain_from_dataset(
         cfg.model_copy(
             update={
-                "data": cfg.data.model_copy(update={"path": stored_path(data_path)}),
+                "data": cfg.data.model_copy(update={"path": stored[0], "more_paths": stored[1:]}),
                 "options": _stored_options(cfg.options),
             }
         ),
@@ -494,9 +531,10 @@ def run_pretrain(
     if dist.is_main():
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(saved)
-    train_eps, val_eps = run_split(cfg, len(ds))
+    train_eps, val_eps = pretrain_split(cfg, ds)
+    log_datasets(ds, val_eps, log)
     if isinstance(ds, ExportedDataset):  # the export fixed windows and split: check they are this run's
-        check_spec(ds.index, pretrain_spec(cfg), str(data_path))
+        check_spec(ds.index, pretrain_spec(cfg), str(paths[0]))
     report: dict[str, Any] = {}
     if stage in ("all", "vae"):
         report["vae"] = run_vae_stage(cfg, ds, out, train_eps, val_eps, resume, log)

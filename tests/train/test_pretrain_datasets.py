@@ -142,3 +142,34 @@ def test_pretrain_end_to_end_on_two_datasets(two, tmp_path):
     # --eval reopens both datasets from the run folder alone
     again = evaluate_pretrain(out, log=lambda s: None, write=False)
     assert set(again["train"]) == set(report["latents"]["train"])
+
+
+def test_codes_of_another_dataset_use_the_pretraining_box(two, tmp_path, monkeypatch):
+    """A policy dataset other than the pretraining one (its own, narrower box): training encodes its
+    frames from the same encoder input as `Policy.act` builds for an observation, normalised by the
+    pretraining run's scene box."""
+    from geomola.eval.policy_api import latent_window_batch
+    from geomola.runs import codes as rc
+    from geomola.runs.latent_run import load_run
+    from tests.fixtures.tiny_models import tiny_pretrain_folder
+
+    a, b = (geomola.open_dataset(p) for p in two)
+    run = load_run(tiny_pretrain_folder(a, tmp_path / "pt"), device="cpu")
+    assert not np.allclose(run.cfg.bounds_lo, b.statistics.scene_bounds.lo)
+    seen = []
+
+    def record(batch):
+        seen.append(batch["pointmap_past"][:, -1])
+        return torch.zeros(len(batch["instruction"]), run.positions, dtype=torch.long)
+
+    monkeypatch.setattr(run.model, "encode_codes", record)
+    rc.encode_frames(run, b, [1], show_progress=False)
+    fed = torch.cat(seen)  # (6 frames, cameras, 3, H, W)
+    for frame in (0, 4):
+        obs = b.read_frames(1, frame, ["front/rgb", "front/pointmap"])
+        want = latent_window_batch(obs, run.cfg)["pointmap_past"][0, -1]
+        torch.testing.assert_close(fed[frame], want)
+    codes, _, encoded = rc.assignments(run, b, [1], show_progress=False)
+    assert encoded == 6 and codes[1].shape == (6, run.positions)
+    with np.load(rc.cache_path(run, b)) as f:  # the cache records the box its codes were encoded by
+        assert json.loads(str(f["meta"]))["pointmap_bounds"] == [*run.cfg.bounds_lo, *run.cfg.bounds_hi]

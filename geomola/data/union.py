@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from functools import cached_property
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -41,7 +42,7 @@ class DatasetUnion:
         return f"DatasetUnion({[str(p.path) for p in self.parts]}, episodes={len(self)})"
 
     @property
-    def manifest(self):  # noqa: ANN201 - refuses: the parts' manifests differ
+    def manifest(self) -> NoReturn:
         """Refused: the parts have their own manifests (camera sizes, statistics)."""
         raise ConfigError(f"{self.path}: several datasets have no single manifest (give the windows an image size)")
 

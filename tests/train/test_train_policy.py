@@ -203,6 +203,37 @@ def test_run_folders_saved_before_condition_load_as_they_were(
     assert load_config(None, out / "config.yaml").model.conditioning == legacy
 
 
+@pytest.mark.slow  # ~40 s on a loaded 2-core box (test_policy.py's toy-batch version is the quick one)
+def test_a_latents_policy_learns_through_the_trainer(synthetic_dataset, tmp_path, latent_folder):
+    """condition=latents on the real trainer and samples (codes, no instruction in the model): 100 steps
+    take the fixed-noise loss on the training samples well below that of 1 step from the same start."""
+    from torch.utils.data import default_collate
+
+    from geomola.runs.samples import policy_sets
+
+    ds = geomola.open_dataset(synthetic_dataset)
+    losses = {}
+    for steps in (1, 100):
+        out = tmp_path / f"policy{steps}"
+        values = {
+            "train.steps": steps,
+            "train.ckpt_every": steps,
+            "optim.warmup_steps": 5,
+            "model.condition": "latents",
+        }
+        tp.run_train_policy(
+            load_config("policy/tiny", None, values), synthetic_dataset, out, latents=latent_folder, log=lambda s: None
+        )
+        policy = Policy.load(out, device="cpu")
+        train_set, _ = policy_sets(load_config(None, out / "config.yaml"), ds, policy.latent_run, augment=False)
+        batch = default_collate([train_set[i] for i in range(len(train_set))])
+        del batch["instruction"]
+        torch.manual_seed(0)
+        with torch.no_grad():
+            losses[steps] = float(policy.model.loss(batch)[0])
+    assert losses[100] < 0.5 * losses[1], losses
+
+
 def test_cli_train_policy_and_evaluate(synthetic_dataset, tmp_path):
     from geomola.cli.app import app
 

@@ -69,8 +69,14 @@ def main() -> None:
     if run is None:
         return
     m = run.cfg
-    windows = FrameWindowDataset(
-        ds, episodes, window=m.window, cameras=list(m.cameras), image_size=tuple(m.image_size), stride=run.stride
+    windows = FrameWindowDataset(  # normalised by the run's scene box, as in its pretraining
+        ds,
+        episodes,
+        window=m.window,
+        cameras=list(m.cameras),
+        image_size=tuple(m.image_size),
+        stride=run.stride,
+        bounds=(m.bounds_lo, m.bounds_hi),
     )
     idx = [int(i) for i in np.linspace(0, len(windows) - 1, min(args.windows, len(windows))).round()]
     res = future_chamfer(run.model, windows, idx, steps=args.steps, max_points=args.max_points, **clean)

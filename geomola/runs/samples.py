@@ -45,9 +45,13 @@ PretrainData = Dataset | ExportedDataset | DatasetUnion
 def pretrain_split(cfg: PretrainConfig, ds: PretrainData) -> Split:
     """(train, held-out) episodes of a pretraining run: the seeded split of each dataset on its own
     (`data.val_episodes` a fraction of each, or a count from each), numbered as in the union."""
+    parts = dataset_parts(ds)
     train, val, offset = [], [], 0
-    for part in dataset_parts(ds):
-        t, v = run_split(cfg, len(part))
+    for part in parts:
+        try:
+            t, v = run_split(cfg, len(part))
+        except ConfigError as exc:  # name the dataset that cannot be split so
+            raise (ConfigError(f"{part.path}: {exc}") if len(parts) > 1 else exc) from None
         train += [offset + e for e in t]
         val += [offset + e for e in v]
         offset += len(part)

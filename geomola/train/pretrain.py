@@ -528,10 +528,10 @@ def run_pretrain(
         ),
         ds,
     )
+    train_eps, val_eps = pretrain_split(cfg, ds)  # before anything is written: a split may be refused
     if dist.is_main():
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(saved)
-    train_eps, val_eps = pretrain_split(cfg, ds)
     log_datasets(ds, val_eps, log)
     if isinstance(ds, ExportedDataset):  # the export fixed windows and split: check they are this run's
         check_spec(ds.index, pretrain_spec(cfg), str(paths[0]))

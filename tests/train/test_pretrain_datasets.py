@@ -73,6 +73,8 @@ def test_the_held_out_split_is_taken_in_each_dataset(two):
         (ta, va), (tb, vb) = split_episodes(3, val_episodes, 3), split_episodes(2, val_episodes, 3)
         assert train == [*ta, *(3 + e for e in tb)] and val == [*va, *(3 + e for e in vb)]
         assert len(va) >= 1 and len(vb) >= 1  # both datasets hold episodes out
+    with pytest.raises(ConfigError, match=rf"{two[1]}: cannot hold out 2 of 2 episodes"):
+        pretrain_split(_cfg(**{"data.val_episodes": 2}), union)  # a count is taken from each dataset
     single = geomola.open_dataset(two[0])
     cfg = _cfg(**{"data.val_episodes": 1})
     assert pretrain_split(cfg, single) == run_split(cfg, 3)  # one dataset: the split it always had

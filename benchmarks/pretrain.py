@@ -135,6 +135,9 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--run", type=Path, help="a finished pretraining run: print its future-prediction figures")
     parser.add_argument("--moving-threshold", type=float, help="metres (default: the run's, 0.01)")
+    parser.add_argument(
+        "--decode", choices=("absolute", "residual"), help="with --run: how latents become frames (default: the run's)"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -148,7 +151,9 @@ def main() -> None:
 
         print(f"future prediction of {args.run} (evaluated again, nothing written):")
         try:
-            evaluate_pretrain(args.run, log=print, moving_threshold_m=args.moving_threshold, write=False)
+            evaluate_pretrain(
+                args.run, log=print, moving_threshold_m=args.moving_threshold, write=False, decode=args.decode
+            )
         except GeomolaError as exc:
             sys.exit(f"error: {exc}")
     with tempfile.TemporaryDirectory() as tmp:

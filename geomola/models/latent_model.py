@@ -270,11 +270,23 @@ class LatentModel(nn.Module):
         out: dict[str, torch.Tensor] = {"codes": codes}
         w = self.cfg.window
         for name, branch in self.branches.items():
-            lat = branch.sample(self.latents(wb, name)[:, :, :w], vec, steps, generator)
+            past = self.latents(wb, name)[:, :, :w]
+            lat = branch.sample(past, vec, steps, generator)
             out[f"{name}/latents"] = lat
             img = self.vaes[name].decode_frames(lat)
+            if self.cfg.diffusion.decode == "residual":
+                img = self._observed_plus_change(wb, name, img, self.vaes[name].decode_frames(past[:, :, -1:]))
             out[name] = input_to_pointmap(img, self.normalizer) if name == "pointmap" else input_to_rgb(img)
         return out
+
+    def _observed_plus_change(self, wb: WindowBatch, branch: str, decoded: torch.Tensor, decoded_last: torch.Tensor):
+        """The last observed frame plus the decoded change (model input space, (B, V, w, 3, H, W));
+        pointmap pixels the last frame does not see keep the plain decode."""
+        t = self.cfg.window - 1
+        if branch == "rgb":
+            return (wb.rgb[:, :, t : t + 1] + decoded - decoded_last).clamp(-1.0, 1.0)
+        seen = wb.valid[:, :, t : t + 1]
+        return torch.where(seen, wb.pointmap[:, :, t : t + 1] + decoded - decoded_last, decoded)
 
     @torch.no_grad()
     def evaluate_future(

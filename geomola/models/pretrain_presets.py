@@ -62,6 +62,9 @@ class CodebookConfig:
     replace_schedule: tuple[tuple[int, int], ...] = ((1000, 10), (10000, 100), (50000, 500))
 
 
+FUTURE_DECODES = ("absolute", "residual")
+
+
 @dataclass
 class DiffusionConfig:
     """One future-prediction denoiser (a DiT-style transformer over latent patches) and its DDPM."""
@@ -88,6 +91,10 @@ class DiffusionConfig:
     # training noise levels k = floor(T * u ** (1 / timestep_power)), u ~ U(0, 1): 1 is DDPM's
     # uniform draw; above 1 the draws lean towards pure noise, where sampling with few steps starts
     timestep_power: float = 1.0
+    # how sampled future latents become frames: "absolute" (decode them, as the paper) or "residual"
+    # (the observed last frame plus decode(future) - decode(last past latent)): the VAE's own error,
+    # the same in both decodes where nothing moves, cancels, so static pixels keep their observed values
+    decode: str = "absolute"
 
 
 @dataclass
@@ -230,6 +237,8 @@ def check_latent_config(cfg: LatentModelConfig) -> None:
         )
     if cfg.window < 1:
         raise ConfigError(f"model.window must be >= 1, got {cfg.window}")
+    if cfg.diffusion.decode not in FUTURE_DECODES:
+        raise ConfigError(f"model.diffusion.decode must be one of {FUTURE_DECODES}, got {cfg.diffusion.decode!r}")
 
 
 def config_to_dict(cfg: Any) -> dict:

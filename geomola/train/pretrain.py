@@ -6,6 +6,7 @@ The run folder's layout is `geomola.runs.layout`'s; its config is `geomola.runs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -23,6 +24,7 @@ from geomola.data.windows import FrameWindowDataset, collate_windows, window_fra
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M
+from geomola.models.pretrain_presets import check_latent_config
 from geomola.models.vae import (
     KLAutoencoder,
     PointmapNormalizer,
@@ -415,10 +417,12 @@ def evaluate_pretrain(
     log: Callable[[str], None] = print,
     moving_threshold_m: float | None = None,
     write: bool = True,
+    decode: str | None = None,
 ) -> dict:
     """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again.
 
-    moving_threshold_m overrides the run's `options.moving_threshold_m`; with write=False nothing is
+    moving_threshold_m overrides the run's `options.moving_threshold_m`, decode its
+    `model.diffusion.decode` (how sampled latents become frames); with write=False nothing is
     written into the run (no eval.json, no pictures), only logged and returned.
     """
     if moving_threshold_m is not None and not moving_threshold_m > 0:
@@ -428,6 +432,9 @@ def evaluate_pretrain(
     if not isinstance(cfg, PretrainConfig):
         raise InputError(run, f"is a {cfg.kind!r} run, not a pretrain run")
     model = load_latent_model(run)
+    if decode is not None:
+        model.cfg.diffusion = dataclasses.replace(model.cfg.diffusion, decode=decode)
+        check_latent_config(model.cfg)
     ds = open_dataset(resolve_saved_path(cfg.data.path, run))
     train_eps, val_eps = run_split(cfg, len(ds))
     m, opts = cfg.latent_config(), cfg.options

@@ -17,12 +17,13 @@ from geomola.models.pretrain_presets import (
     LatentModelConfig,
     TextConfig,
     VAEConfig,
+    check_latent_config,
     config_from_dict,
     config_to_dict,
     get_preset,
 )
 from geomola.models.text import WordTokenizer
-from geomola.models.vae import PointmapNormalizer
+from geomola.models.vae import PointmapNormalizer, input_to_pointmap
 
 torch.set_num_threads(1)
 S, W, B = 16, 2, 3
@@ -199,6 +200,29 @@ def test_perfect_decoder_gives_the_true_future_in_metres():
     out = m.predict_future(batch, steps=2)
     v = wb.valid[:, :, W:, 0]
     torch.testing.assert_close(out["pointmap"][v], wb.metres[:, :, W:][v], atol=1e-5, rtol=1e-5)
+
+
+def test_residual_decode_adds_the_decoded_change_to_the_observed_frame():
+    m = build().eval()
+    m.cfg.diffusion = dataclasses.replace(m.cfg.diffusion, decode="residual")
+    batch = window_batch(2)
+    wb = m.window_batch(batch)
+    for vae in m.vaes.values():  # a decoder whose output is the latent's first channels, upsampled
+        vae.decode_frames = lambda z: torch.nn.functional.interpolate(
+            z[..., :3, :, :].flatten(0, -4), size=(S, S)
+        ).reshape(*z.shape[:-3], 3, S, S)
+    out = m.predict_future(batch, steps=2)
+    decode = m.vaes["pointmap"].decode_frames
+    change = decode(out["pointmap/latents"]) - decode(m.latents(wb, "pointmap")[:, :, W - 1 : W])
+    want = input_to_pointmap(wb.pointmap[:, :, W - 1 : W] + change, m.normalizer)
+    seen = wb.valid[:, :, W - 1 : W, 0].expand(-1, -1, W, -1, -1)
+    torch.testing.assert_close(out["pointmap"][seen], want[seen], atol=1e-5, rtol=1e-5)
+    plain = input_to_pointmap(decode(out["pointmap/latents"]), m.normalizer)
+    torch.testing.assert_close(out["pointmap"][~seen], plain[~seen])  # unseen by the last frame: plain decode
+    assert float(out["rgb"].min()) >= 0.0 and float(out["rgb"].max()) <= 1.0
+    m.cfg.diffusion = dataclasses.replace(m.cfg.diffusion, decode="sideways")
+    with pytest.raises(ConfigError, match="decode"):
+        check_latent_config(m.cfg)
 
 
 def test_copy_last_baseline_known_answer():

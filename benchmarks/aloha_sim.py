@@ -1,17 +1,16 @@
 """Closed-loop success in the ALOHA sim, with and without motion latents, for a fixed CPU budget.
 
     python benchmarks/aloha_sim.py [--work DIR] [--demos 50] [--episodes 50] [--budget-minutes 30]
-                                   [--pretrain-steps 300] [--size 64x64] [--policy-image-size 64]
-                                   [--policy-batch 8] [--dense-stride 0] [--fps-ratio 0.125] [--rotary-scale 10]
+                                   [--pretrain-steps 300] [--size 64x64] [--policy-image-size N]
+                                   [--policy-batch N] [--dense-stride N] [--fps-ratio F] [--rotary-scale F]
                                    [--policies with-latents,no-latents,no-latents@10,no-latents@25]
                                    [--set KEY=VALUE ...] [--json FILE] [--plot FILE]
 
 1. record `--demos` scripted transfer-cube demonstrations (seeds 0, 1, ...; failures left out);
 2. convert them (`geomola convert aloha`);
 3. pretrain the `tiny` motion-latent model (`--pretrain-steps` steps for each VAE and the latents);
-4. train the `tiny` policy (at `--policy-image-size`, batch `--policy-batch`, keeping `--fps-ratio`
-   of the scene tokens, with the 3D rotary frequencies times `--rotary-scale`, on keyframes plus
-   every `--dense-stride`-th frame between them) twice, with motion
+4. train the `tiny` policy (its preset's settings; `--policy-image-size`, `--policy-batch`,
+   `--fps-ratio`, `--rotary-scale`, `--dense-stride` and `--set` override them) twice, with motion
    latents and without (`--no-latents`), each for
    `--budget-minutes` of wall time on this machine's CPU threads (`--threads`): a throw-away probe
    run measures the step rate, and one run gets the steps that fit (set-up time counts), or exactly
@@ -218,37 +217,16 @@ def main() -> None:
     ap.add_argument("--size", default="64x64", help="recorded image size HxW")
     ap.add_argument("--max-steps", type=int, default=600, help="control steps per rollout episode")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (2 spin badly on a loaded 2-core machine)")
-    ap.add_argument(
-        "--policy-image-size",
-        type=int,
-        default=64,
-        help="policy input size: the tiny preset's 32 leaves the 4 cm cube under one feature token",
-    )
-    ap.add_argument("--policy-batch", type=int, default=8)
+    # the policy's settings default to the `tiny` preset's (64 px, batch 8, keyframes only, 1/8 of the
+    # scene tokens, rotary x10: the settings this benchmark measured); a flag overrides one of them
+    ap.add_argument("--policy-image-size", type=int, help="model.image_size (preset: 64)")
+    ap.add_argument("--policy-batch", type=int, help="train.batch_size (preset: 8)")
     ap.add_argument(
         "--policy-steps", type=int, help="train each policy for exactly this many steps (default: fill the budget)"
     )
-    ap.add_argument(
-        "--dense-stride",
-        type=int,
-        default=0,
-        help="also train on every N-th frame between keyposes (options.dense_stride; 0: keyframes only: "
-        "frames just before a keypose look like it but have the next target, which blurred the fit)",
-    )
-    ap.add_argument(
-        "--fps-ratio",
-        type=float,
-        default=0.125,
-        help="share of the scene tokens the policy keeps (model.fps_ratio): 32 of the 16x16 at 64 px, "
-        "about the ~30 that lie inside the workspace crop",
-    )
-    ap.add_argument(
-        "--rotary-scale",
-        type=float,
-        default=10.0,
-        help="model.rotary_scale: the tiny preset's 1.0 turns 1 rad per normalised unit (about 25 cm "
-        "here) at the highest frequency, too coarse to attend to a 4 cm cube",
-    )
+    ap.add_argument("--dense-stride", type=int, help="options.dense_stride (preset: 0, keyframes only)")
+    ap.add_argument("--fps-ratio", type=float, help="model.fps_ratio, the share of scene tokens kept (preset: 0.125)")
+    ap.add_argument("--rotary-scale", type=float, help="model.rotary_scale (preset: 10)")
     ap.add_argument(
         "--policies",
         default="with-latents,no-latents",
@@ -287,12 +265,15 @@ def main() -> None:
     if any(kind == "with-latents" for kind, _ in kinds.values()):
         latents, pre_s = pretrain(args.work, data, args.pretrain_steps)
         print(f"pretraining: {pre_s:.0f} s", flush=True)
-    policy_overrides = {
+    flags = {
         "model.image_size": args.policy_image_size,
         "train.batch_size": args.policy_batch,
         "options.dense_stride": args.dense_stride,
         "model.fps_ratio": args.fps_ratio,
         "model.rotary_scale": args.rotary_scale,
+    }
+    policy_overrides = {
+        **{key: value for key, value in flags.items() if value is not None},
         **dict(parse_override(o) for o in args.overrides),
     }
     for name, (kind, n) in kinds.items():

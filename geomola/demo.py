@@ -10,9 +10,10 @@ Stages, each writing under DIR and reporting one figure:
 6. evaluate offline next-keypose errors on the held-out episode  DIR/eval     (position error)
 7. rollout  closed loop in the sim on unseen seeds               DIR/rollout  (success, stages)
 
-`DIR/summary.json` lists every output and figure. `quick=True` is the CI-sized version (tiny
-sizes, a few optimiser steps: a smoke test of the chain, not of learning); the full version
-trains longer but is still a toy: do not expect closed-loop success from it.
+`DIR/summary.json` lists every output and figure. The full version (25 demos, 5000 policy steps,
+10 rollouts, under 10 minutes on a 2-core CPU) ends with a policy that succeeds in most rollouts;
+`quick=True` is the CI-sized version (tiny sizes, a few optimiser steps: a smoke test of the chain,
+not of learning), and its rollout figure says so.
 """
 
 from __future__ import annotations
@@ -70,14 +71,16 @@ QUICK = DemoScale(
     eval_windows=2,
     eval_steps=2,
 )
+# 25 demos and 5000 policy steps: the no-latents policy trained so on 25 demos succeeded in 17 of 20
+# unseen rollouts (benchmarks/RESULTS.md); 10 demos give about 20 %. A transfer takes ~540 control steps.
 FULL = DemoScale(
-    episodes=8,
+    episodes=25,
     size=(64, 64),
-    vae_steps=60,
-    latent_steps=80,
-    policy_steps=400,
-    rollout_episodes=3,
-    rollout_max_steps=400,
+    vae_steps=100,
+    latent_steps=200,
+    policy_steps=5000,
+    rollout_episodes=10,
+    rollout_max_steps=600,
     calib_frames=128,
 )
 
@@ -292,10 +295,11 @@ def stage_rollout(out: Path, scale: DemoScale, log: Log) -> StageResult:
     )
     summary.save(folder / "rollout.json")
     stages = " ".join(f"{k}:{v}" for k, v in summary.stages.items())
+    smoke = " (smoke run: the policy is not trained to succeed)" if scale == QUICK else ""
     return StageResult(
         "rollout",
         str(folder),
-        f"success {summary.success_rate:.0%} of {len(summary.episodes)}, best reward stages {stages}",
+        f"{summary.successes} of {len(summary.episodes)} rollouts succeeded{smoke}, best reward stages {stages}",
         0.0,
         summary.to_dict(),
     )

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
 
+from geomola.data.view_cache import ViewCache
 from geomola.errors import ConfigError, InputError
 from geomola.geometry.trajectory import PositionNormalizer, resample_path
 
@@ -105,7 +106,9 @@ class KeyposeSampleDataset(TorchDataset):
         augment: bool = False,
         scale_range: tuple[float, float] = (0.75, 1.25),
         seed: int | None = None,
+        cache_bytes: int = 0,
     ):
+        """`cache_bytes`: budget of the in-memory cache of decoded, resized views (0: decode every draw)."""
         if mode not in ("keypose", "trajectory"):
             raise ConfigError(f"KeyposeSampleDataset: mode must be 'keypose' or 'trajectory', got {mode!r}")
         self.ds = ds
@@ -131,6 +134,7 @@ class KeyposeSampleDataset(TorchDataset):
                 past = tuple(k for k in keys if k < frame)[-self.history :] if self.history else ()
                 self.samples.append(SampleRef(e, frame, target, past, order[target]))
         self._states: dict[int, np.ndarray] = {}
+        self._views_cache = ViewCache(cache_bytes)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -157,12 +161,16 @@ class KeyposeSampleDataset(TorchDataset):
             self._states[episode] = np.asarray(self.ds.episode(episode)["ee_state"], np.float32)
         return self._states[episode]
 
-    def _views(self, ep: Any, frame: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    def _decoded(self, ep: Any, cam: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        rgb, pm = ep.rgb(cam, frame), ep.pointmap(cam, frame).astype(np.float32)
+        if self.image_size is not None:
+            rgb, pm = resize_views(rgb, pm, self.image_size)
+        return rgb, pm
+
+    def _views(self, episode: int, ep: Any, frame: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         rgbs, pms = [], []
         for cam in self.cameras:
-            rgb, pm = ep.rgb(cam, frame), ep.pointmap(cam, frame).astype(np.float32)
-            if self.image_size is not None:
-                rgb, pm = resize_views(rgb, pm, self.image_size)
+            rgb, pm = self._views_cache.get((episode, cam, frame), lambda: self._decoded(ep, cam, frame))  # noqa: B023
             if self.augment:
                 rgb, pm = rescale_crop(rgb, pm, float(rng.uniform(*self.scale_range)), rng)
             rgbs.append(rgb)
@@ -195,7 +203,7 @@ class KeyposeSampleDataset(TorchDataset):
             text = ""
         else:
             text = instructions[int(rng.integers(len(instructions)))] if self.augment else instructions[0]
-        out: dict[str, Any] = self._views(ep, ref.frame, rng)
+        out: dict[str, Any] = self._views(ref.episode, ep, ref.frame, rng)
         out.update(
             ee_state=torch.from_numpy(states[ref.frame].copy()),
             history=torch.from_numpy(hist.reshape(self.history, n_arms, 8)),

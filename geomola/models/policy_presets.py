@@ -135,15 +135,17 @@ class PolicyConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # tiny: issue 14's fit on 10 ALOHA demos (benchmarks/RESULTS.md) needed the clean-sample loss,
-    # positions in the scene tokens' values, the workspace crop and rotary frequencies x10
+    # positions in the scene tokens' values, the workspace crop and rotary frequencies x10; its
+    # closed loop (84-90 % on 50 ALOHA demos) needed 64x64 inputs (at 32 px the 4 cm cube lies under
+    # one feature token) and 32 of the 256 scene tokens kept, about the ~30 inside the workspace crop
     "tiny": dict(
         n_cameras=1,
-        image_size=32,
+        image_size=64,
         embedding_dim=48,
         num_heads=4,
         num_layers=2,
         feature_stride=4,
-        fps_ratio=0.5,
+        fps_ratio=0.125,
         diffusion_steps=20,
         attn_dropout=0.0,
         loss_target="sample",

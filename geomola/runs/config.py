@@ -41,6 +41,7 @@ class OptimConfig(Section):
     grad_clip: float | None = Field(1.0, description="max global grad norm; None or 0 disables clipping")
     schedule: Literal["constant", "cosine", "linear"] = "constant"
     warmup_steps: int = Field(0, ge=0, description="linear lr warm-up steps (at most a quarter of the run)")
+    fused: bool | None = Field(None, description="fused Adam kernel (None: wherever it applies; False: per tensor)")
 
 
 class TrainConfig(Section):

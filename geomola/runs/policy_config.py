@@ -21,6 +21,12 @@ class PolicyOptions(Section):
     dense_stride: int = Field(
         0, ge=0, description="also observe every N-th frame between keyposes (0: keyframes only, as 3D Diffuser Actor)"
     )
+    view_cache_mb: float = Field(
+        1024.0,
+        ge=0,
+        description="memory for decoded, resized training views kept between epochs (0: decode every draw); "
+        "on 25 ALOHA demos the decoding was a fifth of a tiny CPU step",
+    )
     eval_sampler: str = Field("ddim", description="default sampler of `geomola evaluate`: ddpm or ddim")
     eval_steps: int | None = Field(10, description="default sampling steps of `geomola evaluate` (None: all)")
 

@@ -100,12 +100,16 @@ def _preset_factory(name: str) -> Callable[[], PretrainConfig]:
 # warm-up, lr 1e-3 from the first step left the pose above the cube at one constant guess in four of
 # four runs (right arm 6-14 cm off on its own training demos), 500 warm-up steps fit it (0.43/1.05 cm)
 POLICY_OPTIM: dict[str, dict[str, Any]] = {"tiny": {"schedule": "cosine", "warmup_steps": 500}}
+# policy-only loop settings: the ALOHA closed loop (issue 14) was measured at batch 8 (the shared tiny 4
+# is the pretraining CI size)
+POLICY_TRAIN: dict[str, dict[str, Any]] = {"tiny": {"batch_size": 8}}
 
 
 def _factory(name: str) -> Callable[[], PolicyRunConfig]:
     def make() -> PolicyRunConfig:
         sections = common_sections(name)
         sections["optim"] = sections["optim"].model_copy(update=POLICY_OPTIM.get(name, {}))
+        sections["train"] = sections["train"].model_copy(update=POLICY_TRAIN.get(name, {}))
         return PolicyRunConfig(kind=POLICY_KIND, preset=name, **sections, model=policy_presets.preset(name))
 
     return make

@@ -127,6 +127,7 @@ def sample_dataset(
         image_size=m.image_size,
         augment=augment,
         scale_range=tuple(cfg.options.scale_range),
+        cache_bytes=int(cfg.options.view_cache_mb * 2**20),
     )
 
 

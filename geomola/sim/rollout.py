@@ -298,14 +298,18 @@ class RolloutSummary:
         return success_rate(e.max_reward for e in self.episodes)
 
     @property
+    def successes(self) -> int:
+        """Number of episodes that reached reward 4."""
+        return sum(e.success for e in self.episodes)
+
+    @property
     def stages(self) -> dict[int, int]:
         """Episodes per best reward stage 0-4."""
         return stage_counts(e.max_reward for e in self.episodes)
 
     def success_interval(self, z: float = 1.96) -> tuple[float, float]:
         """Wilson interval of the success rate (95 % by default)."""
-        n = len(self.episodes)
-        return wilson_interval(round(self.success_rate * n), n, z)
+        return wilson_interval(self.successes, len(self.episodes), z)
 
     def at_least(self, stage: int) -> float:
         """Fraction of episodes whose best stage is at least `stage` (2 = lifted by the right arm)."""
@@ -320,6 +324,7 @@ class RolloutSummary:
             "episodes": n,
             "max_steps": self.max_steps,
             "success_rate": self.success_rate,
+            "successes": self.successes,
             "success_wilson_95": list(self.success_interval()),
             "stages": {str(k): v for k, v in self.stages.items()},
             "stage_at_least": {str(k): self.at_least(k) for k in STAGES[1:]},

@@ -111,3 +111,51 @@ def test_augmentation_is_seeded_per_epoch(ds):
     assert any(not torch.equal(first[i], data[i]["pointmap"]) for i in range(3))
     data.set_epoch(0)
     torch.testing.assert_close(first[0], data[0]["pointmap"])
+
+
+class _CountingEpisode:
+    """An episode proxy that counts the frames it decodes."""
+
+    def __init__(self, ep, counter: list[int]):
+        self._ep, self._counter = ep, counter
+
+    def __getattr__(self, name):
+        return getattr(self._ep, name)
+
+    def __getitem__(self, key):
+        return self._ep[key]
+
+    def rgb(self, cam, frame):
+        self._counter[0] += 1
+        return self._ep.rgb(cam, frame)
+
+
+def test_view_cache_decodes_each_view_once_and_serves_the_same_samples(ds, monkeypatch):
+    plain = KeyposeSampleDataset(ds, image_size=16, augment=True, seed=5)
+    cached = KeyposeSampleDataset(ds, image_size=16, augment=True, seed=5, cache_bytes=2**30)
+    decodes = [0]
+    original = ds.episode
+    monkeypatch.setattr(ds, "episode", lambda e: _CountingEpisode(original(e), decodes))
+    for _ in range(3):  # three epochs: the same augmented draws, decoded only in the first
+        for i in range(len(cached)):
+            a, b = plain[i], cached[i]
+            torch.testing.assert_close(a["rgb"], b["rgb"])
+            torch.testing.assert_close(a["pointmap"], b["pointmap"])
+    views = len({(s.episode, s.frame) for s in cached.samples})
+    assert decodes[0] == 3 * len(plain) + views  # the plain set decodes every draw, the cached one once per view
+    assert len(cached._views_cache) == views
+
+
+def test_view_cache_stops_adding_at_its_budget():
+    from geomola.data.view_cache import ViewCache
+
+    one = (np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4, 3), np.float32))  # 48 + 192 bytes
+    cache = ViewCache(max_bytes=500)
+    loads = []
+    for key in range(4):
+        cache.get(key, lambda: (loads.append(1), (one[0].copy(), one[1].copy()))[1])
+    assert len(cache) == 2 and cache.bytes == 480  # a third view would pass 500 bytes
+    cache.get(0, lambda: pytest.fail("a kept view is not loaded again"))
+    assert not cache.get(0, lambda: one)[1].flags.writeable  # callers cannot alter what is kept
+    with pytest.raises(ValueError, match=">= 0"):
+        ViewCache(-1)

@@ -145,3 +145,26 @@ def test_warmup_then_cosine_schedule(tmp_path):
     # the lr used by step s: warm-up 1/2, 2/2, then 0.5 (1 + cos(pi (s - 3) / 8)) for s = 3..10
     expected = [0.5, 1.0] + [0.5 * (1 + math.cos(math.pi * (s - 3) / 8)) for s in range(3, 11)]
     assert lrs == pytest.approx([0.05 * f for f in expected])
+
+
+def test_adam_is_fused_where_it_applies_and_matches_the_per_tensor_loop():
+    from geomola.runs.config import OptimConfig
+    from geomola.train.loop import build_optimizer
+
+    torch.manual_seed(0)
+    results = {}
+    for fused in (None, False):
+        torch.manual_seed(0)
+        model = nn.Linear(3, 2)
+        opt = build_optimizer(model.parameters(), OptimConfig(lr=0.1, fused=fused))
+        assert opt.param_groups[0]["fused"] is (fused is None)
+        for _ in range(5):
+            opt.zero_grad()
+            model(torch.ones(4, 3)).square().sum().backward()
+            opt.step()
+        results[fused] = model.weight.detach().clone()
+    torch.testing.assert_close(results[None], results[False])
+    ints = [torch.zeros(2, dtype=torch.long)]
+    from geomola.train.loop import _can_fuse
+
+    assert not _can_fuse(ints) and not _can_fuse([])

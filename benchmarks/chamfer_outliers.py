@@ -69,7 +69,7 @@ def main() -> None:
     if run is None:
         return
     m = run.cfg
-    windows = FrameWindowDataset(
+    windows = FrameWindowDataset(  # normalised by the run's scene box, as in its pretraining
         ds,
         episodes,
         window=m.window,
@@ -77,6 +77,7 @@ def main() -> None:
         image_size=tuple(m.image_size),
         stride=run.stride,
         future=run.future,
+        bounds=(m.bounds_lo, m.bounds_hi),
     )
     idx = [int(i) for i in np.linspace(0, len(windows) - 1, min(args.windows, len(windows))).round()]
     res = future_chamfer(run.model, windows, idx, steps=args.steps, max_points=args.max_points, **clean)

@@ -96,7 +96,7 @@ def test_eval_on_other_demos_writes_nothing(run, tmp_path):
     other = write_synthetic_dataset(tmp_path / "other", n_episodes=2, length=8, size=(32, 32), seed=5)
     before = (run / LATENT_DIR / "eval.json").read_text()
     lines: list[str] = []
-    report = evaluate_pretrain(run, log=lines.append, data=other)
+    report = evaluate_pretrain(run, log=lines.append, data=[other])
     assert set(report) == {"other", "codebook"}
     r = report["other"]
     assert r["copy_last_pm_l1_static_mm"] == pytest.approx(0.0, abs=0.05) and r["copy_last_pm_l1_moving_mm"] > 5.0
@@ -104,4 +104,4 @@ def test_eval_on_other_demos_writes_nothing(run, tmp_path):
     assert any(line.startswith("future pointmaps (other)") for line in lines), lines
     wrist = write_synthetic_dataset(tmp_path / "wrist", n_episodes=1, length=8, cameras=("wrist",), seed=5)
     with pytest.raises(ConfigError, match="no camera"):
-        evaluate_pretrain(run, log=lines.append, data=wrist)
+        evaluate_pretrain(run, log=lines.append, data=[wrist])

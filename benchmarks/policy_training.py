@@ -6,10 +6,11 @@
 Each variant trains the `tiny` policy (no latents, its preset's batch and image size) for --steps on
 the converted dataset, through the whole `geomola train-policy` path (data loading, augmentation,
 loss, backward, optimiser). The figure is the median of the logged training rates, i.e. set-up
-excluded. Variants: `reference` (the per-tensor Adam loop, every view decoded on every draw), `fused`
-(`optim.fused`, the fused Adam kernel), `cache` (`options.view_cache_mb`, decoded views kept in
-memory), `fused+cache` (both, the preset's default). Rounds alternate the variants so that a change
-of load on a shared machine hits each alike; the load average is printed beside the figures.
+excluded. Variants: `reference` (the per-tensor Adam loop, every view decoded on every draw),
+`fused` (`optim.fused`, the fused Adam kernel: off by default, see OptimConfig), `cache`
+(`options.view_cache_mb`, decoded views kept in memory: the default), `fused+cache` (both). Rounds
+alternate the variants so that a change of load on a shared machine hits each alike; the load
+average is printed beside the figures.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ from benchmarks._machine import machine_line  # noqa: E402
 VARIANTS = {
     "reference": {"optim.fused": False, "options.view_cache_mb": 0},
     "fused": {"optim.fused": True, "options.view_cache_mb": 0},
-    "cache": {"optim.fused": False},
-    "fused+cache": {},
+    "cache": {},
+    "fused+cache": {"optim.fused": True},
 }
 
 

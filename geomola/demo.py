@@ -11,9 +11,10 @@ Stages, each writing under DIR and reporting one figure:
 7. rollout  closed loop in the sim on unseen seeds               DIR/rollout  (success, stages)
 
 `DIR/summary.json` lists every output and figure. The full version (25 demos, 5000 policy steps,
-10 rollouts, under 10 minutes on a 2-core CPU) ends with a policy that succeeds in most rollouts;
-`quick=True` is the CI-sized version (tiny sizes, a few optimiser steps: a smoke test of the chain,
-not of learning), and its rollout figure says so.
+10 rollouts, under 10 minutes on a 2-core CPU) succeeds in most rollouts when the policy learns the
+pose above the cube; in two of three measured runs it did not (one guess for every cube position,
+benchmarks/RESULTS.md), and the rollouts failed. `quick=True` is the CI-sized version (tiny sizes, a
+few optimiser steps: a smoke test of the chain, not of learning), and its rollout figure says so.
 """
 
 from __future__ import annotations

@@ -41,7 +41,11 @@ class OptimConfig(Section):
     grad_clip: float | None = Field(1.0, description="max global grad norm; None or 0 disables clipping")
     schedule: Literal["constant", "cosine", "linear"] = "constant"
     warmup_steps: int = Field(0, ge=0, description="linear lr warm-up steps (at most a quarter of the run)")
-    fused: bool | None = Field(None, description="fused Adam kernel (None: wherever it applies; False: per tensor)")
+    fused: bool | None = Field(
+        False,
+        description="fused Adam kernel (None: wherever it applies; False: the per-tensor loop). Off by default: "
+        "1.15x on a tiny CPU step, but it rounds differently, and the tiny policy's fit is sensitive to that",
+    )
 
 
 class TrainConfig(Section):

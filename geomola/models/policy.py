@@ -70,6 +70,31 @@ class DenoisingBlock(nn.Module):
         return x + mods[8][:, None] * self.ffn(h)
 
 
+class PositionPointer(nn.Module):
+    """Attention-weighted mean of context token positions (plus an origin token at 0) per query token.
+
+    One head: a query token's scores over the context tokens (masked by validity) and a learned origin
+    key; the result is sum_i softmax(score)_i * position_i, in the normalised coordinates of the tokens."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.query = nn.Linear(dim, dim)
+        self.key = nn.Linear(dim, dim)
+        self.origin_key = nn.Parameter(torch.zeros(1, 1, dim))
+
+    def forward(
+        self, queries: torch.Tensor, states: torch.Tensor, positions: torch.Tensor, valid: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, Q, 3) pointed positions of queries (B, Q, D) over context states (B, N, D) at positions (B, N, 3)."""
+        b = states.shape[0]
+        keys = torch.cat([self.origin_key.expand(b, 1, -1), self.key(states)], dim=1)
+        points = torch.cat([positions.new_zeros(b, 1, 3), positions], dim=1)
+        usable = torch.cat([valid.new_ones(b, 1), valid.bool()], dim=1)
+        scores = self.query(queries) @ keys.transpose(1, 2) / keys.shape[-1] ** 0.5
+        weights = scores.masked_fill(~usable[:, None], float("-inf")).softmax(dim=-1)
+        return weights @ points
+
+
 def policy_scheduler(kind: str, config: PolicyConfig, beta_schedule: str) -> DDPMScheduler | DDIMScheduler:
     """A diffusers DDPM or DDIM scheduler of the config: epsilon prediction, its betas and sample clipping."""
     beta_start, beta_end = config.betas()
@@ -122,6 +147,7 @@ class Policy3D(nn.Module):
         self.out_norm = nn.LayerNorm(d, elementwise_affine=False)
         self.out_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.position_head = mlp(d, 3, d)
+        self.pointer = PositionPointer(d) if cfg.position_pointer else None
         self.rotation_head = mlp(d, 6, d)
         self.gripper_head = mlp(d, 1, d)
         for module in self.modules():  # small embeddings: the noisy input must not drown in constants
@@ -296,8 +322,13 @@ class Policy3D(nn.Module):
         for block in self.blocks:
             x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
         shift, scale = self.out_ada(temb).chunk(2, dim=-1)
-        y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale).unflatten(1, (h, arms))
-        return self.position_head(y), self.rotation_head(y), self.gripper_head(y)[..., 0]
+        y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale)
+        position = self.position_head(y)
+        if self.pointer is not None:
+            ctx_states = self.out_norm(x[:, n_traj:])
+            position = position + self.pointer(y, ctx_states, ctx["ctx_pos"], ctx["ctx_valid"])
+        y = y.unflatten(1, (h, arms))
+        return position.unflatten(1, (h, arms)), self.rotation_head(y), self.gripper_head(y)[..., 0]
 
     def denoise(
         self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor

@@ -46,6 +46,11 @@ class PolicyConfig:
     rotary_scale: float = 1.0
     # add an MLP embedding of each scene token's normalised 3D position to its features
     scene_position_embedding: bool = False
+    # position head as a pointer plus an offset: the clean position is the attention-weighted mean of
+    # the context tokens' 3D positions (current and past poses, scene tokens, and an origin token)
+    # plus an MLP offset, so a target that sits at a scene point (the pose above a cube) is read off
+    # where the trajectory token attends instead of through the values of every layer
+    position_pointer: bool = False
     # conditioning: what the cross-attention memory holds besides a null token. "latents": the motion-latent
     # code embeddings only, as the paper (Sec. 3.3: motion latents *instead of* the raw instruction);
     # "language": the instruction only (3D Diffuser Actor; no latent parameters); "both": codes and
@@ -110,6 +115,8 @@ class PolicyConfig:
             raise ConfigError(f"loss_target must be 'epsilon' or 'sample', got {self.loss_target!r}")
         if self.loss_target == "sample" and self.head_output != "sample":
             raise ConfigError("loss_target 'sample' needs head_output 'sample' (the heads must give the clean sample)")
+        if self.position_pointer and self.head_output != "sample":
+            raise ConfigError("position_pointer needs head_output 'sample' (the pointer gives a clean position)")
         if not 0.0 < self.fps_ratio <= 1.0:
             raise ConfigError(f"fps_ratio must be in (0, 1], got {self.fps_ratio}")
         if self.condition not in (None, *CONDITIONS):
@@ -185,6 +192,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # positions in the scene tokens' values, the workspace crop and rotary frequencies x10; its
     # closed loop (84-90 % on 50 ALOHA demos) needed 64x64 inputs (at 32 px the 4 cm cube lies under
     # one feature token) and 32 of the 256 scene tokens kept, about the ~30 inside the workspace crop
+    # the position pointer: without it the pose above the cube stayed one guess in 1 of 7 seeds on 25
+    # demos (and in 2 of 3 demo runs); with it 3 of 3 collapse-prone seeds fit and rolled out 16-17/20
     "tiny": dict(
         n_cameras=1,
         image_size=64,
@@ -199,6 +208,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         scene_position_embedding=True,
         crop_to_workspace=True,
         rotary_scale=10.0,
+        position_pointer=True,
     ),
     "rlbench": dict(
         n_cameras=1,

@@ -330,3 +330,48 @@ def test_condition_and_no_latents_resolve_to_one_conditioning():
         tiny(no_latents=True, condition="latents")
     with pytest.raises(ConfigError, match="condition must be one of"):
         tiny(condition="words")
+
+
+# ----------------------------------------------------------------------------- position pointer (issue 14)
+
+
+def test_position_pointer_is_the_weighted_mean_of_valid_context_positions():
+    """Equal scores average the valid tokens' positions and the origin; a dominant key picks its own position."""
+    from geomola.models.policy import PositionPointer
+
+    pointer = PositionPointer(6)
+    for layer in (pointer.query, pointer.key):
+        torch.nn.init.zeros_(layer.weight)
+        torch.nn.init.zeros_(layer.bias)
+    positions = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [9.0, 9.0, 9.0]]])
+    valid = torch.tensor([[True, True, False]])  # the third token is masked out
+    out = pointer(torch.ones(1, 1, 6), torch.randn(1, 3, 6), positions, valid)
+    torch.testing.assert_close(out, torch.tensor([[[1.0 / 3, 2.0 / 3, 0.0]]]))  # (origin + t0 + t1) / 3
+    with torch.no_grad():
+        pointer.query.weight.copy_(torch.eye(6) * 10.0)
+        pointer.key.weight.copy_(torch.eye(6) * 10.0)
+    states = torch.zeros(1, 3, 6)
+    states[0, 1, 0] = 1.0  # only token 1 aligns with the query e_0
+    query = torch.zeros(1, 1, 6)
+    query[0, 0, 0] = 1.0
+    torch.testing.assert_close(pointer(query, states, positions, valid), positions[:, 1:2], atol=1e-4, rtol=0)
+
+
+def test_position_pointer_needs_sample_heads_and_changes_only_the_position():
+    from geomola.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="position_pointer"):
+        tiny(position_pointer=True, head_output="epsilon", loss_target="epsilon")
+    torch.manual_seed(0)
+    model = Policy3D(tiny(position_pointer=True))
+    batch = make_batch(b=2)
+    ctx = model.encode_context(batch)
+    noisy_p, noisy_r = torch.randn(2, 1, 1, 3), torch.randn(2, 1, 1, 6)
+    t = torch.tensor([3, 7])
+    pos_a, rot_a, grip_a = model.heads(ctx, noisy_p, noisy_r, t)
+    with torch.no_grad():
+        model.pointer.origin_key.add_(5.0)  # moves only the pointer's weights
+    pos_b, rot_b, grip_b = model.heads(ctx, noisy_p, noisy_r, t)
+    assert not torch.allclose(pos_a, pos_b)
+    torch.testing.assert_close(rot_a, rot_b)
+    torch.testing.assert_close(grip_a, grip_b)

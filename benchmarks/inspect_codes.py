@@ -7,7 +7,8 @@ Without --data/--latents: a synthetic dataset (tests/fixtures/synthetic.py) and 
 initialised model of the `tiny` pretrain preset (speed does not depend on the weights). In one
 run it prints frames/s of (1) the bare read of every frame's RGB + pointmap arrays
 (`ds.read_frames`, the floor), (2) the frame loader alone (read, resize, normalise, collate),
-(3) the whole encoding pass (loader + frozen encoder + codebook), and the ratio (3)/(1).
+(3) the whole encoding pass (loader + frozen encoder + codebook), and the ratio (3)/(1); then the
+seconds of the next-keypose probe on those codes (`--no-probe` in inspect-codes skips it).
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ def main() -> None:
 
     from geomola.data.dataset import open_dataset
     from geomola.data.windows import FrameWindowDataset, collate_windows
+    from geomola.eval.inspect_codes import probe_section
     from geomola.runs.codes import encode_frames
     from geomola.runs.latent_run import load_run
 
@@ -106,13 +108,16 @@ def main() -> None:
             for _ in DataLoader(windows, batch_size=args.batch_size, collate_fn=collate_windows):
                 pass
 
-        def encode() -> None:
-            encode_frames(run, ds, episodes, batch_size=args.batch_size, show_progress=False)
+        def encode() -> dict:
+            codes = encode_frames(run, ds, episodes, batch_size=args.batch_size, show_progress=False)
             if args.device.startswith("cuda"):
                 torch.cuda.synchronize()
+            return codes
 
-        encode()  # warm-up (allocator, kernels)
+        codes = encode()  # warm-up (allocator, kernels)
         t_bare, t_load, t_enc = (best_time(f, args.repeats) for f in (bare, loader_only, encode))
+        probe: dict = {}
+        t_probe = best_time(lambda: probe.update(probe_section(ds, episodes, codes, run.num_codes)), args.repeats)
         print(
             f"dataset {data}: {len(episodes)} episodes, {n} frames, cameras {cams}, model image "
             f"{tuple(run.cfg.image_size)}, batch {args.batch_size}, device {args.device}, threads {args.threads}"
@@ -122,6 +127,7 @@ def main() -> None:
         print(
             f"encoding pass (loader+model) {n / t_enc:9.1f} frames/s  ({100 * t_bare / t_enc:.1f} % of the bare read)"
         )
+        print(f"probe ({probe['samples']} samples, {probe['status']})  {t_probe:9.2f} s")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""`geomola inspect-codes`: what the codebook of a pretraining run learned (usage, tasks, motion, transfer)."""
+"""`geomola inspect-codes`: what the codebook of a pretraining run learned (usage, tasks, motion, transfer, probe)."""
 
 from __future__ import annotations
 
@@ -126,8 +126,36 @@ def print_report(report) -> None:
                 f"  ep {s.episode} t={s.frame} ({s.task}), own codes [{_tuple_text(s.encoded_codes)}]: "
                 f"moving {_fmt(s.moving_fraction and 100 * s.moving_fraction, '.1f')} %, mean {mean}"
             )
+    if report.probe is not None:
+        print_probe(report.probe)
     for p in report.plots:
         console.print(f"plot {p}")
+
+
+def print_probe(probe) -> None:
+    """The probe's table: each input's held-out next-keypose scores, or why the probe was skipped."""
+    if probe.status == "skipped":
+        console.print(f"probe skipped: {probe.message}")
+        return
+    table = Table(
+        title=f"probe: the next-keypose displacement and gripper change from each input ({probe.samples} samples, {probe.episodes} episodes, "
+        f"{probe.folds} folds split by episode)"
+    )
+    for col in ("input", "features", "error median (cm)", "error mean (cm)", "R^2", "gripper acc", "balanced acc"):
+        table.add_column(col, justify="left" if col == "input" else "right")
+    for row in probe.inputs:
+        table.add_row(
+            row.input,
+            str(row.features),
+            _fmt(row.displacement_median_cm),
+            _fmt(row.displacement_mean_cm),
+            _fmt(row.displacement_r2, ".3f"),
+            f"{100 * row.gripper_accuracy:.1f} %",
+            f"{100 * row.gripper_balanced_accuracy:.1f} %",
+        )
+    console.print(table)
+    classes = ", ".join(f"{k} {v}" for k, v in probe.gripper_classes.items())
+    console.print(f"gripper changes (sample x arm): {classes}; observation: {probe.observation_definition}")
 
 
 def inspect_codes(
@@ -143,7 +171,10 @@ def inspect_codes(
     batch_size: int = typer.Option(32, "--batch-size", help="frames per encoding batch"),
     workers: int = typer.Option(0, "--workers", help="data-loading worker processes"),
     top: int = typer.Option(10, "--top", help="number of most frequent tuples to report"),
-    seed: int = typer.Option(0, "--seed", help="seed of the random baselines and the transfer sampling"),
+    seed: int = typer.Option(0, "--seed", help="seed of the random baselines, the transfer sampling, the probe folds"),
+    probe: bool = typer.Option(
+        True, "--probe/--no-probe", help="predict the next keypose from the codes, the raw observation and chance"
+    ),
     threads: Threads = None,
 ) -> None:
     """Codebook usage, per-task codes, code -> motion. Example: geomola inspect-codes --data out/open_drawer --latents runs/pre --plots plots"""
@@ -168,6 +199,7 @@ def inspect_codes(
         top_k=top,
         seed=seed,
         show_progress=True,
+        probe=probe,
     )
     origin = (
         f"encoded {result.encoded_now} frames in {result.encode_seconds:.1f} s"

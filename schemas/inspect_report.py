@@ -10,7 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-INSPECT_REPORT_VERSION = "1.0"
+INSPECT_REPORT_VERSION = "1.1"
 
 
 class _Strict(BaseModel):
@@ -161,6 +161,42 @@ class TransferSection(_Strict):
     description: str | None = Field(description="the mean displacement in words")
 
 
+class ProbeInput(_Strict):
+    """Held-out scores of one input of the probe (pooled over the episode folds)."""
+
+    input: str = Field(description="'codes', 'observation', 'codes+observation' or 'chance'")
+    features: int = Field(ge=0, description="columns of the input (0 for chance: the training mean / majority)")
+    displacement_median_cm: float | None = Field(
+        description="median over samples and arms of |predicted - true| next-keypose displacement, cm"
+    )
+    displacement_mean_cm: float | None = Field(description="the same error's mean, cm")
+    displacement_r2: float | None = Field(
+        description="1 - SSE / SST over all arms and axes; about 0 or below for chance, 1 for an exact fit"
+    )
+    gripper_accuracy: float = Field(ge=0.0, le=1.0, description="per (sample, arm) gripper-change class")
+    gripper_balanced_accuracy: float = Field(
+        ge=0.0, le=1.0, description="per arm the mean recall over the classes present, mean over arms"
+    )
+    lambdas: list[float] = Field(description="ridge strength chosen by inner episode CV, per fold")
+
+
+class ProbeSection(_Strict):
+    """What the codes at t know about the next keypose, against the raw observation and chance."""
+
+    status: Literal["ok", "skipped"]
+    message: str | None = Field(None, description="why the probe was skipped")
+    samples: int = Field(ge=0, description="keypose samples (observed frame -> next keypose)")
+    episodes: int = Field(ge=0, description="episodes holding samples")
+    folds: int = Field(ge=0, description="cross-validation folds split by episode: min(5, episodes)")
+    arms: int = Field(ge=0)
+    dense_stride: int = Field(ge=0, description="observed frames per segment: every Nth, 0 = keyposes only")
+    observation_definition: str
+    gripper_classes: dict[str, int] = Field(
+        default_factory=dict, description="(sample, arm) pairs per gripper change: none, close, open"
+    )
+    inputs: list[ProbeInput] = Field(default_factory=list)
+
+
 class InspectReport(_Strict):
     """What the codebook of a pretraining run learned on a dataset (`geomola inspect-codes --json`)."""
 
@@ -173,4 +209,5 @@ class InspectReport(_Strict):
     tasks: TaskSection
     motion: MotionSection
     transfer: TransferSection | None = None
+    probe: ProbeSection | None = Field(None, description="null with --no-probe")
     plots: list[str] = Field(default_factory=list)

@@ -4,7 +4,8 @@ Assignments (the hard code tuple of every frame) come from `geomola.runs.codes`,
 run folder; every frame is encoded with its episode's first instruction paraphrase.
 Code to motion uses the end-effector motion from t to the last frame of the run's future window
 (t + w * stride, or the next keypose with `options.future=keypose`), counting only frames whose
-window ends on a real frame of the episode.
+window ends on a real frame of the episode. The probe (`code_probe`) asks how well the codes at t
+alone predict the next keypose, beside the raw observation and chance.
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ from geomola.data.sampling import split_episodes
 from geomola.data.windows import window_frames
 from geomola.errors import ConfigError
 from geomola.eval import code_motion as cm
+from geomola.eval import code_probe as cp
 from geomola.eval import codebook_stats as cs
 from geomola.eval import plots as pl
+from geomola.eval import probe_samples as ps
 from geomola.eval.transfer import transfer_tuple
 from geomola.runs.codes import CACHE_DIR, assignments, manifest_sha256
 from geomola.runs.latent_run import LoadedRun, load_run
@@ -156,6 +159,7 @@ def build_report(
     min_distance: float,
     transfer: dict | None = None,
     plots: Sequence[Path] = (),
+    probe: dict | None = None,
 ) -> InspectReport:
     """The validated `InspectReport` of one inspection."""
     frames = {t: int(np.asarray(h)[0].sum()) for t, h in stats.task_counts.items()}
@@ -199,9 +203,54 @@ def build_report(
             "tuples": _labeling_dict(tuples),
         },
         "transfer": transfer,
+        "probe": probe,
         "plots": [str(p) for p in plots],
     }
     return InspectReport.model_validate(_nan_to_none(data))
+
+
+def probe_section(
+    ds: Dataset,
+    episodes: Sequence[int],
+    codes: dict[int, np.ndarray],
+    num_codes: int,
+    dense_stride: int = 1,
+    seed: int = 0,
+) -> dict:
+    """The report's probe section: codes, raw observation, both, and chance predicting the next keypose
+    ("skipped" with the reason when fewer than two episodes hold keypose samples)."""
+    samples = ps.probe_samples(ds, episodes, codes, dense_stride)
+    n_eps = 0 if samples is None else len(np.unique(samples.episodes))
+    section: dict[str, Any] = {
+        "status": "skipped",
+        "samples": 0 if samples is None else len(samples.episodes),
+        "episodes": n_eps,
+        "folds": 0,
+        "arms": 0 if samples is None else samples.gripper.shape[1],
+        "dense_stride": dense_stride,
+        "observation_definition": ps.OBSERVATION_DEFINITION,
+    }
+    if n_eps < 2:
+        section["message"] = (
+            "the probe needs keypose samples in at least 2 episodes to split train and test by episode; "
+            f"episodes with samples: {n_eps} of {len(episodes)} inspected"
+        )
+        return section
+    onehot = ps.code_features(samples.codes, num_codes)
+    inputs = {
+        "codes": onehot,
+        "observation": samples.observation,
+        "codes+observation": np.concatenate([onehot, samples.observation], axis=1),
+    }
+    scores, folds = cp.probe(inputs, samples.displacement, samples.gripper, samples.episodes, seed)
+    counts = np.bincount(samples.gripper.ravel(), minlength=len(cp.GRIPPER_CLASSES))
+    section.update(
+        status="ok",
+        folds=folds,
+        gripper_classes={c: int(n) for c, n in zip(cp.GRIPPER_CLASSES, counts)},
+        inputs=[asdict(s) for s in scores],
+    )
+    return section
 
 
 def parse_tuple(text: str, positions: int, num_codes: int) -> list[int]:
@@ -234,8 +283,11 @@ def inspect_codes(
     min_distance: float = cm.MIN_DISTANCE,
     transfer_steps: int | None = None,
     show_progress: bool = True,
+    probe: bool = True,
+    probe_stride: int = 1,
 ) -> Inspection:
-    """Encode (or read back) the codes of the chosen episodes and compute the whole report."""
+    """Encode (or read back) the codes of the chosen episodes and compute the whole report
+    (`probe`: also the next-keypose probe over keypose samples every `probe_stride` frames)."""
     ds = open_dataset(data)
     run = latents if isinstance(latents, LoadedRun) else load_run(latents)
     episodes = select_episodes(len(ds), which, run.val_episodes, run.val_seed)
@@ -264,6 +316,7 @@ def inspect_codes(
             pl.plot_task_heatmap(stats, pdir / "task_codes.png"),
             pl.plot_code_motion(positions + [tuples], pdir / "code_motion.png"),
         ]
+    probe_dict = probe_section(ds, episodes, per_ep, run.num_codes, probe_stride, seed) if probe else None
     report = build_report(
         ds,
         run,
@@ -278,6 +331,7 @@ def inspect_codes(
         min_distance,
         transfer_dict,
         plots,
+        probe_dict,
     )
     if json_path is not None:
         path = Path(json_path)

@@ -236,6 +236,7 @@ def _cli_end_to_end(data: Path, run_dir: Path, tmp_path: Path, scenes: int) -> d
     )
     assert out.exit_code == 0, out.output
     assert "code usage per position" in out.output and "task information" in out.output
+    assert "probe: the next-keypose displacement and gripper change from each input" in out.output
     doc = json.loads(report.read_text())
     jsonschema.validate(doc, load_schema("inspect_report.schema.json"))
     assert len(doc["plots"]) == 4
@@ -243,9 +244,10 @@ def _cli_end_to_end(data: Path, run_dir: Path, tmp_path: Path, scenes: int) -> d
         _check_png(Path(p))
     assert len(doc["transfer"]["scenes"]) == scenes
     again = CliRunner().invoke(
-        app, ["inspect-codes", "--data", str(data), "--latents", str(run_dir), "--episodes", "val"]
+        app, ["inspect-codes", "--data", str(data), "--latents", str(run_dir), "--episodes", "val", "--no-probe"]
     )
     assert again.exit_code == 0 and "read back" in again.output, again.output
+    assert "probe:" not in again.output and "probe skipped" not in again.output
     return doc
 
 
@@ -279,3 +281,46 @@ def test_cli_bad_run_folder_is_a_clear_error(dataset, tmp_path):
     out = CliRunner().invoke(app, ["inspect-codes", "--data", str(dataset), "--latents", str(tmp_path / "nope")])
     assert out.exit_code != 0
     assert "nope" in str(out.exception) or "nope" in out.output
+
+
+def test_probe_section_is_reported_printed_and_skipped_when_too_few_episodes(dataset, run, tmp_path):
+    from geomola.cli.console import console
+    from geomola.cli.inspect_codes import print_report
+
+    res = ic.inspect_codes(dataset, run, "all", json_path=tmp_path / "p.json", show_progress=False)
+    doc = json.loads((tmp_path / "p.json").read_text())
+    jsonschema.validate(doc, load_schema("inspect_report.schema.json"))
+    probe = doc["probe"]
+    # keyposes 3, 8, 9 of 10 frames: frames 0..8 observe the next keypose, in each of the 4 episodes
+    assert (probe["status"], probe["samples"], probe["episodes"], probe["folds"]) == ("ok", 36, 4, 4)
+    assert [i["input"] for i in probe["inputs"]] == ["codes", "observation", "codes+observation", "chance"]
+    assert sum(probe["gripper_classes"].values()) == 36 * probe["arms"]
+    by = {i["input"]: i for i in probe["inputs"]}
+    assert by["codes"]["features"] == run.positions * run.num_codes and by["chance"]["features"] == 0
+    assert by["chance"]["displacement_r2"] <= 0.02
+    # the codes row is the probe of the inspected frames' own codes (frames 0..8 of each episode)
+    from geomola.eval import code_probe as cp
+    from geomola.eval.probe_samples import code_features
+
+    ds = open_dataset(dataset)
+    pose = [np.asarray(ds.episode(e)["ee_state"], np.float64) for e in range(4)]
+    targets = [3, 3, 3, 8, 8, 8, 8, 8, 9]
+    disp = np.concatenate([p[targets, :, :3] - p[:9, :, :3] for p in pose])
+    grip = np.concatenate([cp.gripper_change_classes(p[:9, :, 7], p[targets, :, 7]) for p in pose])
+    own = res.codes.reshape(4, 10, -1)[:, :9].reshape(36, -1)
+    (codes, chance), _ = cp.probe({"codes": code_features(own, run.num_codes)}, disp, grip, np.repeat(range(4), 9))
+    assert by["codes"]["displacement_r2"] == pytest.approx(codes.displacement_r2)
+    assert by["codes"]["gripper_accuracy"] == pytest.approx(codes.gripper_accuracy)
+    assert by["chance"]["displacement_median_cm"] == pytest.approx(chance.displacement_median_cm)
+    with console.capture() as cap:
+        print_report(res.report)
+    assert (
+        "probe: the next-keypose displacement and gripper change from each input (36 samples, 4 episodes, 4 folds"
+        in cap.get()
+    )
+    assert ic.inspect_codes(dataset, run, "all", show_progress=False, probe=False).report.probe is None
+    val = ic.inspect_codes(dataset, run, "val", show_progress=False).report.probe  # one val episode
+    assert val.status == "skipped" and "at least 2 episodes" in val.message and val.inputs == []
+    with console.capture() as cap:
+        print_report(ic.inspect_codes(dataset, run, "val", show_progress=False).report)
+    assert "probe skipped: the probe needs keypose samples in at least 2 episodes" in cap.get()

@@ -135,7 +135,7 @@ def test_sample_heads_give_the_exact_noise_for_the_true_clean_sample():
 
 
 def test_epsilon_heads_train_and_sample():
-    model = Policy3D(tiny(head_output="epsilon", loss_target="epsilon"))
+    model = Policy3D(tiny(head_output="epsilon", loss_target="epsilon", position_pointer=False))
     batch = make_batch(b=2)
     loss, _ = model.loss(batch)
     loss.backward()
@@ -187,7 +187,7 @@ def test_scene_tokens_drop_invalid_points_and_follow_fps_ratio():
 
 def test_sample_loss_compares_the_clean_sample_with_every_step_alike():
     """loss_target="sample": the L1 terms are |head - x0|, whatever the step (known answer with zeroed heads)."""
-    model = Policy3D(tiny(loss_target="sample"))
+    model = Policy3D(tiny(loss_target="sample", position_pointer=False))
     for head in (model.position_head, model.rotation_head):  # heads output exactly 0
         torch.nn.init.zeros_(head[2].weight)
         torch.nn.init.zeros_(head[2].bias)

@@ -54,10 +54,10 @@ def test_tiny_policy_fits_every_keypose_of_its_training_demos(tmp_path, gl_ok):
     }
     print(f"per keypose index (median, p90) cm: {table}")  # pytest -s shows it
     assert len(table) >= 9  # start -> first keypose, ..., the pose above the cube (1), the grasp (2), ...
-    # issue 14's bar at every index, the pose above the cube included: measured 0.43 / 1.05 cm there and
-    # at most 0.09 / 0.34 cm elsewhere (seed 0; seed 1 alike, seed 2 collapsed, benchmarks/RESULTS.md);
-    # without the preset's lr warm-up the right arm's pose above the cube stayed one constant guess
-    # (median 1.3 cm over both arms, p90 13 cm), which the old bar (median < 1.5 cm) let through
+    # issue 14's bar at every index, the pose above the cube included: with the position pointer
+    # measured 0.69 / 1.29 cm there, 0.32 / 0.50 cm at the grasp and at most 0.06 / 0.26 cm elsewhere
+    # (seed 0); without the pointer some seeds kept the right arm's pose above the cube at one
+    # constant guess (median 1.3 cm over both arms, p90 13 cm; benchmarks/RESULTS.md, the idx1 lottery)
     worst_median = max(m.position_error_cm_median for m in report.per_keypose.values())
     worst_p90 = max(m.position_error_cm_p90 for m in report.per_keypose.values())
     assert worst_median < 1.0 and worst_p90 < 2.0, table

@@ -45,6 +45,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import shutil  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from geomola.sim.rollout import DEFAULT_SEED, RolloutSummary  # noqa: E402
@@ -84,8 +85,8 @@ def raw_folder(work: Path) -> Path:
     return work / "raw" / "transfer-cube"
 
 
-def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[Path, dict]:
-    """Scripted demos into work/raw, converted into work/data (reused when present)."""
+def record_and_convert(work: Path, demos: int, size: tuple[int, int], seed: int = 0) -> tuple[Path, dict]:
+    """Scripted demos (seeds `seed`, `seed` + 1, ...) into work/raw, converted into work/data (reused when present)."""
     from geomola.pipelines.aloha import AlohaSource
     from geomola.pipelines.driver import ConvertOptions, convert
     from geomola.sim.recorder import record
@@ -94,7 +95,7 @@ def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[P
     info: dict = {}
     if not (raw / "instructions.json").is_file():
         t0 = time.perf_counter()
-        s = record(raw, task="transfer-cube", episodes=demos, seed=0, height=size[0], width=size[1], fps=25)
+        s = record(raw, task="transfer-cube", episodes=demos, seed=seed, height=size[0], width=size[1], fps=25)
         info = {"scripted_success": s.success_rate, "written": len(s.written), "record_s": time.perf_counter() - t0}
         print(
             f"recorded {len(s.written)}/{demos} demos (scripted success {s.success_rate:.0%}) "
@@ -109,6 +110,20 @@ def record_and_convert(work: Path, demos: int, size: tuple[int, int]) -> tuple[P
     return data, info
 
 
+def pretrain_overrides(steps: int) -> dict:
+    """The benchmarks' changes to the tiny pretraining preset: `steps` per VAE and for the latent model."""
+    return {
+        "train.steps": steps,
+        "train.epochs": None,
+        "train.ckpt_every": steps,
+        "vae_train.steps": steps,
+        "vae_train.ckpt_every": steps,
+        "options.rgb_vae_steps": steps,
+        "options.eval_windows": 8,
+        "options.calib_frames": 128,
+    }
+
+
 def pretrain(work: Path, data: Path, steps: int) -> tuple[Path, float]:
     """Tiny pretraining with `steps` steps per VAE and for the latent model (reused when done)."""
     from geomola.runs.config import load_config
@@ -118,20 +133,7 @@ def pretrain(work: Path, data: Path, steps: int) -> tuple[Path, float]:
     if (run / "latents" / "eval.json").is_file():
         return run, 0.0
     t0 = time.perf_counter()
-    cfg = load_config(
-        "pretrain/tiny",
-        None,
-        {
-            "train.steps": steps,
-            "train.epochs": None,
-            "train.ckpt_every": steps,
-            "vae_train.steps": steps,
-            "vae_train.ckpt_every": steps,
-            "options.rgb_vae_steps": steps,
-            "options.eval_windows": 8,
-            "options.calib_frames": 128,
-        },
-    )
+    cfg = load_config("pretrain/tiny", None, pretrain_overrides(steps))
     run_pretrain(cfg, data, run, resume=run.exists(), log=lambda m: print(m, flush=True))
     return run, time.perf_counter() - t0
 
@@ -154,6 +156,7 @@ def train_for_budget(
     overrides: dict,
     probe_steps: int = 100,
     steps: int | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> dict:
     """Train the tiny policy once, for `steps` or for as many as fit in `budget_s` of wall time.
 
@@ -165,7 +168,7 @@ def train_for_budget(
     from geomola.runs.config import load_config
     from geomola.train.policy import run_train_policy
 
-    log = lambda m: print(m, flush=True)  # noqa: E731
+    log = log or (lambda m: print(m, flush=True))
     values = {"train.epochs": None, "train.ckpt_every": 1_000_000, "train.log_every": 25, **overrides}
     if latents is None:
         values["model.no_latents"] = True

@@ -1,7 +1,9 @@
 """FLOP helpers for the benchmarks: the device's achieved matmul rate and a step's FLOP count.
 
 A training benchmark reports utilisation as `measure_step_flops(step) * steps_per_s /
-measure_matmul_flops()`, both measured in the same run on the same device.
+measure_matmul_flops()`, both measured in the same run on the same device. The counter is torch's,
+plus the formulas of the CPU flash-attention kernels it lacks (torch registers the CUDA ones only,
+so on CPU every scaled_dot_product_attention counted zero).
 Run `python benchmarks/matmul_flops.py` to print the matmul rate of this machine.
 """
 
@@ -15,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: the repository, for `benchmarks.`
 
@@ -49,9 +51,28 @@ def measure_matmul_flops(
             return 2.0 * n**3 * calls / elapsed
 
 
+def _cpu_attention(query: Any, key: Any, value: Any, *args: Any, out_shape: Any = None, **kwargs: Any) -> int:
+    return sdpa_flop_count(query, key, value)  # arguments arrive as shapes
+
+
+def _cpu_attention_backward(grad: Any, query: Any, key: Any, value: Any, *args: Any, **kwargs: Any) -> int:
+    return sdpa_backward_flop_count(grad, query, key, value)
+
+
+def flop_counter() -> FlopCounterMode:
+    """torch's FLOP counter (no display) that also counts CPU attention: the CPU flash kernel and its
+    backward get the formulas torch gives the CUDA ones (two batched matmuls forward, five backward)."""
+    aten = torch.ops.aten
+    extra = {
+        aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention,
+        aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_attention_backward,
+    }
+    return FlopCounterMode(display=False, custom_mapping=extra)
+
+
 def measure_step_flops(fn: Callable[[], Any]) -> float:
     """FLOPs of one call of `fn` (count forward and backward by calling both inside it)."""
-    counter = FlopCounterMode(display=False)
+    counter = flop_counter()
     with counter:
         fn()
     return float(counter.get_total_flops())

@@ -59,13 +59,21 @@ class DenoisingBlock(nn.Module):
         nn.init.normal_(self.ada[1].weight, std=0.02)  # small, not zero: overfits a batch ~2x sooner
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x, valid, rope, cond, cond_valid, temb):  # noqa: ANN001 - internal block
-        """Update tokens x (B, N, D) given their validity, rotary tables, conditions and step embedding."""
+    def forward(self, x, valid, rope, cond, cond_valid, temb, cond_kv=None, n_out=None):  # noqa: ANN001
+        """Update tokens x (B, N, D) given their validity, rotary tables, conditions and step embedding.
+
+        cond_kv: the cross-attention's keys and values of `cond` (`cross_attn.project_kv`), made once
+        when cond is reused; n_out: update and return only the first n_out tokens, all N still serving
+        as keys and values (the last block, when only the trajectory tokens are read)."""
         mods = self.ada(temb).chunk(9, dim=-1)
         h = _modulate(self.norms[0](x), mods[0], mods[1])
-        x = x + mods[2][:, None] * self.self_attn(h, key_valid=valid, rope_q=rope, rope_k=rope)
+        q, rope_q = h, rope
+        if n_out is not None:
+            x, q, rope_q = x[:, :n_out], h[:, :n_out], (rope[0][:, :n_out], rope[1][:, :n_out])
+        x = x + mods[2][:, None] * self.self_attn(q, context=h, key_valid=valid, rope_q=rope_q, rope_k=rope)
         h = _modulate(self.norms[1](x), mods[3], mods[4])
-        x = x + mods[5][:, None] * self.cross_attn(h, context=cond, key_valid=cond_valid)
+        kv = self.cross_attn.project_kv(cond) if cond_kv is None else cond_kv
+        x = x + mods[5][:, None] * self.cross_attn(h, key_valid=cond_valid, kv=kv)
         h = _modulate(self.norms[2](x), mods[6], mods[7])
         return x + mods[8][:, None] * self.ffn(h)
 
@@ -287,14 +295,18 @@ class Policy3D(nn.Module):
             valids.append(torch.ones(b, 1, dtype=torch.bool, device=dev))
         return parts, valids
 
-    def encode_context(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        """Everything that does not change across denoising steps, computed once per batch."""
+    def encode_context(self, batch: dict[str, Any], cache: bool = True) -> dict[str, Any]:
+        """Everything that does not change across denoising steps, computed once per batch: the context
+        tokens, their positions and validity, the condition memory, the proprioception summary and,
+        with `cache`, the context tokens' rotary tables ("ctx_rope") and each block's cross-attention
+        keys and values of the memory ("cond_kv"), which `heads` otherwise computes on every call
+        (the cache holds the weights' values: encode again after changing them)."""
         dev = self._device()
         get = lambda k: batch[k].to(dev) if batch.get(k) is not None else None  # noqa: E731
         s_tok, s_pos, s_val = self.scene_tokens(get("rgb").float(), get("pointmap"), get("valid"))
         p_tok, p_pos, p_val, p_sum = self.proprio_tokens(get("ee_state").float(), get("history"), get("history_valid"))
         cond, cond_valid = self.condition_tokens(batch)
-        return dict(
+        ctx: dict[str, Any] = dict(
             ctx_tok=torch.cat([p_tok, s_tok], 1),
             ctx_pos=torch.cat([p_pos, s_pos], 1),
             ctx_valid=torch.cat([p_val, s_val], 1),
@@ -302,11 +314,15 @@ class Policy3D(nn.Module):
             cond_valid=cond_valid,
             proprio=p_sum,
         )
+        if cache:
+            ctx["ctx_rope"] = self.rotary(ctx["ctx_pos"])
+            ctx["cond_kv"] = [block.cross_attn.project_kv(cond) for block in self.blocks]
+        return ctx
 
     # ------------------------------------------------------------------ denoiser
 
     def heads(
-        self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor
+        self, ctx: dict[str, Any], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Raw head outputs (the noise or the clean sample, per `head_output`) for position (B, h, A, 3)
         and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
@@ -315,12 +331,16 @@ class Policy3D(nn.Module):
         traj = traj + self.step_embed.weight[None, :h, None] + self.arm_embed.weight[None, None]
         n_traj = h * arms
         x = torch.cat([traj.flatten(1, 2), ctx["ctx_tok"]], 1)
-        pos = torch.cat([noisy_pos.flatten(1, 2), ctx["ctx_pos"]], 1)
         valid = torch.cat([torch.ones(b, n_traj, dtype=torch.bool, device=x.device), ctx["ctx_valid"]], 1)
-        rope = self.rotary(pos)
+        rope_traj = self.rotary(noisy_pos.flatten(1, 2))
+        rope_ctx = ctx.get("ctx_rope") or self.rotary(ctx["ctx_pos"])
+        rope = (torch.cat([rope_traj[0], rope_ctx[0]], 1), torch.cat([rope_traj[1], rope_ctx[1]], 1))
         temb = self.time_mlp(timestep_embedding(t, self.config.embedding_dim)) + ctx["proprio"]
-        for block in self.blocks:
-            x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb)
+        cond_kv = ctx.get("cond_kv") or [None] * len(self.blocks)
+        last = len(self.blocks) - 1
+        n_out = n_traj if self.pointer is None else None  # no pointer: only the trajectory tokens are read
+        for i, (block, kv) in enumerate(zip(self.blocks, cond_kv)):
+            x = block(x, valid, rope, ctx["cond"], ctx["cond_valid"], temb, kv, n_out if i == last else None)
         shift, scale = self.out_ada(temb).chunk(2, dim=-1)
         y = _modulate(self.out_norm(x[:, :n_traj]), shift, scale)
         position = self.position_head(y)
@@ -331,7 +351,7 @@ class Policy3D(nn.Module):
         return position.unflatten(1, (h, arms)), self.rotation_head(y), self.gripper_head(y)[..., 0]
 
     def denoise(
-        self, ctx: dict[str, torch.Tensor], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor
+        self, ctx: dict[str, Any], noisy_pos: torch.Tensor, noisy_rot: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Noise predictions for position (B, h, A, 3) and 6D rotation (B, h, A, 6), and gripper logits (B, h, A)."""
         out_p, out_r, logits = self.heads(ctx, noisy_pos, noisy_rot, t)

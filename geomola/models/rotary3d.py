@@ -73,6 +73,16 @@ class MultiHeadAttention(nn.Module):
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         return x.unflatten(-1, (self.num_heads, -1)).transpose(1, 2)  # (B, H, N, Dh)
 
+    def project_kv(
+        self, context: torch.Tensor, rope_k: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys (rotary-encoded when rope_k is given) and values (B, H, M, Dh) of a context (B, M, D):
+        computed once, they serve every query of a context that does not change (a sampler's steps)."""
+        k = self.k_proj(context)
+        if rope_k is not None:
+            k = apply_rotary(k, *rope_k)
+        return self._heads(k), self._heads(self.v_proj(context))
+
     def forward(
         self,
         x: torch.Tensor,
@@ -80,20 +90,16 @@ class MultiHeadAttention(nn.Module):
         key_valid: torch.Tensor | None = None,
         rope_q: tuple[torch.Tensor, torch.Tensor] | None = None,
         rope_k: tuple[torch.Tensor, torch.Tensor] | None = None,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Attend from x (B, N, D) to context (default x); key_valid (B, M) marks usable keys."""
-        context = x if context is None else context
-        q, k, v = self.q_proj(x), self.k_proj(context), self.v_proj(context)
+        """Attend from x (B, N, D) to context (default x), or to the keys and values `kv` that
+        `project_kv` made of it; key_valid (B, M) marks usable keys."""
+        q = self.q_proj(x)
         if rope_q is not None:
             q = apply_rotary(q, *rope_q)
-        if rope_k is not None:
-            k = apply_rotary(k, *rope_k)
+        k, v = self.project_kv(x if context is None else context, rope_k) if kv is None else kv
         mask = None if key_valid is None else key_valid[:, None, None, :]
         out = F.scaled_dot_product_attention(
-            self._heads(q),
-            self._heads(k),
-            self._heads(v),
-            attn_mask=mask,
-            dropout_p=self.dropout if self.training else 0.0,
+            self._heads(q), k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
         )
         return self.out_proj(out.transpose(1, 2).flatten(-2))

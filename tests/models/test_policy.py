@@ -375,3 +375,74 @@ def test_position_pointer_needs_sample_heads_and_changes_only_the_position():
     assert not torch.allclose(pos_a, pos_b)
     torch.testing.assert_close(rot_a, rot_b)
     torch.testing.assert_close(grip_a, grip_b)
+
+
+# ------------------------------------------------------------------ what sampling computes once
+
+
+def _perturbed(cfg) -> Policy3D:
+    """A policy whose near-zero-initialised paths (conditions, modulation) are switched on by noise."""
+    torch.manual_seed(0)
+    model = Policy3D(cfg)
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    return model
+
+
+CACHE_CASES = {
+    "tiny (pointer: every block returns all tokens)": dict(),
+    "no pointer, two arms, horizon 3 (the last block returns the trajectory only)": dict(
+        position_pointer=False, n_arms=2, mode="trajectory", horizon=3
+    ),
+}
+
+
+@pytest.mark.parametrize("overrides", CACHE_CASES.values(), ids=list(CACHE_CASES))
+def test_cached_context_changes_no_output_no_sample_and_no_gradient(overrides, monkeypatch):
+    model = _perturbed(tiny(**overrides))
+    cfg = model.config
+    batch = make_batch(b=2, horizon=cfg.horizon, n_arms=cfg.n_arms, size=64)
+    g = torch.Generator().manual_seed(5)
+    shape = (2, cfg.horizon, cfg.n_arms)
+    pos, rot, t = torch.randn(*shape, 3, generator=g), torch.randn(*shape, 6, generator=g), torch.tensor([3, 11])
+    with torch.no_grad():
+        cached = model.encode_context(batch)
+        plain = model.encode_context(batch, cache=False)
+        assert "ctx_rope" in cached and len(cached["cond_kv"]) == cfg.num_layers and "cond_kv" not in plain
+        for a, b in zip(model.heads(cached, pos, rot, t), model.heads(plain, pos, rot, t)):
+            torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+
+    def outputs() -> tuple[torch.Tensor, torch.Tensor]:
+        model.eval()
+        s = model.sample(batch, sampler="ddim", steps=5, generator=torch.Generator().manual_seed(1))
+        model.train()
+        model.zero_grad()
+        torch.manual_seed(2)
+        model.loss(batch)[0].backward()
+        grads = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+        return torch.cat([v.flatten() for v in s.values()]), grads
+
+    sample_cached, grad_cached = outputs()
+    uncached = Policy3D.encode_context
+    monkeypatch.setattr(Policy3D, "encode_context", lambda self, b, cache=True: uncached(self, b, cache=False))
+    sample_plain, grad_plain = outputs()
+    torch.testing.assert_close(sample_cached, sample_plain, atol=1e-6, rtol=0)
+    torch.testing.assert_close(grad_cached, grad_plain, atol=1e-6, rtol=1e-6)
+
+
+def test_a_block_asked_for_the_first_tokens_returns_them_unchanged():
+    model = _perturbed(tiny(position_pointer=False))
+    block = model.blocks[0].eval()
+    g = torch.Generator().manual_seed(3)
+    x, pos = torch.randn(2, 9, 48, generator=g), torch.rand(2, 9, 3, generator=g)
+    valid = torch.rand(2, 9, generator=g) > 0.3
+    valid[:, 0] = True
+    cond, cond_valid = torch.randn(2, 5, 48, generator=g), torch.ones(2, 5, dtype=torch.bool)
+    temb = torch.randn(2, 48, generator=g)
+    rope = model.rotary(pos)
+    with torch.no_grad():
+        full = block(x, valid, rope, cond, cond_valid, temb)
+        first = block(x, valid, rope, cond, cond_valid, temb, block.cross_attn.project_kv(cond), n_out=2)
+    assert first.shape == (2, 2, 48)
+    torch.testing.assert_close(first, full[:, :2], atol=1e-6, rtol=0)
+    assert (full[:, :2] - block(x[:, :2], valid[:, :2], model.rotary(pos[:, :2]), cond, cond_valid, temb)).abs().max() > 1e-3

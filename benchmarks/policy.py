@@ -2,7 +2,7 @@
 one denoising step, peak memory and where the FLOPs go; then the DDPM vs DDIM offline trade-off.
 
     python benchmarks/policy.py [--presets tiny,rlbench] [--backbones cnn,clip-rn50] [--clip-weights FILE]
-                                [--batch 8] [--repeats 3] [--warmup 1] [--threads 2] [--matmul-n 1024]
+                                [--batch 8] [--repeats 3] [--warmup 1] [--threads 2] [--matmul-n 1024] [--profile ROWS]
                                 [--steps 200] [--policy RUN] [--data CONVERTED]
                                 [--rlbench ../shared/data/rlbench/open_drawer] [--skip-offline]
 
@@ -10,7 +10,9 @@ Part 1 runs each preset/backbone pair in a fresh process (`--one PRESET/BACKBONE
 one configuration are not disturbed by another's), at 1 camera, the preset's image size and
 embedding, on a batch of --batch keypose samples of a small synthetic dataset. It prints:
 - the FLOPs of a training step by part (benchmarks/policy_flops.py): the backbone, the scene encoding
-  (the rest of encode_context), one denoising step (the denoiser on the batch) and the backward pass;
+  (the rest of encode_context), one denoising step (the denoiser on the batch) and the backward pass,
+  counted by torch's counter plus the CPU attention kernels it lacks (rows measured before issue 16
+  counted no attention);
 - the training step's time (loss, backward, the training loop's optimiser) and its achieved FLOP/s
   beside a 1024^3 matmul's measured in the same process just after it; goal (issue 16): the rlbench
   step at >= 40 % of the matmul FLOP/s, printed as met or missed;
@@ -18,7 +20,8 @@ embedding, on a batch of --batch keypose samples of a small synthetic dataset. I
   DDPM over all the preset's steps and DDIM-10 (goal, issue 5: DDIM-10 >= 8x faster than DDPM-100);
 - peak memory (benchmarks/_memory.py): the resident memory the training step and a DDPM action add
   over the process's resident size before them (Linux high-water mark, reset before each phase),
-  beside that resident size (libraries, weights, the batch).
+  beside that resident size (libraries, weights, the batch);
+- with --profile ROWS, the ROWS operators of one training step that took the most time of their own.
 clip-rn50 is CLIP's ResNet-50 (frozen, layer2 features at stride 8); without --clip-weights it gets
 random weights of the same architecture, which cost the same but mean nothing, and says so.
 
@@ -155,6 +158,14 @@ def train_figures(tag: str, model: Any, batch: dict[str, Any], cfg: Any, args: a
         f"{f.total / step_s / 1e9:.1f} GFLOP/s = {100 * share:.1f} % of the matmul's {matmul / 1e9:.1f} GFLOP/s{goal}",
         flush=True,
     )
+    if args.profile:
+        from torch.profiler import profile
+
+        with profile() as prof:
+            step()
+        n = torch.get_num_threads()
+        print(f"{tag} one training step's operators by own time (torch.profiler, {n} thread{'s' if n != 1 else ''}):")
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profile), flush=True)
     model.zero_grad(set_to_none=True)
     return added_memory(peak, base)
 
@@ -218,7 +229,7 @@ def child_command(name: str, backbone: str, args: argparse.Namespace) -> list[st
     """The command measuring one preset/backbone pair in a fresh process."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--one", f"{name}/{backbone}", "--skip-offline"]
     cmd += ["--batch", str(args.batch), "--repeats", str(args.repeats), "--warmup", str(args.warmup)]
-    cmd += ["--threads", str(args.threads), "--matmul-n", str(args.matmul_n)]
+    cmd += ["--threads", str(args.threads), "--matmul-n", str(args.matmul_n), "--profile", str(args.profile)]
     return cmd + (["--clip-weights", str(args.clip_weights)] if args.clip_weights else [])
 
 
@@ -292,6 +303,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (0: leave as is)")
     parser.add_argument("--matmul-n", type=int, default=1024)
+    parser.add_argument("--profile", type=int, default=0, metavar="ROWS", help="print a step's top ROWS operators")
     parser.add_argument("--steps", type=int, default=200, help="training steps of the tiny policy in part 2")
     parser.add_argument("--policy", type=Path, help="a trained policy run to evaluate instead of training one")
     parser.add_argument("--data", type=Path, help="the converted dataset of --policy (default: convert --rlbench)")

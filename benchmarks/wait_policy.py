@@ -50,7 +50,7 @@ def child(args: argparse.Namespace) -> None:
         ds = geomola.open_dataset(
             write_synthetic_dataset(Path(tmp) / "synthetic", n_episodes=2, length=12, size=(64, 64))
         )
-        model, batch = preset_batch(args.preset, ds, args.batch)
+        model, batch, _ = preset_batch(args.preset, ds, args.batch)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     model.train()
     walls, cpus = [], []

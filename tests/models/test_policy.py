@@ -445,4 +445,6 @@ def test_a_block_asked_for_the_first_tokens_returns_them_unchanged():
         first = block(x, valid, rope, cond, cond_valid, temb, block.cross_attn.project_kv(cond), n_out=2)
     assert first.shape == (2, 2, 48)
     torch.testing.assert_close(first, full[:, :2], atol=1e-6, rtol=0)
-    assert (full[:, :2] - block(x[:, :2], valid[:, :2], model.rotary(pos[:, :2]), cond, cond_valid, temb)).abs().max() > 1e-3
+    assert (
+        full[:, :2] - block(x[:, :2], valid[:, :2], model.rotary(pos[:, :2]), cond, cond_valid, temb)
+    ).abs().max() > 1e-3

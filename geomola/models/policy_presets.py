@@ -193,7 +193,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # closed loop (84-90 % on 50 ALOHA demos) needed 64x64 inputs (at 32 px the 4 cm cube lies under
     # one feature token) and 32 of the 256 scene tokens kept, about the ~30 inside the workspace crop
     # the position pointer: without it the pose above the cube stayed one guess in 1 of 7 seeds on 25
-    # demos (and in 2 of 3 demo runs); with it 3 of 3 collapse-prone seeds fit and rolled out 16-17/20
+    # demos (and in 2 of 3 demo runs); with it 3 of 3 collapse-prone seeds fit and rolled out 16-17/20,
+    # and on 50 demos the closed loop reached 82 % without latents and 84 % with them (10 demos: 82 %)
     "tiny": dict(
         n_cameras=1,
         image_size=64,

@@ -15,11 +15,17 @@ from geomola.sim.stages import wilson_interval
 
 # the paper's ablation, strongest first: full >= w/o RGB >= w/o pointmap >= no latents
 VARIANTS = ("full", "no-rgb", "no-pointmap", "no-latents")
+# the full model pretrained on other frame windows (issue 15, item 2): past and future at stride 1
+# (the paper's w consecutive frames), and the future spread up to the next keypose; outside the ordering
+WINDOW_VARIANTS = ("full-stride1", "full-keypose")
+ALL_VARIANTS = VARIANTS + WINDOW_VARIANTS
 LABELS = {
     "full": "full latents",
     "no-rgb": "w/o RGB",
     "no-pointmap": "w/o pointmap",
     "no-latents": "no latents",
+    "full-stride1": "full, stride 1",
+    "full-keypose": "full, keypose future",
 }
 GOAL_POINTS = 0.10  # full - no latents at 10 demos (issue 15)
 RIGHT_ARM = 1  # ALOHA's arms: 0 left, 1 right (the one that goes above the cube at keypose index 1)
@@ -138,7 +144,7 @@ def table_lines(cells: Sequence[Mapping[str, Any]]) -> list[str]:
         f"{'held-out cm':>11s} {'idx1 cm':>11s} {'idx1 R cm':>11s} {'train s':>7s}"
     )
     lines = [head]
-    order = {v: i for i, v in enumerate(VARIANTS)}
+    order = {v: i for i, v in enumerate(ALL_VARIANTS)}
     for c in sorted(cells, key=lambda c: (c["demos"], order.get(c["variant"], len(order)))):
         w = c["success_wilson_95"]
         h = c["heldout"]
@@ -184,7 +190,7 @@ def plot_bars(cells: Sequence[Mapping[str, Any]], path: Path, title: str) -> Pat
     from matplotlib.figure import Figure
 
     demos = sorted({c["demos"] for c in cells})
-    variants = [v for v in VARIANTS if any(c["variant"] == v for c in cells)]
+    variants = [v for v in ALL_VARIANTS if any(c["variant"] == v for c in cells)]
     at = {(c["demos"], c["variant"]): c for c in cells}
     width = 0.8 / max(1, len(variants))
     fig = Figure(figsize=(5.5, 3.4))

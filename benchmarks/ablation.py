@@ -17,7 +17,9 @@ future branches add to closed-loop success at 10 and 25 labelled demos.
 3. pretrain `tiny`: one VAE stage (`--pretrain-steps` per VAE, WORK/pretrain-vae), then over those
    VAEs one latent model per variant (`--pretrain-steps` each): full (pointmap and RGB future branches,
    WORK/pretrain-full), no-rgb (`--branches pointmap`, WORK/pretrain-pointmap), no-pointmap
-   (`--branches rgb`, WORK/pretrain-rgb);
+   (`--branches rgb`, WORK/pretrain-rgb); and, when asked for, the full model on other frame windows
+   (issue 15, item 2): full-stride1 (`options.stride=1`, w consecutive frames as the paper) and
+   full-keypose (`options.future=keypose`, the future spread up to the next keypose), outside the ordering;
 4. train the `tiny` policy for every labelled N, variant and training seed (`train.seed` 0 .. `--seeds`
    - 1) for `--policy-steps` steps on all N demos (no validation split): no-latents conditions on the
    instruction (condition `language`, the 3D Diffuser Actor baseline), the others on the codes of their
@@ -65,8 +67,17 @@ from benchmarks import _ablation_report as rep  # noqa: E402
 
 ROLLOUT_SEED = 100_000  # geomola.sim.rollout.DEFAULT_SEED, the seeds aloha_sim.py rolls out on
 HELDOUT_SEED = 200_000  # held-out demos: disjoint from the recorded demos (0 ..) and the rollouts (100000 ..)
-BRANCHES = {"full": ("pointmap", "rgb"), "no-rgb": ("pointmap",), "no-pointmap": ("rgb",)}
-PRETRAIN_RUN = {"full": "pretrain-full", "no-rgb": "pretrain-pointmap", "no-pointmap": "pretrain-rgb"}
+BOTH = ("pointmap", "rgb")
+BRANCHES = {"full": BOTH, "no-rgb": ("pointmap",), "no-pointmap": ("rgb",), "full-stride1": BOTH, "full-keypose": BOTH}
+PRETRAIN_RUN = {
+    "full": "pretrain-full",
+    "no-rgb": "pretrain-pointmap",
+    "no-pointmap": "pretrain-rgb",
+    "full-stride1": "pretrain-full-stride1",
+    "full-keypose": "pretrain-full-keypose",
+}
+# the window variants' changes to the tiny preset's windows (w = 2 past and 2 future frames at stride 4)
+WINDOW_OPTIONS = {"full-stride1": {"options.stride": 1}, "full-keypose": {"options.future": "keypose"}}
 RECORDINGS = ("record", "record-videos", "heldout")
 TRAINING_JSON, HELDOUT_JSON, ROLLOUT_JSON = "training.json", "heldout.json", "rollout.json"
 
@@ -218,13 +229,22 @@ def _vae(t: Task, s: Settings) -> dict:
     return {"vae": report.get("vae")}
 
 
+def latents_config(s: Settings, variant: str) -> Any:
+    """The pretraining config of a variant's latent model: the shared VAEs, its branches and windows."""
+    extra = {
+        "options.vae_run": str(s.work / "pretrain-vae"),
+        "model.branches": list(BRANCHES[variant]),
+        **WINDOW_OPTIONS.get(variant, {}),
+    }
+    return _pretrain_config(s, extra)
+
+
 def _latents(t: Task, s: Settings) -> dict:
     from geomola.train.pretrain import run_pretrain
 
     run = s.work / t.name
-    extra = {"options.vae_run": str(s.work / "pretrain-vae"), "model.branches": list(BRANCHES[t.variant])}
     report = run_pretrain(
-        _pretrain_config(s, extra), pretrain_data(s), run, stage="latents", resume=run.exists(), log=_log
+        latents_config(s, t.variant), pretrain_data(s), run, stage="latents", resume=run.exists(), log=_log
     )
     return {"latents": report.get("latents")}
 
@@ -475,7 +495,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     ap.add_argument("--labelled", default="10,25", help="labelled demos per policy, comma-separated (the first N)")
     ap.add_argument("--seeds", type=int, default=3, help="policy training seeds 0 .. N-1 per cell")
     ap.add_argument(
-        "--variants", default="no-latents,full,no-rgb,no-pointmap", help=f"any of {', '.join(rep.VARIANTS)}"
+        "--variants", default="no-latents,full,no-rgb,no-pointmap", help=f"any of {', '.join(rep.ALL_VARIANTS)}"
     )
     ap.add_argument("--episodes", type=int, default=50, help="rollouts per policy (seeds from 100000)")
     ap.add_argument("--heldout", type=int, default=20, help="held-out demos (seeds from 200000) for the offline error")
@@ -496,9 +516,9 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     except ValueError:
         ap.error(f"--labelled: comma-separated numbers, got {args.labelled!r}")
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
-    bad = [v for v in variants if v not in rep.VARIANTS]
+    bad = [v for v in variants if v not in rep.ALL_VARIANTS]
     if bad or not variants:
-        ap.error(f"--variants: {', '.join(bad) or 'none given'}; choose from {', '.join(rep.VARIANTS)}")
+        ap.error(f"--variants: {', '.join(bad) or 'none given'}; choose from {', '.join(rep.ALL_VARIANTS)}")
     if not labelled or labelled[0] < 1 or labelled[-1] > args.video_demos:
         ap.error(f"--labelled: each N must be in 1..--video-demos ({args.video_demos}), got {args.labelled!r}")
     for name in ("video_demos", "seeds", "episodes", "heldout", "policy_steps", "pretrain_steps", "jobs", "threads"):

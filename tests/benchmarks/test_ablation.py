@@ -130,6 +130,20 @@ def test_the_plan_runs_the_pretraining_chain_first_and_no_latents_beside_it(tmp_
     assert ablation.estimate_total_s(600.0, [300.0, 300.0, 300.0], 2) == 1050.0
 
 
+def test_each_variant_pretrains_its_branches_and_windows_over_the_shared_vaes(tmp_path):
+    s = _settings(tmp_path, variants=("full", "no-rgb", "no-pointmap", "full-stride1", "full-keypose"))
+    cfgs = {v: ablation.latents_config(s, v) for v in s.variants}
+    assert {v: tuple(c.model.branches) for v, c in cfgs.items()} == {
+        "full": ("pointmap", "rgb"), "no-rgb": ("pointmap",), "no-pointmap": ("rgb",),
+        "full-stride1": ("pointmap", "rgb"), "full-keypose": ("pointmap", "rgb")}  # fmt: skip
+    windows = {v: (c.options.stride, c.options.future) for v, c in cfgs.items()}
+    assert windows["full"] == windows["no-rgb"] == (4, "stride")  # the tiny preset's
+    assert (windows["full-stride1"], windows["full-keypose"]) == ((1, "stride"), (4, "keypose"))
+    assert {c.options.vae_run for c in cfgs.values()} == {str(tmp_path / "pretrain-vae")}
+    names = [t.name for t in ablation.plan(s)]
+    assert {"pretrain-full-stride1", "pretrain-full-keypose", "policy-10-full-keypose-s1"} <= set(names)
+
+
 def _pretend_policy(s: ablation.Settings, demos: int, variant: str, seed: int, k: int) -> None:
     out = ablation.policy_dir(s, demos, variant, seed)
     out.mkdir(parents=True)

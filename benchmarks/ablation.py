@@ -99,6 +99,7 @@ class Settings:
     max_steps: int
     threads: int
     overrides: dict[str, Any] = field(default_factory=dict)
+    latent_steps: int | None = None  # steps per latent model (None: pretrain_steps)
 
 
 @dataclass(frozen=True)
@@ -148,7 +149,12 @@ def plan(s: Settings) -> list[Task]:
     latent_variants = [v for v in s.variants if v != "no-latents"]
     if latent_variants:
         tasks.append(Task("vae", "vae", tuple(name for name, _, _ in videos), 3))
-        tasks += [Task(PRETRAIN_RUN[v], "latents", ("vae",), 4, variant=v) for v in latent_variants]
+        # the first latent run encodes every frame through the shared VAEs; the others link its cache
+        first = PRETRAIN_RUN[latent_variants[0]]
+        tasks += [
+            Task(PRETRAIN_RUN[v], "latents", ("vae",) if PRETRAIN_RUN[v] == first else ("vae", first), 4, variant=v)
+            for v in latent_variants
+        ]
     for seed in range(s.seeds):
         for n in s.labelled:
             for v in s.variants:
@@ -218,7 +224,8 @@ def _pretrain_config(s: Settings, extra: dict) -> Any:
     from benchmarks.aloha_sim import pretrain_overrides
     from geomola.runs.config import load_config
 
-    return load_config("pretrain/tiny", None, {**pretrain_overrides(s.pretrain_steps), **extra})
+    steps = {} if s.latent_steps is None else {"train.steps": s.latent_steps, "train.ckpt_every": s.latent_steps}
+    return load_config("pretrain/tiny", None, {**pretrain_overrides(s.pretrain_steps), **steps, **extra})
 
 
 def _vae(t: Task, s: Settings) -> dict:
@@ -239,13 +246,37 @@ def latents_config(s: Settings, variant: str) -> Any:
     return _pretrain_config(s, extra)
 
 
+def link_latent_cache(s: Settings, run: Path, branches: Sequence[str]) -> Path | None:
+    """Hard-link a finished latent run's cache (every frame encoded by the shared VAEs) into `run`, so it
+    is not encoded again; returns the run it came from, None when no finished run holds these branches."""
+    from geomola.runs.layout import CACHE_DIR as CACHE  # RUN/latent_cache/<branch>.npy and index.json
+
+    if (run / CACHE / "index.json").is_file():
+        return None
+    for other in sorted(set(PRETRAIN_RUN.values())):
+        src = s.work / other / CACHE
+        meta = src / "index.json"
+        if other == run.name or not meta.is_file():
+            continue
+        if not set(branches) <= set(json.loads(meta.read_text()).get("branches", [])):
+            continue
+        (run / CACHE).mkdir(parents=True, exist_ok=True)
+        for b in branches:
+            os.link(src / f"{b}.npy", run / CACHE / f"{b}.npy")
+        os.link(meta, run / CACHE / "index.json")
+        return s.work / other
+    return None
+
+
 def _latents(t: Task, s: Settings) -> dict:
     from geomola.train.pretrain import run_pretrain
 
     run = s.work / t.name
-    report = run_pretrain(
-        latents_config(s, t.variant), pretrain_data(s), run, stage="latents", resume=run.exists(), log=_log
-    )
+    resume = run.exists()
+    source = link_latent_cache(s, run, BRANCHES[t.variant])
+    if source is not None:
+        _log(f"latent cache: linked from {source}")
+    report = run_pretrain(latents_config(s, t.variant), pretrain_data(s), run, stage="latents", resume=resume, log=_log)
     return {"latents": report.get("latents")}
 
 
@@ -500,7 +531,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     ap.add_argument("--episodes", type=int, default=50, help="rollouts per policy (seeds from 100000)")
     ap.add_argument("--heldout", type=int, default=20, help="held-out demos (seeds from 200000) for the offline error")
     ap.add_argument("--policy-steps", type=int, default=4000, help="optimiser steps of every policy")
-    ap.add_argument("--pretrain-steps", type=int, default=300, help="steps per VAE and per latent model")
+    ap.add_argument("--pretrain-steps", type=int, default=300, help="steps per VAE (and per latent model)")
+    ap.add_argument("--latent-steps", type=int, help="steps per latent model (default: --pretrain-steps)")
     ap.add_argument("--jobs", type=int, default=2, help="jobs at once (one per core)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per job")
     ap.add_argument("--budget-minutes", type=float, default=100.0, help="warn when the estimated total exceeds it")
@@ -524,6 +556,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     for name in ("video_demos", "seeds", "episodes", "heldout", "policy_steps", "pretrain_steps", "jobs", "threads"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: must be at least 1")
+    if args.latent_steps is not None and args.latent_steps < 1:
+        ap.error("--latent-steps: must be at least 1")
     if args.video_demos > ROLLOUT_SEED or args.heldout > 100_000:
         ap.error("--video-demos and --heldout must stay below 100000 (the rollout and held-out seeds follow)")
     try:
@@ -544,6 +578,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
         max_steps=args.max_steps,
         threads=args.threads,
         overrides=overrides,
+        latent_steps=args.latent_steps,
     )
     return args, settings
 

@@ -140,8 +140,28 @@ def test_each_variant_pretrains_its_branches_and_windows_over_the_shared_vaes(tm
     assert windows["full"] == windows["no-rgb"] == (4, "stride")  # the tiny preset's
     assert (windows["full-stride1"], windows["full-keypose"]) == ((1, "stride"), (4, "keypose"))
     assert {c.options.vae_run for c in cfgs.values()} == {str(tmp_path / "pretrain-vae")}
-    names = [t.name for t in ablation.plan(s)]
-    assert {"pretrain-full-stride1", "pretrain-full-keypose", "policy-10-full-keypose-s1"} <= set(names)
+    by = {t.name: t for t in ablation.plan(s)}
+    assert {"pretrain-full-stride1", "pretrain-full-keypose", "policy-10-full-keypose-s1"} <= set(by)
+    # the first latent run encodes the frames, the others wait for it and link its cache
+    assert by["pretrain-full"].deps == ("vae",) and by["pretrain-full-keypose"].deps == ("vae", "pretrain-full")
+    steps = ablation.latents_config(_settings(tmp_path, latent_steps=2000), "full").train
+    assert (steps.steps, cfgs["full"].train.steps) == (2000, 10)  # --latent-steps, else --pretrain-steps
+
+
+def test_a_latent_run_links_the_cache_of_a_finished_run_with_its_branches(tmp_path):
+    s = _settings(tmp_path)
+    assert ablation.link_latent_cache(s, tmp_path / "pretrain-full", ("pointmap", "rgb")) is None  # none yet
+    rgb_only = tmp_path / "pretrain-rgb" / "latent_cache"
+    rgb_only.mkdir(parents=True)
+    (rgb_only / "rgb.npy").write_bytes(b"r")
+    (rgb_only / "index.json").write_text(json.dumps({"frames": 7, "branches": ["rgb"]}))
+    assert ablation.link_latent_cache(s, tmp_path / "pretrain-full", ("pointmap", "rgb")) is None  # lacks pointmap
+    src = ablation.link_latent_cache(s, tmp_path / "pretrain-full-keypose", ("rgb",))
+    linked = tmp_path / "pretrain-full-keypose" / "latent_cache"
+    assert src == tmp_path / "pretrain-rgb" and (linked / "rgb.npy").read_bytes() == b"r"
+    assert (linked / "rgb.npy").stat().st_ino == (rgb_only / "rgb.npy").stat().st_ino  # a link, not a copy
+    assert json.loads((linked / "index.json").read_text())["frames"] == 7
+    assert ablation.link_latent_cache(s, tmp_path / "pretrain-full-keypose", ("rgb",)) is None  # has one already
 
 
 def _pretend_policy(s: ablation.Settings, demos: int, variant: str, seed: int, k: int) -> None:
@@ -172,7 +192,13 @@ def test_the_report_reads_work_and_writes_the_json_and_the_bars(tmp_path, capsys
 
 @pytest.mark.parametrize(
     "flags",
-    [["--labelled", "10,300"], ["--variants", "full,w/o-rgb"], ["--seeds", "0"], ["--labelled", "ten"]],
+    [
+        ["--labelled", "10,300"],
+        ["--variants", "full,w/o-rgb"],
+        ["--seeds", "0"],
+        ["--labelled", "ten"],
+        ["--latent-steps", "0"],
+    ],
 )
 def test_bad_flags_are_usage_mistakes(flags):
     with pytest.raises(SystemExit) as exc:

@@ -15,10 +15,11 @@ from geomola.sim.stages import wilson_interval
 
 # the paper's ablation, strongest first: full >= w/o RGB >= w/o pointmap >= no latents
 VARIANTS = ("full", "no-rgb", "no-pointmap", "no-latents")
-# the full model pretrained on other frame windows (issue 15, item 2): past and future at stride 1
-# (the paper's w consecutive frames), and the future spread up to the next keypose; outside the ordering
-WINDOW_VARIANTS = ("full-stride1", "full-keypose")
-ALL_VARIANTS = VARIANTS + WINDOW_VARIANTS
+# the full model pretrained otherwise, outside the ordering: on other frame windows (issue 15, item 2),
+# past and future at stride 1 (the paper's w consecutive frames) or the future spread up to the next
+# keypose; and with the past hidden from the future predictor on half the samples (past dropout)
+OTHER_VARIANTS = ("full-stride1", "full-keypose", "full-pastdrop")
+ALL_VARIANTS = VARIANTS + OTHER_VARIANTS
 LABELS = {
     "full": "full latents",
     "no-rgb": "w/o RGB",
@@ -26,6 +27,7 @@ LABELS = {
     "no-latents": "no latents",
     "full-stride1": "full, stride 1",
     "full-keypose": "full, keypose future",
+    "full-pastdrop": "full, past dropout 0.5",
 }
 GOAL_POINTS = 0.10  # full - no latents at 10 demos (issue 15)
 RIGHT_ARM = 1  # ALOHA's arms: 0 left, 1 right (the one that goes above the cube at keypose index 1)

@@ -68,16 +68,29 @@ from benchmarks import _ablation_report as rep  # noqa: E402
 ROLLOUT_SEED = 100_000  # geomola.sim.rollout.DEFAULT_SEED, the seeds aloha_sim.py rolls out on
 HELDOUT_SEED = 200_000  # held-out demos: disjoint from the recorded demos (0 ..) and the rollouts (100000 ..)
 BOTH = ("pointmap", "rgb")
-BRANCHES = {"full": BOTH, "no-rgb": ("pointmap",), "no-pointmap": ("rgb",), "full-stride1": BOTH, "full-keypose": BOTH}
+BRANCHES = {
+    "full": BOTH,
+    "no-rgb": ("pointmap",),
+    "no-pointmap": ("rgb",),
+    "full-stride1": BOTH,
+    "full-keypose": BOTH,
+    "full-pastdrop": BOTH,
+}
 PRETRAIN_RUN = {
     "full": "pretrain-full",
     "no-rgb": "pretrain-pointmap",
     "no-pointmap": "pretrain-rgb",
     "full-stride1": "pretrain-full-stride1",
     "full-keypose": "pretrain-full-keypose",
+    "full-pastdrop": "pretrain-full-pastdrop",
 }
-# the window variants' changes to the tiny preset's windows (w = 2 past and 2 future frames at stride 4)
-WINDOW_OPTIONS = {"full-stride1": {"options.stride": 1}, "full-keypose": {"options.future": "keypose"}}
+# the other full variants' changes to the tiny preset: its windows (w = 2 past and 2 future frames at
+# stride 4), or half the training samples with the past hidden from the future predictor
+VARIANT_OPTIONS = {
+    "full-stride1": {"options.stride": 1},
+    "full-keypose": {"options.future": "keypose"},
+    "full-pastdrop": {"model.diffusion.past_dropout": 0.5},
+}
 RECORDINGS = ("record", "record-videos", "heldout")
 TRAINING_JSON, HELDOUT_JSON, ROLLOUT_JSON = "training.json", "heldout.json", "rollout.json"
 
@@ -241,7 +254,7 @@ def latents_config(s: Settings, variant: str) -> Any:
     extra = {
         "options.vae_run": str(s.work / "pretrain-vae"),
         "model.branches": list(BRANCHES[variant]),
-        **WINDOW_OPTIONS.get(variant, {}),
+        **VARIANT_OPTIONS.get(variant, {}),
     }
     return _pretrain_config(s, extra)
 

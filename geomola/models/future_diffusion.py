@@ -164,6 +164,8 @@ class FutureBranch(nn.Module):
         super().__init__()
         if cfg.timestep_power <= 0:
             raise ValueError(f"diffusion timestep_power must be > 0, got {cfg.timestep_power}")
+        if not 0.0 <= cfg.past_dropout <= 1.0:
+            raise ValueError(f"diffusion past_dropout must be in [0, 1], got {cfg.past_dropout}")
         self.cfg = cfg
         self.denoiser = LatentDenoiser(cfg, latent_channels, latent_size, window, n_views, code_dim, n_codes)
         self.scheduler = latent_scheduler(cfg)
@@ -185,6 +187,15 @@ class FutureBranch(nn.Module):
             return x0
         scale = float(self.target_scale) or 1.0
         return x0 / scale + past[:, :, -1:]
+
+    def seen_past(self, past: torch.Tensor) -> torch.Tensor:
+        """The past window the denoiser gets in training: zeroed for a `past_dropout` share of the
+        samples (their future must come from the codes), unchanged otherwise and outside training."""
+        p = self.cfg.past_dropout
+        if not self.training or p <= 0.0:
+            return past
+        keep = torch.rand(past.shape[0], device=past.device) >= p
+        return past * keep.to(past.dtype).view(-1, *([1] * (past.dim() - 1)))
 
     def draw_timesteps(self, n: int, device: torch.device) -> torch.Tensor:
         """n training noise levels in [0, T): uniform, or leaning to T with timestep_power > 1."""
@@ -208,7 +219,7 @@ class FutureBranch(nn.Module):
         eps = torch.randn_like(x0)
         noisy = self.scheduler.add_noise(x0, eps, k)
         goal = x0 if self.cfg.prediction == "sample" else eps
-        err = (self.denoiser(noisy, k, past, codes) - goal) ** 2
+        err = (self.denoiser(noisy, k, self.seen_past(past), codes) - goal) ** 2
         if frame_weight is None:
             return err.mean()
         per_frame = err.flatten(3).mean(-1).mean(1)  # (B, w), averaged over views

@@ -91,6 +91,11 @@ class DiffusionConfig:
     # training noise levels k = floor(T * u ** (1 / timestep_power)), u ~ U(0, 1): 1 is DDPM's
     # uniform draw; above 1 the draws lean towards pure noise, where sampling with few steps starts
     timestep_power: float = 1.0
+    # training only: the share of samples whose past frames the denoiser does not see (zeroed), so
+    # that the future must come from the codes z^t alone there. The codes see the current frame, which
+    # is also the last past frame: with the past always in view the denoiser needs nothing from them
+    # and the codebook collapses to one code. 0 is the paper (past always seen); sampling always sees it
+    past_dropout: float = 0.0
     # how sampled future latents become frames: "absolute" (decode them, as the paper) or "residual"
     # (the observed last frame plus decode(future) - decode(last past latent)): the VAE's own error,
     # the same in both decodes where nothing moves, cancels, so static pixels keep their observed values
@@ -237,6 +242,8 @@ def check_latent_config(cfg: LatentModelConfig) -> None:
         )
     if cfg.window < 1:
         raise ConfigError(f"model.window must be >= 1, got {cfg.window}")
+    if not 0.0 <= cfg.diffusion.past_dropout <= 1.0:
+        raise ConfigError(f"model.diffusion.past_dropout must be in [0, 1], got {cfg.diffusion.past_dropout}")
     if cfg.diffusion.decode not in FUTURE_DECODES:
         raise ConfigError(f"model.diffusion.decode must be one of {FUTURE_DECODES}, got {cfg.diffusion.decode!r}")
 

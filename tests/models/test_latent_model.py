@@ -420,3 +420,33 @@ def test_timestep_power_leans_training_noise_towards_pure_noise():
         _branch(timestep_power=0.0)
     with pytest.raises(ValueError, match="prediction"):
         _branch(prediction="v_prediction")
+
+
+def test_past_dropout_hides_the_past_from_that_share_of_training_samples():
+    """p=1: every sample's past is zeroed, so the training loss cannot depend on the past; p=0 and
+    evaluation mode pass the past unchanged; the share dropped follows p."""
+    past_a, past_b = torch.randn(64, 1, 2, 2, 4, 4), torch.randn(64, 1, 2, 2, 4, 4)
+    future, codes = torch.randn(64, 1, 2, 2, 4, 4), torch.randn(64, 2, 4)
+    torch.manual_seed(0)
+    hidden = _branch(past_dropout=1.0)
+    for p in hidden.parameters():  # outputs that depend on their inputs (zero-initialised otherwise)
+        torch.nn.init.normal_(p, std=0.3)
+    losses = []
+    for past in (past_a, past_b):
+        torch.manual_seed(1)
+        losses.append(float(hidden.loss(past, future, codes)))
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)
+    seen = _branch(past_dropout=0.0)
+    seen.load_state_dict(hidden.state_dict())
+    both = []
+    for past in (past_a, past_b):
+        torch.manual_seed(1)
+        both.append(float(seen.loss(past, future, codes)))
+    assert both[0] != pytest.approx(both[1], rel=1e-3)
+    torch.testing.assert_close(hidden.eval().seen_past(past_a), past_a)
+    half = _branch(past_dropout=0.5)
+    torch.manual_seed(2)
+    zeroed = (half.seen_past(torch.ones(4000, 1, 2, 2, 4, 4)).flatten(1).sum(1) == 0).float().mean()
+    assert float(zeroed) == pytest.approx(0.5, abs=0.03)
+    with pytest.raises(ValueError, match="past_dropout"):
+        _branch(past_dropout=1.5)

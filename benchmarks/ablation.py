@@ -3,7 +3,7 @@ future branches add to closed-loop success at 10 and 25 labelled demos.
 
     python benchmarks/ablation.py [--work DIR] [--video-demos 200] [--labelled 10,25] [--seeds 3]
                                   [--variants no-latents,full,no-rgb,no-pointmap] [--episodes 50]
-                                  [--heldout 20] [--policy-steps 4000] [--pretrain-steps 300]
+                                  [--heldout 20] [--policy-steps 4000] [--pretrain-steps 300] [--latent-steps 2000]
                                   [--jobs 2] [--threads 1] [--budget-minutes 100] [--size 64x64]
                                   [--max-steps 600] [--set KEY=VALUE ...] [--json FILE] [--plot FILE]
                                   [--report-only]
@@ -15,11 +15,13 @@ future branches add to closed-loop success at 10 and 25 labelled demos.
 2. record `--heldout` demos from seed 200000, disjoint from those and from the rollout seeds, for the
    offline next-keypose error;
 3. pretrain `tiny`: one VAE stage (`--pretrain-steps` per VAE, WORK/pretrain-vae), then over those
-   VAEs one latent model per variant (`--pretrain-steps` each): full (pointmap and RGB future branches,
+   VAEs one latent model per variant (`--latent-steps` each): full (pointmap and RGB future branches,
    WORK/pretrain-full), no-rgb (`--branches pointmap`, WORK/pretrain-pointmap), no-pointmap
    (`--branches rgb`, WORK/pretrain-rgb); and, when asked for, the full model on other frame windows
    (issue 15, item 2): full-stride1 (`options.stride=1`, w consecutive frames as the paper) and
-   full-keypose (`options.future=keypose`, the future spread up to the next keypose), outside the ordering;
+   full-keypose (`options.future=keypose`, the future spread up to the next keypose), and full-pastdrop
+   (`model.diffusion.past_dropout=0.5`: the past hidden from the future predictor on half the training
+   samples) and full-nopast (`past_dropout=1`: on all of them), outside the ordering;
 4. train the `tiny` policy for every labelled N, variant and training seed (`train.seed` 0 .. `--seeds`
    - 1) for `--policy-steps` steps on all N demos (no validation split): no-latents conditions on the
    instruction (condition `language`, the 3D Diffuser Actor baseline), the others on the codes of their
@@ -75,6 +77,7 @@ BRANCHES = {
     "full-stride1": BOTH,
     "full-keypose": BOTH,
     "full-pastdrop": BOTH,
+    "full-nopast": BOTH,
 }
 PRETRAIN_RUN = {
     "full": "pretrain-full",
@@ -83,13 +86,15 @@ PRETRAIN_RUN = {
     "full-stride1": "pretrain-full-stride1",
     "full-keypose": "pretrain-full-keypose",
     "full-pastdrop": "pretrain-full-pastdrop",
+    "full-nopast": "pretrain-full-nopast",
 }
 # the other full variants' changes to the tiny preset: its windows (w = 2 past and 2 future frames at
-# stride 4), or half the training samples with the past hidden from the future predictor
+# stride 4), or the past hidden from the future predictor on half or on all of the training samples
 VARIANT_OPTIONS = {
     "full-stride1": {"options.stride": 1},
     "full-keypose": {"options.future": "keypose"},
     "full-pastdrop": {"model.diffusion.past_dropout": 0.5},
+    "full-nopast": {"model.diffusion.past_dropout": 1.0},
 }
 RECORDINGS = ("record", "record-videos", "heldout")
 TRAINING_JSON, HELDOUT_JSON, ROLLOUT_JSON = "training.json", "heldout.json", "rollout.json"
@@ -544,8 +549,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     ap.add_argument("--episodes", type=int, default=50, help="rollouts per policy (seeds from 100000)")
     ap.add_argument("--heldout", type=int, default=20, help="held-out demos (seeds from 200000) for the offline error")
     ap.add_argument("--policy-steps", type=int, default=4000, help="optimiser steps of every policy")
-    ap.add_argument("--pretrain-steps", type=int, default=300, help="steps per VAE (and per latent model)")
-    ap.add_argument("--latent-steps", type=int, help="steps per latent model (default: --pretrain-steps)")
+    ap.add_argument("--pretrain-steps", type=int, default=300, help="steps per VAE")
+    ap.add_argument("--latent-steps", type=int, default=2000, help="steps per latent model (the tiny preset's)")
     ap.add_argument("--jobs", type=int, default=2, help="jobs at once (one per core)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per job")
     ap.add_argument("--budget-minutes", type=float, default=100.0, help="warn when the estimated total exceeds it")
@@ -569,7 +574,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     for name in ("video_demos", "seeds", "episodes", "heldout", "policy_steps", "pretrain_steps", "jobs", "threads"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: must be at least 1")
-    if args.latent_steps is not None and args.latent_steps < 1:
+    if args.latent_steps < 1:
         ap.error("--latent-steps: must be at least 1")
     if args.video_demos > ROLLOUT_SEED or args.heldout > 100_000:
         ap.error("--video-demos and --heldout must stay below 100000 (the rollout and held-out seeds follow)")

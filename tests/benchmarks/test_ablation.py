@@ -131,17 +131,20 @@ def test_the_plan_runs_the_pretraining_chain_first_and_no_latents_beside_it(tmp_
 
 
 def test_each_variant_pretrains_its_branches_and_windows_over_the_shared_vaes(tmp_path):
-    s = _settings(tmp_path, variants=("full", "no-rgb", "no-pointmap", "full-stride1", "full-keypose", "full-pastdrop"))
+    s = _settings(
+        tmp_path,
+        variants=("full", "no-rgb", "no-pointmap", "full-stride1", "full-keypose", "full-pastdrop", "full-nopast"),
+    )
     cfgs = {v: ablation.latents_config(s, v) for v in s.variants}
     assert {v: tuple(c.model.branches) for v, c in cfgs.items()} == {
         "full": ("pointmap", "rgb"), "no-rgb": ("pointmap",), "no-pointmap": ("rgb",),
         "full-stride1": ("pointmap", "rgb"), "full-keypose": ("pointmap", "rgb"),
-        "full-pastdrop": ("pointmap", "rgb")}  # fmt: skip
+        "full-pastdrop": ("pointmap", "rgb"), "full-nopast": ("pointmap", "rgb")}  # fmt: skip
     windows = {v: (c.options.stride, c.options.future) for v, c in cfgs.items()}
     assert windows["full"] == windows["no-rgb"] == (4, "stride")  # the tiny preset's
     assert (windows["full-stride1"], windows["full-keypose"]) == ((1, "stride"), (4, "keypose"))
     dropouts = {v: c.model.diffusion.past_dropout for v, c in cfgs.items()}
-    assert dropouts == {**{v: 0.0 for v in cfgs}, "full-pastdrop": 0.5}
+    assert dropouts == {**{v: 0.0 for v in cfgs}, "full-pastdrop": 0.5, "full-nopast": 1.0}
     assert {c.options.vae_run for c in cfgs.values()} == {str(tmp_path / "pretrain-vae")}
     by = {t.name: t for t in ablation.plan(s)}
     assert {"pretrain-full-stride1", "pretrain-full-keypose", "policy-10-full-keypose-s1"} <= set(by)
@@ -215,7 +218,7 @@ def test_the_whole_chain_at_toy_sizes(tmp_path):
     """The script end to end (4 video demos, 2 labelled, 20 policy steps, 2 rollouts; a few minutes on
     one core): it exits 0 and its JSON holds every variant's cell with rollouts and held-out errors."""
     argv = ["--work", str(tmp_path), "--video-demos", "4", "--labelled", "2", "--seeds", "1", "--episodes", "2",
-            "--heldout", "2", "--policy-steps", "20", "--pretrain-steps", "10", "--jobs", "1", "--max-steps", "60"]  # fmt: skip
+            "--heldout", "2", "--policy-steps", "20", "--pretrain-steps", "10", "--latent-steps", "10", "--jobs", "1", "--max-steps", "60"]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     done = subprocess.run(
         [sys.executable, str(Path(ablation.__file__)), *argv], env=env, capture_output=True, text=True

@@ -171,7 +171,7 @@ def ordering_lines(check: Mapping[str, Any]) -> list[str]:
         if check["holds"]
         else "does NOT hold" + (f" ({', '.join(check['violations'])})" if check["violations"] else "")
     )
-    lines = [f"{check['demos']} demos: ordering {order}: {verdict}"]
+    lines = [f"{check['demos']} demos: ordering {order}: {verdict}"] if len(check["variants"]) >= 2 else []
     gap = check["full_minus_no_latents"]
     if gap is not None:
         lo, hi = gap["newcombe_95"]

@@ -93,8 +93,8 @@ class DiffusionConfig:
     timestep_power: float = 1.0
     # training only: the share of samples whose past frames the denoiser does not see (zeroed), so
     # that the future must come from the codes z^t alone there. The codes see the current frame, which
-    # is also the last past frame: with the past always in view the denoiser needs nothing from them
-    # and the codebook collapses to one code. 0 is the paper (past always seen); sampling always sees it
+    # is also the last past frame: with the past always in view the denoiser needs little from them.
+    # 0 is the paper (past always seen; 0.5 measured worse on ALOHA); sampling always sees the past
     past_dropout: float = 0.0
     # how sampled future latents become frames: "absolute" (decode them, as the paper) or "residual"
     # (the observed last frame plus decode(future) - decode(last past latent)): the VAE's own error,

@@ -79,6 +79,7 @@ def test_ordering_names_each_violation_and_a_missed_goal():
     assert "does NOT hold (no-rgb < no-pointmap, no-pointmap < no-latents)" in rep.ordering_lines(check)[0]
     alone = rep.ordering(cells, 25)  # one variant: nothing to order, no gap
     assert not alone["holds"] and alone["full_minus_no_latents"] is None
+    assert rep.ordering_lines(alone) == []  # no verdict on nothing to order
     assert rep.goal_demos([10, 25]) == 10 and rep.goal_demos([5, 25]) == 5
 
 

@@ -70,24 +70,6 @@ from benchmarks import _ablation_report as rep  # noqa: E402
 ROLLOUT_SEED = 100_000  # geomola.sim.rollout.DEFAULT_SEED, the seeds aloha_sim.py rolls out on
 HELDOUT_SEED = 200_000  # held-out demos: disjoint from the recorded demos (0 ..) and the rollouts (100000 ..)
 BOTH = ("pointmap", "rgb")
-BRANCHES = {
-    "full": BOTH,
-    "no-rgb": ("pointmap",),
-    "no-pointmap": ("rgb",),
-    "full-stride1": BOTH,
-    "full-keypose": BOTH,
-    "full-pastdrop": BOTH,
-    "full-nopast": BOTH,
-}
-PRETRAIN_RUN = {
-    "full": "pretrain-full",
-    "no-rgb": "pretrain-pointmap",
-    "no-pointmap": "pretrain-rgb",
-    "full-stride1": "pretrain-full-stride1",
-    "full-keypose": "pretrain-full-keypose",
-    "full-pastdrop": "pretrain-full-pastdrop",
-    "full-nopast": "pretrain-full-nopast",
-}
 # the other full variants' changes to the tiny preset: its windows (w = 2 past and 2 future frames at
 # stride 4), or the past hidden from the future predictor on half or on all of the training samples
 VARIANT_OPTIONS = {
@@ -95,6 +77,13 @@ VARIANT_OPTIONS = {
     "full-keypose": {"options.future": "keypose"},
     "full-pastdrop": {"model.diffusion.past_dropout": 0.5},
     "full-nopast": {"model.diffusion.past_dropout": 1.0},
+}
+BRANCHES = {"full": BOTH, "no-rgb": ("pointmap",), "no-pointmap": ("rgb",), **{v: BOTH for v in VARIANT_OPTIONS}}
+PRETRAIN_RUN = {
+    "full": "pretrain-full",
+    "no-rgb": "pretrain-pointmap",
+    "no-pointmap": "pretrain-rgb",
+    **{v: f"pretrain-{v}" for v in VARIANT_OPTIONS},
 }
 RECORDINGS = ("record", "record-videos", "heldout")
 TRAINING_JSON, HELDOUT_JSON, ROLLOUT_JSON = "training.json", "heldout.json", "rollout.json"

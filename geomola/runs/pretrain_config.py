@@ -24,6 +24,11 @@ class PretrainOptions(Section):
     rgb_vae_steps: int | None = Field(
         None, ge=0, description="RGB VAE steps (default: vae_train.steps, or 0 = as loaded with init_vae)"
     )
+    vae_augment: bool = Field(
+        False,
+        description="train the VAEs on randomly zoomed/shifted/flipped frames (and moved pointmap values), "
+        "so few episodes are not memorised",
+    )
     cache_latents: bool = Field(False, description="encode every frame once with the frozen VAEs for stage latents")
     vae_run: str | None = Field(None, description="run folder whose vae/ to use in stage latents (default: this run's)")
     stride: int = Field(

@@ -41,6 +41,7 @@ from geomola.models.vae import (
     psnr,
     save_vae,
 )
+from geomola.models.vae_augment import augment_frames
 from geomola.runs.config import CONFIG_NAME, OptimConfig, TrainConfig, load_run_config
 from geomola.runs.latent_run import load_latent_model, load_vaes, vae_folder
 from geomola.runs.layout import CACHE_DIR, LATENT_DIR, VAE_DIR, resolve_saved_path, stored_path
@@ -93,8 +94,12 @@ def _train_vae(
     """Fit one VAE on the current frames of `frames` with the masked reconstruction loss."""
     train = cfg.vae_train if steps is None else cfg.vae_train.model_copy(update={"steps": steps, "epochs": None})
 
+    augment = cfg.options.vae_augment
+
     def loss_fn(batch: dict, step: int):
         x, valid = _frames(batch, kind)
+        if augment:
+            x, valid = augment_frames(x, valid)
         return vae.reconstruction_loss(x, valid)
 
     Trainer(

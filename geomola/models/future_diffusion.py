@@ -189,8 +189,11 @@ class FutureBranch(nn.Module):
         return x0 / scale + past[:, :, -1:]
 
     def seen_past(self, past: torch.Tensor) -> torch.Tensor:
-        """The past window the denoiser gets in training: zeroed for a `past_dropout` share of the
-        samples (their future must come from the codes), unchanged otherwise and outside training."""
+        """The past window the denoiser gets: without its last frame (the current one, which the codes
+        encode) with `hide_current`, always; in training also zeroed whole for a `past_dropout` share
+        of the samples (their future must come from the codes)."""
+        if self.cfg.hide_current:
+            past = torch.cat([past[:, :, :-1], torch.zeros_like(past[:, :, -1:])], dim=2)
         p = self.cfg.past_dropout
         if not self.training or p <= 0.0:
             return past
@@ -239,9 +242,10 @@ class FutureBranch(nn.Module):
 
         sched = make_sampler(self.cfg, self.scheduler)
         sched.set_timesteps(steps or self.cfg.inference_steps, device=past.device)
+        seen = self.seen_past(past)
         x = randn_tensor(past.shape, generator=generator, device=past.device, dtype=past.dtype)
         for t in sched.timesteps:
             k = torch.full((past.shape[0],), int(t), device=past.device, dtype=torch.long)
-            out = self.denoiser(x, k, past, codes)
+            out = self.denoiser(x, k, seen, codes)
             x = sched.step(out, t, x, generator=generator).prev_sample
         return self.from_target(past, x)

@@ -96,6 +96,9 @@ class DiffusionConfig:
     # is also the last past frame: with the past always in view the denoiser needs little from them.
     # 0 is the paper (past always seen; 0.5 measured worse on ALOHA); sampling always sees the past
     past_dropout: float = 0.0
+    # hide the current frame (the last past one, which phi encodes) from the denoiser in training and
+    # sampling: what changed since the frame before must then come through the codes
+    hide_current: bool = False
     # how sampled future latents become frames: "absolute" (decode them, as the paper) or "residual"
     # (the observed last frame plus decode(future) - decode(last past latent)): the VAE's own error,
     # the same in both decodes where nothing moves, cancels, so static pixels keep their observed values

@@ -18,7 +18,7 @@ VARIANTS = ("full", "no-rgb", "no-pointmap", "no-latents")
 # the full model pretrained otherwise, outside the ordering: on other frame windows (issue 15, item 2),
 # past and future at stride 1 (the paper's w consecutive frames) or the future spread up to the next
 # keypose; and with the past hidden from the future predictor on half or all of the training samples
-OTHER_VARIANTS = ("full-stride1", "full-keypose", "full-pastdrop", "full-nopast")
+OTHER_VARIANTS = ("full-stride1", "full-keypose", "full-pastdrop", "full-nopast", "full-hidecur")
 ALL_VARIANTS = VARIANTS + OTHER_VARIANTS
 LABELS = {
     "full": "full latents",
@@ -29,6 +29,7 @@ LABELS = {
     "full-keypose": "full, keypose future",
     "full-pastdrop": "full, past dropout 0.5",
     "full-nopast": "full, past dropout 1",
+    "full-hidecur": "full, current frame hidden",
 }
 GOAL_POINTS = 0.10  # full - no latents at 10 demos (issue 15)
 RIGHT_ARM = 1  # ALOHA's arms: 0 left, 1 right (the one that goes above the cube at keypose index 1)

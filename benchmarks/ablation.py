@@ -21,7 +21,8 @@ future branches add to closed-loop success at 10 and 25 labelled demos.
    (issue 15, item 2): full-stride1 (`options.stride=1`, w consecutive frames as the paper) and
    full-keypose (`options.future=keypose`, the future spread up to the next keypose), and full-pastdrop
    (`model.diffusion.past_dropout=0.5`: the past hidden from the future predictor on half the training
-   samples) and full-nopast (`past_dropout=1`: on all of them), outside the ordering;
+   samples) and full-nopast (`past_dropout=1`: on all of them), and full-hidecur
+   (`model.diffusion.hide_current=true`: the current frame never shown to it), outside the ordering;
 4. train the `tiny` policy for every labelled N, variant and training seed (`train.seed` 0 .. `--seeds`
    - 1) for `--policy-steps` steps on all N demos (no validation split): no-latents conditions on the
    instruction (condition `language`, the 3D Diffuser Actor baseline), the others on the codes of their
@@ -71,12 +72,14 @@ ROLLOUT_SEED = 100_000  # geomola.sim.rollout.DEFAULT_SEED, the seeds aloha_sim.
 HELDOUT_SEED = 200_000  # held-out demos: disjoint from the recorded demos (0 ..) and the rollouts (100000 ..)
 BOTH = ("pointmap", "rgb")
 # the other full variants' changes to the tiny preset: its windows (w = 2 past and 2 future frames at
-# stride 4), or the past hidden from the future predictor on half or on all of the training samples
+# stride 4), or the past hidden from the future predictor on half or on all of the training samples, or
+# its current frame always hidden (the codes carry it)
 VARIANT_OPTIONS = {
     "full-stride1": {"options.stride": 1},
     "full-keypose": {"options.future": "keypose"},
     "full-pastdrop": {"model.diffusion.past_dropout": 0.5},
     "full-nopast": {"model.diffusion.past_dropout": 1.0},
+    "full-hidecur": {"model.diffusion.hide_current": True},
 }
 BRANCHES = {"full": BOTH, "no-rgb": ("pointmap",), "no-pointmap": ("rgb",), **{v: BOTH for v in VARIANT_OPTIONS}}
 PRETRAIN_RUN = {

@@ -3,6 +3,7 @@
     python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
                                   [--threads 2] [--workers 2] [--data CONVERTED]
                                   [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M]]
+                                  [--whole-run DATA [DATA ...]]
 
 Per preset: samples/s of one training step of the motion-latent model (loss over the frozen
 VAEs from raw frames, backward, AdamW on the trainable parameters) on a batch of --batch frame
@@ -14,6 +15,11 @@ at least 5x the tiny step; the rlbench step at >= 30 % of the matmul FLOP/s.
 
 Without --data a small synthetic dataset (one camera) is written first; the real RLBench sample,
 once converted (`geomola convert`), can be passed as --data. Timings are best of --repeats.
+
+With --whole-run DATA [DATA ...], the whole `tiny` run (`geomola pretrain --preset tiny`: both VAEs,
+then the latent model with its cache and evaluation) is timed on each converted dataset in turn, stage
+by stage, beside the dataset's frames. Goals (issue 19, item 4): at most 10 minutes for 10 demos of
+100-200 frames, and the time growing no faster than the frames (the steps are fixed, not epochs).
 
 With --run, a finished pretraining run's future prediction is evaluated again first, as
 `geomola pretrain --eval` does but writing nothing into the run: future-pointmap L1 and Chamfer
@@ -125,6 +131,46 @@ def loader_rate(ds: Any, args: argparse.Namespace) -> tuple[float, int]:
     return best, len(windows)
 
 
+WHOLE_RUN_GOAL_S = 600.0  # issue 19: the tiny run on 10 demos of 100-200 frames within 10 minutes
+
+
+def whole_run_seconds(data: Path, out: Path) -> dict[str, float]:
+    """Seconds of each stage of the `tiny` pretraining preset on one converted dataset, and its frames."""
+    from geomola.data.dataset import open_dataset
+    from geomola.runs.config import load_config
+    from geomola.train.pretrain import run_pretrain
+
+    ds = open_dataset(data)
+    frames = ds.num_frames
+    cfg = load_config("pretrain/tiny", None, {})
+    times = {}
+    for stage in ("vae", "latents"):
+        start = time.perf_counter()
+        run_pretrain(cfg, data, out, stage=stage, log=lambda m: None)
+        times[stage] = time.perf_counter() - start
+    return {"episodes": len(ds), "frames": frames, **times, "total": sum(times.values())}
+
+
+def report_whole_runs(paths: list[Path]) -> None:
+    """Time the tiny run on each dataset; print seconds per stage, the 10-minute goal and the growth."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, data in enumerate(paths):
+            r = whole_run_seconds(data, Path(tmp) / f"run{i}")
+            rows.append(r)
+            print(
+                f"tiny run on {data}: {r['episodes']} episodes, {r['frames']} frames: VAEs {r['vae']:.0f} s, "
+                f"latent model {r['latents']:.0f} s, total {r['total']:.0f} s = {r['total'] / 60:.1f} min "
+                f"(goal <= {WHOLE_RUN_GOAL_S / 60:.0f} min for 10 demos); {machine_line()}",
+                flush=True,
+            )
+    base = rows[0]
+    for r in rows[1:]:
+        grow, data_grow = r["total"] / base["total"], r["frames"] / base["frames"]
+        verdict = "no faster than the data" if grow <= data_grow else "FASTER than the data"
+        print(f"{r['frames']} vs {base['frames']} frames ({data_grow:.2f}x): time {grow:.2f}x, {verdict}")
+
+
 def main() -> None:
     """Parse the options, prepare data, time each preset's step and the loader, print the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -144,6 +190,9 @@ def main() -> None:
     parser.add_argument(
         "--decode", choices=("absolute", "residual"), help="with --run: how latents become frames (default: the run's)"
     )
+    parser.add_argument(
+        "--whole-run", type=Path, nargs="+", help="converted datasets: time the whole tiny run on each, then stop"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -151,6 +200,9 @@ def main() -> None:
 
     import geomola
 
+    if args.whole_run:
+        report_whole_runs(args.whole_run)
+        return
     if args.run is not None:
         from geomola.errors import GeomolaError
         from geomola.train.pretrain import evaluate_pretrain

@@ -134,18 +134,22 @@ def test_the_plan_runs_the_pretraining_chain_first_and_no_latents_beside_it(tmp_
 def test_each_variant_pretrains_its_branches_and_windows_over_the_shared_vaes(tmp_path):
     s = _settings(
         tmp_path,
-        variants=("full", "no-rgb", "no-pointmap", "full-stride1", "full-keypose", "full-pastdrop", "full-nopast"),
-    )
+        variants=(
+            "full", "no-rgb", "no-pointmap", "full-stride1", "full-keypose", "full-pastdrop", "full-nopast", "full-hidecur"
+        ),
+    )  # fmt: skip
     cfgs = {v: ablation.latents_config(s, v) for v in s.variants}
     assert {v: tuple(c.model.branches) for v, c in cfgs.items()} == {
         "full": ("pointmap", "rgb"), "no-rgb": ("pointmap",), "no-pointmap": ("rgb",),
         "full-stride1": ("pointmap", "rgb"), "full-keypose": ("pointmap", "rgb"),
-        "full-pastdrop": ("pointmap", "rgb"), "full-nopast": ("pointmap", "rgb")}  # fmt: skip
+        "full-pastdrop": ("pointmap", "rgb"), "full-nopast": ("pointmap", "rgb"),
+        "full-hidecur": ("pointmap", "rgb")}  # fmt: skip
     windows = {v: (c.options.stride, c.options.future) for v, c in cfgs.items()}
     assert windows["full"] == windows["no-rgb"] == (4, "stride")  # the tiny preset's
     assert (windows["full-stride1"], windows["full-keypose"]) == ((1, "stride"), (4, "keypose"))
     dropouts = {v: c.model.diffusion.past_dropout for v, c in cfgs.items()}
     assert dropouts == {**{v: 0.0 for v in cfgs}, "full-pastdrop": 0.5, "full-nopast": 1.0}
+    assert [v for v, c in cfgs.items() if c.model.diffusion.hide_current] == ["full-hidecur"]
     assert {c.options.vae_run for c in cfgs.values()} == {str(tmp_path / "pretrain-vae")}
     by = {t.name: t for t in ablation.plan(s)}
     assert {"pretrain-full-stride1", "pretrain-full-keypose", "policy-10-full-keypose-s1"} <= set(by)

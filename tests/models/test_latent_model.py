@@ -450,3 +450,30 @@ def test_past_dropout_hides_the_past_from_that_share_of_training_samples():
     assert float(zeroed) == pytest.approx(0.5, abs=0.03)
     with pytest.raises(ValueError, match="past_dropout"):
         _branch(past_dropout=1.5)
+
+
+def test_hide_current_keeps_the_current_frame_from_the_denoiser_in_training_and_sampling():
+    """With hide_current the denoiser's inputs lack the last past frame: changing it alters neither the
+    loss (absolute targets) nor a seeded sample; changing the frame before it does."""
+    torch.manual_seed(0)
+    hidden = _branch(hide_current=True, inference_steps=2)
+    for p in hidden.parameters():  # outputs that depend on their inputs (zero-initialised otherwise)
+        torch.nn.init.normal_(p, std=0.3)
+    past, future, codes = torch.randn(8, 1, 2, 2, 4, 4), torch.randn(8, 1, 2, 2, 4, 4), torch.randn(8, 2, 4)
+    other_current = past.clone()
+    other_current[:, :, -1] = torch.randn_like(past[:, :, -1])
+    other_before = past.clone()
+    other_before[:, :, 0] = torch.randn_like(past[:, :, 0])
+
+    def loss_and_sample(p: torch.Tensor) -> tuple[float, torch.Tensor]:
+        torch.manual_seed(1)
+        loss = float(hidden.train().loss(p, future, codes))
+        return loss, hidden.eval().sample(p, codes, generator=torch.Generator().manual_seed(2))
+
+    loss, sample = loss_and_sample(past)
+    loss_current, sample_current = loss_and_sample(other_current)
+    loss_before, sample_before = loss_and_sample(other_before)
+    assert loss_current == pytest.approx(loss, rel=1e-6)
+    torch.testing.assert_close(sample_current, sample)
+    assert loss_before != pytest.approx(loss, rel=1e-3)
+    assert not torch.allclose(sample_before, sample)

@@ -326,11 +326,25 @@ class LatentModel(nn.Module):
                 res[f"{tag}chamfer_moving_mm"] = _mean_chamfer(p, pv & masks.moving, tgt, masks.moving, chamfer_points)
             res["moving_fraction"] = masks.moving_fraction()
             res["moving_threshold_m"] = masks.threshold_m
+            res["latent_change_ratio"] = latent_change_ratio(
+                pred["pointmap/latents"], self.latents(wb, "pointmap")[:, :, w - 1 :]
+            )
         if "rgb" in self.branches:
             tgt = input_to_rgb(wb.rgb[:, :, w:])
             res["rgb_psnr"] = psnr(pred["rgb"], tgt)
             res["copy_last_rgb_psnr"] = psnr(input_to_rgb(wb.rgb[:, :, w - 1 : w]).expand_as(tgt), tgt)
         return res
+
+
+def latent_change_ratio(predicted: torch.Tensor, observed: torch.Tensor) -> float:
+    """RMS of the predicted change from the last past latent over the RMS of the true change:
+    0 for a predictor that copies the last frame, about 1 for one that moves as much as the scene.
+
+    predicted (B, V, w, C, h, w'); observed (B, V, 1 + w, C, h, w'): the last past latent, then the true future.
+    """
+    last, future = observed[:, :, :1], observed[:, :, 1:]
+    true = (future - last).pow(2).mean().sqrt()
+    return float((predicted - last).pow(2).mean().sqrt() / true) if float(true) > 0 else float("nan")
 
 
 def _mean_chamfer(pred: torch.Tensor, pv: torch.Tensor, tgt: torch.Tensor, tv: torch.Tensor, max_points: int) -> float:

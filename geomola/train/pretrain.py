@@ -414,6 +414,8 @@ def log_future(report: dict, num_codes: int, log: Callable[[str], None]) -> None
                 f"L1 {_beside_copy_last(r, 'pm_l1_moving_mm')}; Chamfer {_beside_copy_last(r, 'chamfer_moving_mm')}"
             )
             log(f"  static pixels: L1 {_beside_copy_last(r, 'pm_l1_static_mm')}")
+            if "latent_change_ratio" in r:
+                log(f"  predicted latent change: {r['latent_change_ratio']:.2f} of the true change (0 = copy-last)")
         if r and "rgb_psnr" in r:
             log(f"future RGB ({split}): PSNR {r['rgb_psnr']:.2f} dB vs copy-last {r['copy_last_rgb_psnr']:.2f}")
     cb = report["codebook"]

@@ -256,6 +256,21 @@ def test_moving_pixel_figures_known_answer():
     assert res["copy_last_pm_median_moving_mm"] == pytest.approx(40.0, abs=0.1)
 
 
+def test_latent_change_ratio_known_answers():
+    """0 for a copy of the last latent, 1 for the true future, 0.5 for half the way; NaN when nothing moves."""
+    from geomola.models.latent_model import latent_change_ratio
+
+    last = torch.randn(2, 1, 1, 4, 3, 3)
+    future = last + torch.randn(2, 1, 2, 4, 3, 3)
+    observed = torch.cat([last, future], dim=2)
+    assert latent_change_ratio(last.expand_as(future), observed) == pytest.approx(0.0)
+    assert latent_change_ratio(future, observed) == pytest.approx(1.0)
+    assert latent_change_ratio(last + 0.5 * (future - last), observed) == pytest.approx(0.5)
+    assert np.isnan(latent_change_ratio(future, torch.cat([last, last.expand_as(future)], dim=2)))
+    res = build(("pointmap",)).eval().evaluate_future(window_batch(3, shift=0.01), steps=2, chamfer_points=64)
+    assert np.isfinite(res["latent_change_ratio"]) and res["latent_change_ratio"] > 0  # noise sampled, not a copy
+
+
 def test_cached_latents_give_the_same_loss():
     m = build()
     batch = window_batch()

@@ -164,11 +164,22 @@ def report_whole_runs(paths: list[Path]) -> None:
                 f"(goal <= {WHOLE_RUN_GOAL_S / 60:.0f} min for 10 demos); {machine_line()}",
                 flush=True,
             )
+    for line in growth_lines(rows):
+        print(line)
+
+
+def growth_lines(rows: list[dict[str, float]]) -> list[str]:
+    """One line per run after the first: its frames and total seconds as multiples of the first run's,
+    and whether the time grew no faster than the frames."""
     base = rows[0]
+    lines = []
     for r in rows[1:]:
         grow, data_grow = r["total"] / base["total"], r["frames"] / base["frames"]
         verdict = "no faster than the data" if grow <= data_grow else "FASTER than the data"
-        print(f"{r['frames']} vs {base['frames']} frames ({data_grow:.2f}x): time {grow:.2f}x, {verdict}")
+        lines.append(
+            f"{r['frames']:.0f} vs {base['frames']:.0f} frames ({data_grow:.2f}x): time {grow:.2f}x, {verdict}"
+        )
+    return lines
 
 
 def main() -> None:

@@ -98,7 +98,7 @@ def _train_vae(
 
     def loss_fn(batch: dict, step: int):
         x, valid = _frames(batch, kind)
-        if augment:
+        if augment and vae.training:  # validation losses stay on the frames as they are
             x, valid = augment_frames(x, valid)
         return vae.reconstruction_loss(x, valid)
 

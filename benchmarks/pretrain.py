@@ -3,7 +3,7 @@
     python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
                                   [--threads 2] [--workers 2] [--data CONVERTED]
                                   [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M]]
-                                  [--whole-run DATA [DATA ...]]
+                                  [--whole-run DATA [DATA ...] [--whole-run-work DIR]]
 
 Per preset: samples/s of one training step of the motion-latent model (loss over the frozen
 VAEs from raw frames, backward, AdamW on the trainable parameters) on a batch of --batch frame
@@ -143,25 +143,29 @@ def whole_run_seconds(data: Path, out: Path) -> dict[str, float]:
     ds = open_dataset(data)
     frames = ds.num_frames
     cfg = load_config("pretrain/tiny", None, {})
-    times = {}
+    times, lines = {}, []
     for stage in ("vae", "latents"):
         start = time.perf_counter()
-        run_pretrain(cfg, data, out, stage=stage, log=lambda m: None)
+        run_pretrain(cfg, data, out, stage=stage, log=lines.append)
         times[stage] = time.perf_counter() - start
-    return {"episodes": len(ds), "frames": frames, **times, "total": sum(times.values())}
+    figures = [line for line in lines if line.startswith(("pointmap VAE", "future pointmaps", "  "))]
+    return {"episodes": len(ds), "frames": frames, **times, "total": sum(times.values()), "figures": figures}
 
 
-def report_whole_runs(paths: list[Path]) -> None:
-    """Time the tiny run on each dataset; print seconds per stage, the 10-minute goal and the growth."""
+def report_whole_runs(paths: list[Path], work: Path | None = None) -> None:
+    """Time the tiny run on each dataset (in `work`, kept, or a temporary folder); print seconds per stage,
+    the 10-minute goal, the run's VAE and future-prediction figures, and the growth."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, data in enumerate(paths):
-            r = whole_run_seconds(data, Path(tmp) / f"run{i}")
+            r = whole_run_seconds(data, (work or Path(tmp)) / f"run{i}")
             rows.append(r)
             print(
                 f"tiny run on {data}: {r['episodes']} episodes, {r['frames']} frames: VAEs {r['vae']:.0f} s, "
                 f"latent model {r['latents']:.0f} s, total {r['total']:.0f} s = {r['total'] / 60:.1f} min "
                 f"(goal <= {WHOLE_RUN_GOAL_S / 60:.0f} min for 10 demos); {machine_line()}",
+                *r["figures"],
+                sep="\n",
                 flush=True,
             )
     for line in growth_lines(rows):
@@ -204,6 +208,7 @@ def main() -> None:
     parser.add_argument(
         "--whole-run", type=Path, nargs="+", help="converted datasets: time the whole tiny run on each, then stop"
     )
+    parser.add_argument("--whole-run-work", type=Path, help="with --whole-run: keep the runs here (default: temporary)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -212,7 +217,7 @@ def main() -> None:
     import geomola
 
     if args.whole_run:
-        report_whole_runs(args.whole_run)
+        report_whole_runs(args.whole_run, args.whole_run_work)
         return
     if args.run is not None:
         from geomola.errors import GeomolaError

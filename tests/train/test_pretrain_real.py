@@ -22,9 +22,7 @@ def two_threads():
 @pytest.mark.timeout(1800)
 def test_tiny_preset_beats_copy_last_frame_on_the_real_rlbench_sample(rlbench_converted, tmp_path, two_threads):
     """Overfitting check: VAE under 10 mm, future pointmaps better than copying the last frame."""
-    # the preset's VAE steps (the 10 mm bar needs them); fewer RGB-VAE and latent-model steps keep the suite short
-    trimmed = {"options.rgb_vae_steps": 100, "train.steps": 1200, "train.ckpt_every": 1200}
-    cfg = load_config("pretrain/tiny", None, trimmed)
+    cfg = load_config("pretrain/tiny", None, {})
     report = run_pretrain(cfg, rlbench_converted, tmp_path / "run", log=lambda m: None)
 
     vae = report["vae"]["pointmap"]["train"]

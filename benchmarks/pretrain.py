@@ -48,6 +48,7 @@ from torch.utils.data import DataLoader  # noqa: E402
 from benchmarks._machine import machine_line  # noqa: E402
 from benchmarks.matmul_flops import measure_matmul_flops, measure_step_flops  # noqa: E402
 from benchmarks.timing import best_time  # noqa: E402
+from geomola.models.pretrain_presets import FUTURE_DECODES  # noqa: E402
 
 
 def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
@@ -203,7 +204,7 @@ def main() -> None:
     parser.add_argument("--run", type=Path, help="a finished pretraining run: print its future-prediction figures")
     parser.add_argument("--moving-threshold", type=float, help="metres (default: the run's, 0.01)")
     parser.add_argument(
-        "--decode", choices=("absolute", "residual"), help="with --run: how latents become frames (default: the run's)"
+        "--decode", choices=FUTURE_DECODES, help="with --run: how latents become frames (default: the run's)"
     )
     parser.add_argument(
         "--whole-run", type=Path, nargs="+", help="converted datasets: time the whole tiny run on each, then stop"

@@ -8,10 +8,26 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    # several pytest-xdist workers share the cores: one thread each, and OpenMP threads that sleep
+    # rather than spin while they wait (spinning beside another job makes torch 5-10x slower)
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 RLBENCH_SAMPLE = SHARED_DATA / "rlbench" / "open_drawer"
 CALVIN_FRAME = SHARED_DATA / "calvin" / "frames" / "episode_0358482.npz"
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The longest tests first (`slow(minutes=...)`, then other slow ones): pytest-xdist hands them out
+    in turn, so the workers start the long trainings together instead of one at the end."""
+
+    def expected_minutes(item) -> float:
+        mark = item.get_closest_marker("slow")
+        return 0.0 if mark is None else float(mark.kwargs.get("minutes", 0.5))
+
+    items.sort(key=expected_minutes, reverse=True)
 
 
 def require(path: Path) -> Path:

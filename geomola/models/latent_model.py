@@ -36,6 +36,8 @@ from geomola.models.vae import (
     psnr,
 )
 
+COMPOSITE_RGB_CHANGE = 0.1  # decode "composite": an RGB pixel counts as changing above this (of 1) in a channel
+
 
 # ----------------------------------------------------------------------------- batch contract
 @dataclass
@@ -274,10 +276,26 @@ class LatentModel(nn.Module):
             lat = branch.sample(past, vec, steps, generator)
             out[f"{name}/latents"] = lat
             img = self.vaes[name].decode_frames(lat)
-            if self.cfg.diffusion.decode == "residual":
-                img = self._observed_plus_change(wb, name, img, self.vaes[name].decode_frames(past[:, :, -1:]))
+            decode = self.cfg.diffusion.decode
+            if decode != "absolute":
+                decoded_last = self.vaes[name].decode_frames(past[:, :, -1:])
+                combine = self._observed_plus_change if decode == "residual" else self._observed_where_still
+                img = combine(wb, name, img, decoded_last)
             out[name] = input_to_pointmap(img, self.normalizer) if name == "pointmap" else input_to_rgb(img)
         return out
+
+    def _observed_where_still(self, wb: WindowBatch, branch: str, decoded: torch.Tensor, decoded_last: torch.Tensor):
+        """The plain decode where it differs from the decoded last past latent by more than the
+        motion threshold, the last observed frame elsewhere (model input space, (B, V, w, 3, H, W)).
+        The decoder's error on what does not move is then not added to the prediction."""
+        t = self.cfg.window - 1
+        if branch == "rgb":
+            change = (input_to_rgb(decoded) - input_to_rgb(decoded_last)).abs().amax(dim=-1)
+            moving = (change > COMPOSITE_RGB_CHANGE).unsqueeze(3)
+            return torch.where(moving, decoded, wb.rgb[:, :, t : t + 1])
+        metres = input_to_pointmap(decoded, self.normalizer) - input_to_pointmap(decoded_last, self.normalizer)
+        moving = (metres.norm(dim=-1) > MOVING_THRESHOLD_M).unsqueeze(3)
+        return torch.where(moving | ~wb.valid[:, :, t : t + 1], decoded, wb.pointmap[:, :, t : t + 1])
 
     def _observed_plus_change(self, wb: WindowBatch, branch: str, decoded: torch.Tensor, decoded_last: torch.Tensor):
         """The last observed frame plus the decoded change (model input space, (B, V, w, 3, H, W));
@@ -313,8 +331,9 @@ class LatentModel(nn.Module):
             last = wb.metres[:, :, w - 1 : w].expand_as(tgt)
             last_v = wb.valid[:, :, w - 1 : w, 0].expand_as(tv)
             masks = MotionMasks.of_frames(last, last_v, tgt, tv, moving_threshold_m)
+            observed = self.latents(wb, "pointmap")  # encoded once: the copy-last decode and the change ratio
             vae_last = input_to_pointmap(
-                self.vaes["pointmap"].decode_frames(self.latents(wb, "pointmap")[:, :, w - 1 : w]), self.normalizer
+                self.vaes["pointmap"].decode_frames(observed[:, :, w - 1 : w]), self.normalizer
             ).expand_as(tgt)
             for tag, p, pv in (
                 ("", pred["pointmap"], tv),
@@ -326,9 +345,7 @@ class LatentModel(nn.Module):
                 res[f"{tag}chamfer_moving_mm"] = _mean_chamfer(p, pv & masks.moving, tgt, masks.moving, chamfer_points)
             res["moving_fraction"] = masks.moving_fraction()
             res["moving_threshold_m"] = masks.threshold_m
-            res["latent_change_ratio"] = latent_change_ratio(
-                pred["pointmap/latents"], self.latents(wb, "pointmap")[:, :, w - 1 :]
-            )
+            res["latent_change_ratio"] = latent_change_ratio(pred["pointmap/latents"], observed[:, :, w - 1 :])
         if "rgb" in self.branches:
             tgt = input_to_rgb(wb.rgb[:, :, w:])
             res["rgb_psnr"] = psnr(pred["rgb"], tgt)

@@ -62,7 +62,7 @@ class CodebookConfig:
     replace_schedule: tuple[tuple[int, int], ...] = ((1000, 10), (10000, 100), (50000, 500))
 
 
-FUTURE_DECODES = ("absolute", "residual")
+FUTURE_DECODES = ("absolute", "residual", "composite")
 
 
 @dataclass
@@ -101,7 +101,10 @@ class DiffusionConfig:
     hide_current: bool = False
     # how sampled future latents become frames: "absolute" (decode them, as the paper) or "residual"
     # (the observed last frame plus decode(future) - decode(last past latent)): the VAE's own error,
-    # the same in both decodes where nothing moves, cancels, so static pixels keep their observed values
+    # the same in both decodes where nothing moves, cancels, so static pixels keep their observed values;
+    # or "composite": the plain decode where it predicts a change (a pointmap pixel moving more than
+    # `motion_pixels.MOVING_THRESHOLD_M`, an RGB pixel changing more than COMPOSITE_RGB_CHANGE),
+    # the observed last frame everywhere else
     decode: str = "absolute"
 
 

@@ -217,7 +217,7 @@ def test_bad_flags_are_usage_mistakes(flags):
     assert exc.value.code == 2
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=3)
 @pytest.mark.sim
 def test_the_whole_chain_at_toy_sizes(tmp_path):
     """The script end to end (4 video demos, 2 labelled, 20 policy steps, 2 rollouts; a few minutes on

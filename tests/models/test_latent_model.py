@@ -225,6 +225,40 @@ def test_residual_decode_adds_the_decoded_change_to_the_observed_frame():
         check_latent_config(m.cfg)
 
 
+def test_composite_decode_keeps_the_observed_frame_where_the_decode_predicts_no_motion():
+    m = build().eval()
+    m.cfg.diffusion = dataclasses.replace(m.cfg.diffusion, decode="composite")
+    batch = window_batch(2)
+    wb = m.window_batch(batch)
+    # box 1 m wide in x and y: a normalised 0.04 in x is 2 cm, 0.01 is 5 mm; 0.3 of RGB's [-1, 1] is 0.15 of 1
+    ramp = torch.zeros(S, S)
+    ramp[:, : S // 2] = 1.0  # the left half moves (above the thresholds), the right half barely
+    for name, big, small in (("pointmap", 0.04, 0.01), ("rgb", 0.3, 0.1)):
+        step = torch.zeros(3, S, S)
+        step[0] = big * ramp + small * (1 - ramp)
+        m.vaes[name].decode_frames = lambda z, step=step: (
+            torch.full((*z.shape[:-3], 3, S, S), 0.1) + (step if z.shape[2] == W else 0.0)
+        )
+    out = m.predict_future(batch, steps=2)
+    left = torch.zeros(S, S, dtype=torch.bool)
+    left[:, : S // 2] = True
+    t = W - 1
+    seen = wb.valid[:, :, t : t + 1, 0].expand(-1, -1, W, -1, -1)
+    plain = input_to_pointmap(torch.full((3, S, S), 0.1) + torch.stack([0.04 * ramp, 0 * ramp, 0 * ramp]), m.normalizer)
+    observed = wb.metres[:, :, t : t + 1].expand(-1, -1, W, -1, -1, -1)
+    moving = left.expand_as(seen)
+    torch.testing.assert_close(out["pointmap"][moving], plain.expand_as(out["pointmap"])[moving])
+    torch.testing.assert_close(out["pointmap"][~moving & seen], observed[~moving & seen])
+    # pixels the last frame does not see take the plain decode whatever it predicts
+    torch.testing.assert_close(
+        out["pointmap"][~seen & ~moving][..., 0],
+        torch.full_like(out["pointmap"][~seen & ~moving][..., 0], (0.11 + 1) * 0.5 - 0.5),
+    )
+    rgb_last = ((wb.rgb[:, :, t] + 1) * 0.5).movedim(-3, -1).unsqueeze(2).expand_as(out["rgb"])
+    assert torch.allclose(out["rgb"][:, :, :, :, S // 2 :], rgb_last[:, :, :, :, S // 2 :])
+    assert torch.allclose(out["rgb"][:, :, :, :, : S // 2, 0], torch.tensor((0.1 + 0.3 + 1) * 0.5))
+
+
 def test_copy_last_baseline_known_answer():
     m = build(("pointmap",)).eval()
     batch = window_batch(3, shift=0.01)  # the scene moves 1 cm in x per frame

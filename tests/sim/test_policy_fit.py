@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-pytestmark = [pytest.mark.sim, pytest.mark.slow]
+pytestmark = [pytest.mark.sim, pytest.mark.slow(minutes=5)]
 
 # the ALOHA benchmark's policy input: 64x64 images (the cube covers 2x2 pixels), 8 samples a batch
 FIT_OVERRIDES = {

@@ -18,7 +18,7 @@ def two_threads():
     torch.set_num_threads(before)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=12)
 @pytest.mark.timeout(1800)
 def test_tiny_preset_beats_copy_last_frame_on_the_real_rlbench_sample(rlbench_converted, tmp_path, two_threads):
     """Overfitting check: VAE under 10 mm, future pointmaps better than copying the last frame."""

@@ -1,7 +1,7 @@
 """The pointmap VAE over range along the camera rays instead of world xyz (issue 19, item 2: an
 experiment, not a toolkit option yet).
 
-    python benchmarks/range_vae.py --data DATA --vae-run RUN [--steps 1500] [--json FILE]
+    python benchmarks/range_vae.py --data DATA --vae-run RUN [--steps 1500] [--augment] [--json FILE]
 
 RUN is a finished `tiny` VAE stage on DATA (e.g. WORK/rlbench-tiny of `benchmarks/pointmap_vae.py`):
 its RGB VAE is the start, as for the world-xyz pointmap VAE, and its `vae/metrics.json` is the
@@ -10,7 +10,9 @@ reference printed beside. The run's seeded split, frames (64x64, the first camer
 L1 loss) are used unchanged; only the input differs: each valid pixel's distance from the camera
 centre, scaled to [-1, 1] by the training frames' range and repeated on the VAE's 3 input channels.
 The error is that of the points o + r' * d (d the pixel's true ray), in mm over valid pixels. The
-camera must be static (its first frame's centre is used for every frame).
+camera must be static (its first frame's centre is used for every frame). `--augment` trains on
+`options.vae_augment`'s random zoom, shift and mirror with the value scale only (no turn or per-axis
+shift, which would make the 3 equal channels differ).
 """
 
 from __future__ import annotations
@@ -81,9 +83,12 @@ def errors_mm(vae, coding: RangeCoding, points: torch.Tensor, valid: torch.Tenso
     return {"median_mm": float(e.median()), "p90_mm": float(e[:2_000_000].quantile(0.9)), "mean_mm": float(e.mean())}
 
 
-def train_range_vae(cfg, m, vae_run: Path, coding: RangeCoding, points, valid, steps: int):
+def train_range_vae(cfg, m, vae_run: Path, coding: RangeCoding, points, valid, steps: int, augment: bool = False):
     """The pointmap VAE started from the run's RGB VAE, fitted on range inputs with `tiny`'s VAE loop."""
     from geomola.models.vae import init_pointmap_vae_from_rgb, load_diffusers_vae
+    from geomola.models.vae_augment import AugmentRanges, augment_frames
+
+    range_augment = AugmentRanges(value_yaw_deg=0.0, value_shift=0.0)
 
     vae = init_pointmap_vae_from_rgb(load_diffusers_vae(vae_run / "vae" / "rgb", m.vae))
     opt = torch.optim.Adam(vae.parameters(), lr=cfg.vae_optim.lr)
@@ -96,7 +101,10 @@ def train_range_vae(cfg, m, vae_run: Path, coding: RangeCoding, points, valid, s
     vae.train()
     for step in range(steps):
         idx = torch.randint(0, len(x_all), (cfg.vae_train.batch_size,), generator=g)
-        loss, _ = vae.reconstruction_loss(x_all[idx], m_all[idx])
+        x, mask = x_all[idx], m_all[idx]
+        if augment:
+            x, mask = augment_frames(x, mask, range_augment, g)
+        loss, _ = vae.reconstruction_loss(x, mask)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -112,6 +120,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True, help="the converted dataset the VAE run was trained on")
     ap.add_argument("--vae-run", type=Path, required=True, help="a finished tiny VAE stage on DATA (RUN/vae/rgb)")
     ap.add_argument("--steps", type=int, help="optimiser steps (default: the preset's vae_train.steps)")
+    ap.add_argument("--augment", action="store_true", help="random zoom, shift, mirror and range scale")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -136,8 +145,13 @@ def main() -> None:
     train_pts, train_valid = current_frames(ds, train_eps, m)
     coding = RangeCoding(origin, (train_pts - origin).norm(dim=-1)[train_valid])
     start = time.time()
-    vae = train_range_vae(cfg, m, args.vae_run, coding, train_pts, train_valid, steps)
-    result = {"steps": steps, "seconds": round(time.time() - start, 1), "range_box_m": [coding.lo, coding.hi]}
+    vae = train_range_vae(cfg, m, args.vae_run, coding, train_pts, train_valid, steps, args.augment)
+    result = {
+        "steps": steps,
+        "augment": args.augment,
+        "seconds": round(time.time() - start, 1),
+        "range_box_m": [coding.lo, coding.hi],
+    }
     result["train"] = errors_mm(vae, coding, train_pts, train_valid)
     if val_eps:
         result["val"] = errors_mm(vae, coding, *current_frames(ds, val_eps, m))

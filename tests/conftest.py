@@ -20,8 +20,9 @@ CALVIN_FRAME = SHARED_DATA / "calvin" / "frames" / "episode_0358482.npz"
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """The longest tests first (`slow(minutes=...)`, then other slow ones): pytest-xdist hands them out
-    in turn, so the workers start the long trainings together instead of one at the end."""
+    """The longest tests first (`slow(minutes=...)`, then other slow ones): pytest-xdist hands tests out
+    one at a time (`--maxschedchunk=1` in pyproject.toml), so the long trainings start on different
+    workers instead of one after another at the end."""
 
     def expected_minutes(item) -> float:
         mark = item.get_closest_marker("slow")

@@ -28,7 +28,13 @@ def pytest_collection_modifyitems(config, items) -> None:
         mark = item.get_closest_marker("slow")
         return 0.0 if mark is None else float(mark.kwargs.get("minutes", 0.5))
 
-    items.sort(key=expected_minutes, reverse=True)
+    ranked = sorted(items, key=expected_minutes, reverse=True)
+    slow = [i for i in ranked if expected_minutes(i) > 0]
+    quick = ranked[len(slow) :]
+    # xdist keeps two tests queued per worker: a quick one after each slow one keeps the next slow test
+    # off the worker that is busy with the previous one
+    order = [t for k, s in enumerate(slow) for t in ([s, quick[k]] if k < len(quick) else [s])]
+    items[:] = order + quick[len(slow) :]
 
 
 def require(path: Path) -> Path:

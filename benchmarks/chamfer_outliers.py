@@ -46,9 +46,9 @@ def main() -> None:
 
     import geomola
     from geomola.data.sampling import split_episodes
-    from geomola.data.windows import FrameWindowDataset
     from geomola.eval.future_chamfer import frame_pair_chamfer, future_chamfer
     from geomola.runs.latent_run import load_run
+    from geomola.runs.samples import frame_windows
 
     clean = {"neighbours": args.neighbours, "std_ratio": args.std_ratio}
     ds = geomola.open_dataset(args.data)
@@ -69,16 +69,7 @@ def main() -> None:
     if run is None:
         return
     m = run.cfg
-    windows = FrameWindowDataset(  # normalised by the run's scene box, as in its pretraining
-        ds,
-        episodes,
-        window=m.window,
-        cameras=list(m.cameras),
-        image_size=tuple(m.image_size),
-        stride=run.stride,
-        future=run.future,
-        bounds=(m.bounds_lo, m.bounds_hi),
-    )
+    windows = frame_windows(ds, episodes, m, m.window, run.stride, run.future)  # as in its pretraining
     idx = [int(i) for i in np.linspace(0, len(windows) - 1, min(args.windows, len(windows))).round()]
     res = future_chamfer(run.model, windows, idx, steps=args.steps, max_points=args.max_points, **clean)
     print(f"run {args.latents} (step {run.step}), {len(idx)} held-out windows at {m.image_size[0]}x{m.image_size[1]}:")

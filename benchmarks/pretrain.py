@@ -53,22 +53,13 @@ from geomola.models.pretrain_presets import FUTURE_DECODES  # noqa: E402
 
 def preset_windows(name: str, ds: Any) -> tuple[Any, Any]:
     """The preset's latent-model config (filled from `ds`) and its frame windows over every episode."""
-    from geomola.data.windows import FrameWindowDataset
     from geomola.runs.config import load_config
     from geomola.runs.samples import fill_pretrain_from_dataset as fill_from_dataset
+    from geomola.runs.samples import frame_windows
 
     cfg = fill_from_dataset(load_config(f"pretrain/{name}"), ds)
     m = cfg.latent_config()
-    windows = FrameWindowDataset(
-        ds,
-        None,
-        window=m.window,
-        cameras=list(m.cameras),
-        image_size=tuple(m.image_size),
-        stride=cfg.options.stride,
-        future=cfg.options.future,
-    )
-    return m, windows
+    return m, frame_windows(ds, list(range(len(ds))), m, m.window, cfg.options.stride, cfg.options.future)
 
 
 def step_rate(name: str, ds: Any, args: argparse.Namespace, matmul: float) -> float:

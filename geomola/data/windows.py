@@ -27,6 +27,7 @@ from torch.utils.data import default_collate
 
 from geomola.data.union import scene_bounds_of
 from geomola.errors import ConfigError
+from geomola.geometry.backproject import RayCache
 
 
 def normalize_points(points: np.ndarray, lo: Sequence[float], hi: Sequence[float], clip: bool = True) -> np.ndarray:
@@ -125,6 +126,29 @@ def encoder_pointmap(
     return pm.transpose(0, 3, 1, 2), valid[:, None]
 
 
+def encoder_rays(
+    intrinsics: np.ndarray, extrinsics: np.ndarray, pointmaps: np.ndarray, size: tuple[int, int], cache: RayCache
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What rebuilds the points of the pixels `encoder_pointmap` keeps (nearest resize to `size`) from
+    a distance along their rays: float32 unit world directions (F, 3, H', W'), camera centres
+    (F, 3, 1, 1) and each kept point's distance from its centre (F, 1, H', W'; unclipped by the scene
+    box; 0 where invalid), from the frames' intrinsics (F, 3, 3), camera-to-world extrinsics (F, 4, 4)
+    and metric pointmaps (F, H, W, 3, NaN invalid)."""
+    rays = []
+    for K, c2w in zip(intrinsics, extrinsics):
+        full = cache.rays(K, c2w, *pointmaps.shape[1:3])  # (H, W, 3), unit camera-z component
+        kept = _resize(full[None], size, nearest=True)[0]
+        rays.append(kept / np.linalg.norm(kept, axis=-1, keepdims=True))
+    origin = np.asarray(extrinsics, np.float32)[:, :3, 3]
+    points = _resize(pointmaps.astype(np.float32), size, nearest=True)
+    ranges = np.nan_to_num(np.linalg.norm(points - origin[:, None, None], axis=-1), nan=0.0)
+    return (
+        np.stack(rays).transpose(0, 3, 1, 2).astype(np.float32),
+        origin[:, :, None, None],
+        ranges[:, None].astype(np.float32),
+    )
+
+
 class FrameWindowDataset(TorchDataset):
     """Past/future RGB and pointmap windows for every frame of `episodes` of a converted dataset.
 
@@ -135,6 +159,12 @@ class FrameWindowDataset(TorchDataset):
       valid_past, valid_future        bool (w, 1, H, W): the pixel has a valid point
       pad_past, pad_future            bool (w,): True for a real frame, False for an edge repeat
       ee_state_past, ee_state_future  float32 (w, n_arms, 8): xyz, quaternion xyzw, gripper
+      rays_past, rays_future          with `rays=True` (`encoder_rays`, for `model.pointmap_input`
+                                      "range"): float32 (w, 3, H, W) unit world directions of the
+                                      kept pixels' rays,
+      origin_past, origin_future      float32 (w, 3, 1, 1) the camera centres, and
+      range_past, range_future        float32 (w, 1, H, W) each point's distance from its centre
+                                      (not clipped by the box; 0 where invalid)
       instruction (str, paraphrase index % n), task (str), episode (int), frame (int: t),
       lang_embedding                  float32 (D,), or (0,) when the dataset stores none
     `rgb=False` / `pointmap=False` skip those arrays (the ablations that switch a branch off).
@@ -152,12 +182,16 @@ class FrameWindowDataset(TorchDataset):
         pointmap: bool = True,
         future: str = "stride",
         bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+        rays: bool = False,
     ):
         if window < 1 or stride < 1:
             raise ConfigError(f"window ({window}) and stride ({stride}) must be >= 1")
         check_future(future)
+        if rays and not pointmap:
+            raise ConfigError("rays rebuild pointmaps: FrameWindowDataset(rays=True) needs pointmap=True")
         self.ds, self.window, self.stride, self.future = ds, int(window), int(stride), future
-        self.with_rgb, self.with_pointmap = rgb, pointmap
+        self.with_rgb, self.with_pointmap, self.with_rays = rgb, pointmap, rays
+        self._ray_cache = RayCache(max_entries=16)
         self.episodes = list(range(len(ds))) if episodes is None else [int(e) for e in episodes]
         bad = [e for e in self.episodes if not 0 <= e < len(ds)]
         if bad or not self.episodes:
@@ -186,6 +220,7 @@ class FrameWindowDataset(TorchDataset):
         names = ["ee_state"]
         for cam in self.cameras:
             names += [f"{cam}/rgb"] * rgb + [f"{cam}/pointmap"] * pointmap
+            names += [f"{cam}/intrinsics", f"{cam}/extrinsics"] * rays
         self._names = names
 
     def __len__(self) -> int:
@@ -205,7 +240,7 @@ class FrameWindowDataset(TorchDataset):
 
     def _camera_arrays(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Per-frame (F, [n_cams,] 3, H, W) RGB / pointmap / validity arrays for the read frames."""
-        out: dict[str, list[np.ndarray]] = {"rgb": [], "pointmap": [], "valid": []}
+        out: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "pointmap", "valid", "rays", "origin", "range")}
         for cam in self.cameras:
             if self.with_rgb:
                 out["rgb"].append(encoder_rgb(arrays[f"{cam}/rgb"], self.size))
@@ -213,6 +248,16 @@ class FrameWindowDataset(TorchDataset):
                 pm, valid = encoder_pointmap(arrays[f"{cam}/pointmap"], self.size, self.lo, self.hi)
                 out["pointmap"].append(pm)
                 out["valid"].append(valid)
+            if self.with_rays:
+                geometry = encoder_rays(
+                    arrays[f"{cam}/intrinsics"],
+                    arrays[f"{cam}/extrinsics"],
+                    arrays[f"{cam}/pointmap"],
+                    self.size,
+                    self._ray_cache,
+                )
+                for key, value in zip(("rays", "origin", "range"), geometry):
+                    out[key].append(value)
         axis = None if self.single_camera else 1
         return {k: (v[0] if axis is None else np.stack(v, axis=1)) for k, v in out.items() if v}
 

@@ -18,13 +18,13 @@ import numpy as np
 import torch
 
 from geomola.data.dataset import Dataset
-from geomola.data.windows import FrameWindowDataset, collate_windows, denormalize_points
+from geomola.data.windows import collate_windows, denormalize_points
 from geomola.errors import ConfigError
 from geomola.eval.code_motion import describe_arm
 from geomola.eval.plots import plot_transfer_grid
-from geomola.models.vae import input_to_pointmap
 from geomola.runs.codes import first_instruction
 from geomola.runs.latent_run import LoadedRun
+from geomola.runs.samples import frame_windows
 
 MOVE_THRESHOLD = 0.01  # m
 
@@ -118,16 +118,7 @@ def transfer_tuple(
     lengths = [ds.episodes[e].length for e in episodes]
     picks = pick_scenes(lengths, scenes, (w - 1) * stride)
     scene_eps = sorted({episodes[p] for p, _ in picks})
-    windows = FrameWindowDataset(
-        ds,
-        episodes=scene_eps,
-        window=w,
-        stride=stride,
-        future=run.future,
-        cameras=list(cfg.cameras),
-        image_size=tuple(cfg.image_size),
-        bounds=(cfg.bounds_lo, cfg.bounds_hi),
-    )
+    windows = frame_windows(ds, scene_eps, cfg, w, stride, run.future)
     starts = np.concatenate([[0], np.cumsum([ds.episodes[e].length for e in scene_eps])])
     items = [windows[int(starts[scene_eps.index(episodes[p])] + t)] for p, t in picks]
     batch = collate_windows(items)
@@ -148,7 +139,8 @@ def transfer_tuple(
     if "pointmap" in pred:
         wb = model.window_batch(batch)
         lat = model.latents(wb, "pointmap")[:, :, w - 1 : w]
-        ref = input_to_pointmap(model.vaes["pointmap"].decode_frames(lat), model.normalizer)[:, 0, 0].cpu().numpy()
+        ref = model.pointmap_metres(wb, model.vaes["pointmap"].decode_frames(lat), slice(w - 1, w))
+        ref = ref[:, 0, 0].cpu().numpy()
     rows, results, all_moving = [], [], []
     for i, (p, t) in enumerate(picks):
         e = episodes[p]

@@ -24,6 +24,7 @@ from geomola.models.future_diffusion import FutureBranch
 from geomola.models.motion_encoder import MotionEncoder
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M, MotionMasks, pixel_errors
 from geomola.models.nsvq import NSVQ
+from geomola.models.pointmap_coding import pointmap_coding
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.text import build_text_encoder
 from geomola.models.vae import (
@@ -45,7 +46,9 @@ class WindowBatch:
     """One batch of frame windows in model layout; T = 2w frames t-w+1 .. t+w, V views.
 
     rgb (B, V, T, 3, H, W) in [-1, 1]; pointmap (B, V, T, 3, H, W) normalised, 0 where invalid;
-    valid (B, V, T, 1, H, W) bool; metres (B, V, T, H, W, 3) with NaN invalid; latents: cached
+    valid (B, V, T, 1, H, W) bool; metres (B, V, T, H, W, 3) with NaN invalid; rays (B, V, T, H, W, 3)
+    unit world directions, origin (B, V, T, 3) camera centres and ranges (B, V, T, H, W) the points'
+    distances from them (unclipped), or None (the batch has none); latents: cached
     standardised VAE latents per branch (B, V, T, C, h, w); frame_mask (B, T) (False = an edge
     repeat); instructions: list of strings; lang: (B, D) stored sentence embeddings or None.
     """
@@ -54,6 +57,9 @@ class WindowBatch:
     pointmap: torch.Tensor
     valid: torch.Tensor
     metres: torch.Tensor
+    rays: torch.Tensor | None
+    origin: torch.Tensor | None
+    ranges: torch.Tensor | None
     latents: dict[str, torch.Tensor]
     frame_mask: torch.Tensor | None
     instructions: list[str] | None
@@ -73,7 +79,9 @@ class WindowBatch:
         "rgb_past"/"rgb_future" (B, w, [V,] 3, H, W) in [-1, 1]; "pointmap_past"/"pointmap_future"
         (B, w, [V,] 3, H, W) normalised by the scene bounds, 0 invalid; "valid_past"/"valid_future"
         (B, w, [V,] 1, H, W); optional "pad_past"/"pad_future" (B, w) (True = real frame),
-        "instruction" (B strings), "lang_embedding" (B, D) (D = 0: none stored), and cached
+        "instruction" (B strings), "lang_embedding" (B, D) (D = 0: none stored), optional
+        "rays_past"/"_future" (B, w, [V,] 3, H, W), "origin_past"/"_future" (B, w, [V,] 3, 1, 1) and
+        "range_past"/"_future" (B, w, [V,] 1, H, W), and cached
         latents "latent_pointmap_past"/"_future", "latent_rgb_past"/"_future" (B, w, [V,] C, h, w).
         """
 
@@ -106,6 +114,7 @@ class WindowBatch:
         metres = input_to_pointmap(pm, norm)
         metres = torch.where(valid.movedim(-3, -1), metres, torch.full_like(metres, float("nan")))
         latents = {b: lat.float() for b in ("pointmap", "rgb") if (lat := pair(f"latent_{b}", False)) is not None}
+        rays, origin, ranges = pair("rays", False), pair("origin", False), pair("range", False)
         fm = None
         if "pad_past" in batch and "pad_future" in batch:
             fm = torch.cat([torch.as_tensor(batch["pad_past"]), torch.as_tensor(batch["pad_future"])], 1)
@@ -120,6 +129,9 @@ class WindowBatch:
             pointmap=pm * valid,
             valid=valid,
             metres=metres,
+            rays=None if rays is None else rays.float().movedim(-3, -1),
+            origin=None if origin is None else origin.float()[..., 0, 0],
+            ranges=None if ranges is None else ranges.float()[..., 0, :, :],
             latents=latents,
             frame_mask=fm,
             instructions=None if instr is None else [str(x) for x in instr],
@@ -139,6 +151,7 @@ class LatentModel(nn.Module):
             raise ValueError(f"LatentModel needs a VAE for branches {missing}")
         self.cfg = cfg
         self.normalizer = PointmapNormalizer(cfg.bounds_lo, cfg.bounds_hi)
+        self.coding = pointmap_coding(cfg)  # what the pointmap VAE encodes: world xyz or range along the rays
         self.text = build_text_encoder(cfg.text)
         cb = cfg.codebook
         self.n_views = len(cfg.cameras) or 1  # no cameras named: the dataset's first one
@@ -211,8 +224,31 @@ class LatentModel(nn.Module):
             return wb.latents[branch]
         with torch.no_grad():
             if branch == "pointmap":
-                return self.vaes[branch].encode_frames(wb.pointmap, wb.valid)
+                return self.vaes[branch].encode_frames(self.pointmap_input(wb), wb.valid)
             return self.vaes[branch].encode_frames(wb.rgb)
+
+    def pointmap_input(self, wb: WindowBatch, frames: slice = slice(None)) -> torch.Tensor:
+        """The pointmap VAE's input (B, V, T', 3, H, W) of the batch's frames `frames`."""
+        ranges = self._geometry(wb, frames)[2]
+        return self.coding.to_input(wb.metres[:, :, frames], ranges)
+
+    def pointmap_metres(self, wb: WindowBatch, x: torch.Tensor, frames: slice) -> torch.Tensor:
+        """Metres (B, V, T', H, W, 3) of pointmap-VAE outputs x (B, V, T', 3, H, W), seen from the
+        cameras of the batch's frames `frames`."""
+        rays, origin, _ = self._geometry(wb, frames)
+        return self.coding.to_metres(x, rays, origin)
+
+    def _geometry(self, wb: WindowBatch, frames: slice) -> tuple[torch.Tensor | None, ...]:
+        """Rays, camera centres and ranges of frames `frames` (None for a coding that needs none)."""
+        if not self.coding.needs_rays:
+            return None, None, None
+        if wb.rays is None or wb.origin is None or wb.ranges is None:
+            raise InputError(
+                None,
+                "model.pointmap_input 'range' needs each pixel's ray: the batch has no 'rays_past' "
+                "(build the windows with geomola.runs.samples.frame_windows, or FrameWindowDataset(rays=True))",
+            )
+        return wb.rays[:, :, frames], wb.origin[:, :, frames], wb.ranges[:, :, frames]
 
     # --------------------------------------------------------------- training
     def loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
@@ -271,6 +307,7 @@ class LatentModel(nn.Module):
         vec = self.code_vectors(codes)
         out: dict[str, torch.Tensor] = {"codes": codes}
         w = self.cfg.window
+        future = slice(w, 2 * w)
         for name, branch in self.branches.items():
             past = self.latents(wb, name)[:, :, :w]
             lat = branch.sample(past, vec, steps, generator)
@@ -281,7 +318,7 @@ class LatentModel(nn.Module):
                 decoded_last = self.vaes[name].decode_frames(past[:, :, -1:])
                 combine = self._observed_plus_change if decode == "residual" else self._observed_where_still
                 img = combine(wb, name, img, decoded_last)
-            out[name] = input_to_pointmap(img, self.normalizer) if name == "pointmap" else input_to_rgb(img)
+            out[name] = self.pointmap_metres(wb, img, future) if name == "pointmap" else input_to_rgb(img)
         return out
 
     def _observed_where_still(self, wb: WindowBatch, branch: str, decoded: torch.Tensor, decoded_last: torch.Tensor):
@@ -293,9 +330,12 @@ class LatentModel(nn.Module):
             change = (input_to_rgb(decoded) - input_to_rgb(decoded_last)).abs().amax(dim=-1)
             moving = (change > COMPOSITE_RGB_CHANGE).unsqueeze(3)
             return torch.where(moving, decoded, wb.rgb[:, :, t : t + 1])
-        metres = input_to_pointmap(decoded, self.normalizer) - input_to_pointmap(decoded_last, self.normalizer)
+        w = self.cfg.window
+        future = slice(w, 2 * w)
+        metres = self.pointmap_metres(wb, decoded, future) - self.pointmap_metres(wb, decoded_last, future)
         moving = (metres.norm(dim=-1) > MOVING_THRESHOLD_M).unsqueeze(3)
-        return torch.where(moving | ~wb.valid[:, :, t : t + 1], decoded, wb.pointmap[:, :, t : t + 1])
+        observed = self.pointmap_input(wb, slice(t, t + 1))
+        return torch.where(moving | ~wb.valid[:, :, t : t + 1], decoded, observed)
 
     def _observed_plus_change(self, wb: WindowBatch, branch: str, decoded: torch.Tensor, decoded_last: torch.Tensor):
         """The last observed frame plus the decoded change (model input space, (B, V, w, 3, H, W));
@@ -304,7 +344,7 @@ class LatentModel(nn.Module):
         if branch == "rgb":
             return (wb.rgb[:, :, t : t + 1] + decoded - decoded_last).clamp(-1.0, 1.0)
         seen = wb.valid[:, :, t : t + 1]
-        return torch.where(seen, wb.pointmap[:, :, t : t + 1] + decoded - decoded_last, decoded)
+        return torch.where(seen, self.pointmap_input(wb, slice(t, t + 1)) + decoded - decoded_last, decoded)
 
     @torch.no_grad()
     def evaluate_future(
@@ -332,8 +372,9 @@ class LatentModel(nn.Module):
             last_v = wb.valid[:, :, w - 1 : w, 0].expand_as(tv)
             masks = MotionMasks.of_frames(last, last_v, tgt, tv, moving_threshold_m)
             observed = self.latents(wb, "pointmap")  # encoded once: the copy-last decode and the change ratio
-            vae_last = input_to_pointmap(
-                self.vaes["pointmap"].decode_frames(observed[:, :, w - 1 : w]), self.normalizer
+            last_frame = slice(w - 1, w)
+            vae_last = self.pointmap_metres(
+                wb, self.vaes["pointmap"].decode_frames(observed[:, :, last_frame]), last_frame
             ).expand_as(tgt)
             for tag, p, pv in (
                 ("", pred["pointmap"], tv),

@@ -63,6 +63,7 @@ class CodebookConfig:
 
 
 FUTURE_DECODES = ("absolute", "residual", "composite")
+POINTMAP_INPUTS = ("xyz", "range")  # what the pointmap VAE encodes: geomola.models.pointmap_coding
 
 
 @dataclass
@@ -144,6 +145,14 @@ class LatentModelConfig:
     # same box FrameWindowDataset normalises by, used to turn predictions back into metres
     bounds_lo: tuple[float, float, float] = (-1.0, -1.0, -1.0)
     bounds_hi: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # what the pointmap VAE encodes (geomola.models.pointmap_coding): "xyz", world points by the scene
+    # box (the paper), or "range", each pixel's distance from its camera centre, rebuilt along the
+    # pixel's ray (a fraction of the held-out VAE error on RLBench and ALOHA: benchmarks/RESULTS.md)
+    pointmap_input: str = "xyz"
+    # range box (metres) of "range": the nearest and farthest distances from the cameras to the scene
+    # box, filled at run start (geomola.runs.samples.fill_pretrain_from_dataset)
+    range_lo: float = 0.0
+    range_hi: float = 1.0
 
 
 def _tiny() -> LatentModelConfig:
@@ -154,11 +163,14 @@ def _tiny() -> LatentModelConfig:
     a denoiser that predicts the clean residual from 4x4-latent patches, trained on noise levels
     leaning towards pure noise and sampled with 2 DDIM steps, beats copy-the-last-frame
     within a few thousand CPU steps; epsilon prediction over 2x2 patches sampled with 20 steps
-    did not (worse than copying the last frame after 1500 steps).
+    did not (worse than copying the last frame after 1500 steps). The pointmap VAE encodes range
+    along the rays (`pointmap_input="range"`), which held-out frames of RLBench and ALOHA
+    reconstruct with a fraction of world xyz's error.
     """
     return LatentModelConfig(
         image_size=(64, 64),
         window=2,
+        pointmap_input="range",
         vae=VAEConfig(
             block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4, norm_num_groups=8, kl_weight=1e-4
         ),
@@ -250,6 +262,8 @@ def check_latent_config(cfg: LatentModelConfig) -> None:
         raise ConfigError(f"model.window must be >= 1, got {cfg.window}")
     if not 0.0 <= cfg.diffusion.past_dropout <= 1.0:
         raise ConfigError(f"model.diffusion.past_dropout must be in [0, 1], got {cfg.diffusion.past_dropout}")
+    if cfg.pointmap_input not in POINTMAP_INPUTS:
+        raise ConfigError(f"model.pointmap_input must be one of {POINTMAP_INPUTS}, got {cfg.pointmap_input!r}")
     if cfg.diffusion.decode not in FUTURE_DECODES:
         raise ConfigError(f"model.diffusion.decode must be one of {FUTURE_DECODES}, got {cfg.diffusion.decode!r}")
 

@@ -31,7 +31,7 @@ Sets = tuple[TorchDataset, TorchDataset | None, dict[str, Any]]
 def pretrain_spec(cfg: PretrainConfig) -> dict[str, Any]:
     """The pretrain config values that decide the exported windows (after `fill_pretrain_from_dataset`)."""
     m = cfg.latent_config()
-    return {
+    spec = {
         "cameras": list(m.cameras),
         "image_size": list(m.image_size),
         "window": int(m.window),
@@ -39,7 +39,11 @@ def pretrain_spec(cfg: PretrainConfig) -> dict[str, Any]:
         "future": cfg.options.future,
         "val_episodes": cfg.data.val_episodes,
         "val_seed": cfg.data.val_seed,
+        "pointmap_input": m.pointmap_input,
     }
+    if m.pointmap_input == "range":  # the samples carry rays; the box decodes the VAE's ranges
+        spec["range_box"] = [float(m.range_lo), float(m.range_hi)]
+    return spec
 
 
 def codebook_id(run: LoadedRun | None) -> str | None:

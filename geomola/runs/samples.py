@@ -23,6 +23,7 @@ from geomola.data.union import DatasetUnion, dataset_parts, scene_bounds_of
 from geomola.data.wds_meta import ExportedDataset
 from geomola.data.windows import FrameWindowDataset
 from geomola.errors import ConfigError
+from geomola.models.pointmap_coding import range_box
 from geomola.models.pretrain_presets import LatentModelConfig
 from geomola.models.text import WordTokenizer, resolve_text_kind
 from geomola.runs.codes import assignments
@@ -108,7 +109,35 @@ def fill_pretrain_from_dataset(cfg: PretrainConfig, ds: PretrainData) -> Pretrai
         ).vocab()
     m.cameras = cams
     m.bounds_lo, m.bounds_hi = tuple(float(v) for v in b.lo), tuple(float(v) for v in b.hi)
+    if m.pointmap_input == "range":
+        m.range_lo, m.range_hi = _range_box(parts, cams, m)
     return cfg.model_copy(update={"model": m})
+
+
+def _range_box(parts: list, cams: Sequence[str], m: LatentModelConfig) -> tuple[float, float]:
+    """The range box of `pointmap_input` "range": from the cameras' centres over the scene box, or
+    the one a webdataset export recorded (it keeps no camera poses)."""
+    export = next((p for p in parts if isinstance(p, ExportedDataset)), None)
+    if export is None:
+        return range_box(camera_centres(parts, cams), m.bounds_lo, m.bounds_hi)
+    box = export.index.get("options", {}).get("sampler", {}).get("range_box")
+    if box is None:
+        raise ConfigError(
+            f"{export.path}: was exported without rays and a range box, which model.pointmap_input 'range' needs: "
+            "re-export with this config, or set model.pointmap_input=xyz"
+        )
+    return float(box[0]), float(box[1])
+
+
+def camera_centres(parts: list, cams: Sequence[str]) -> np.ndarray:
+    """Centres (N, 3) of `cams` over every frame of every episode of the converted datasets `parts`
+    (a moving camera's too)."""
+    centres = []
+    for part in parts:
+        for e in range(len(part)):
+            ep = part.episode(e)
+            centres += [np.asarray(ep.extrinsics(cam), np.float64)[:, :3, 3] for cam in cams]
+    return np.concatenate(centres)
 
 
 def frame_windows(
@@ -120,7 +149,8 @@ def frame_windows(
     future: str = "stride",
 ) -> FrameWindowDataset:
     """Frame windows of `episodes` at the model's image size, with a camera axis, pointmaps normalised
-    by the model's scene box (a union's is over all its datasets)."""
+    by the model's scene box (a union's is over all its datasets), and the pixels' rays where the
+    pointmap VAE encodes ranges."""
     return FrameWindowDataset(
         ds,
         episodes,
@@ -130,6 +160,7 @@ def frame_windows(
         stride=stride,
         future=future,
         bounds=(m.bounds_lo, m.bounds_hi),
+        rays=m.pointmap_input == "range",
     )
 
 

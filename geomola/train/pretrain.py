@@ -28,7 +28,8 @@ from geomola.data.windows import FrameWindowDataset, collate_windows
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M
-from geomola.models.pretrain_presets import check_latent_config
+from geomola.models.pointmap_coding import pointmap_coding
+from geomola.models.pretrain_presets import LatentModelConfig, check_latent_config
 from geomola.models.vae import (
     KLAutoencoder,
     PointmapNormalizer,
@@ -41,7 +42,7 @@ from geomola.models.vae import (
     psnr,
     save_vae,
 )
-from geomola.models.vae_augment import augment_frames
+from geomola.models.vae_augment import AugmentRanges, augment_frames
 from geomola.runs.config import CONFIG_NAME, OptimConfig, TrainConfig, load_run_config
 from geomola.runs.latent_run import load_latent_model, load_vaes, vae_folder
 from geomola.runs.layout import CACHE_DIR, LATENT_DIR, VAE_DIR, resolve_saved_path, stored_path
@@ -57,11 +58,38 @@ STAGES = ("all", "vae", "latents")
 
 
 # ----------------------------------------------------------------------------- dataset plumbing
-def _frames(batch: dict, kind: str) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(N, 3, H, W) images (and valid masks for pointmaps) of the current frames of a window batch."""
+def _frames(batch: dict, kind: str, m: LatentModelConfig) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(N, 3, H, W) VAE inputs of the current frames of a window batch, and for pointmaps (coded as
+    `m.pointmap_input` says) their valid masks (N, 1, H, W)."""
     x = batch[f"{kind}_past"][:, -1]  # (B, V, 3, H, W)
-    valid = batch["valid_past"][:, -1].flatten(0, 1) if kind == "pointmap" else None
+    if kind != "pointmap":
+        return x.flatten(0, 1), None
+    valid = batch["valid_past"][:, -1].flatten(0, 1)
+    coding = pointmap_coding(m)
+    if coding.needs_rays:
+        metres, _, _, ranges = _pointmap_truth(batch, m)
+        x = coding.to_input(metres, ranges)
     return x.flatten(0, 1), valid
+
+
+def _pointmap_truth(batch: dict, m: LatentModelConfig) -> tuple[torch.Tensor, ...]:
+    """Metres (B, V, H, W, 3) of a window batch's current frames, NaN invalid, and, where the model's
+    pointmap coding needs them (else None), their rays (B, V, H, W, 3), camera centres (B, V, 3) and
+    ranges (B, V, H, W)."""
+    pm, valid = batch["pointmap_past"][:, -1].float(), batch["valid_past"][:, -1, :, 0].bool()
+    metres = input_to_pointmap(pm, PointmapNormalizer(m.bounds_lo, m.bounds_hi))
+    metres = torch.where(valid[..., None], metres, torch.full_like(metres, float("nan")))
+    if not pointmap_coding(m).needs_rays:
+        return metres, None, None, None
+    if "rays_past" not in batch:
+        raise InputError(
+            None,
+            "model.pointmap_input 'range' needs each pixel's ray: these windows have no 'rays_past' "
+            "(build them with geomola.runs.samples.frame_windows, or re-export for this config)",
+        )
+    rays = batch["rays_past"][:, -1].float().movedim(-3, -1)
+    origin = batch["origin_past"][:, -1, :, :, 0, 0].float()
+    return metres, rays, origin, batch["range_past"][:, -1, :, 0].float()
 
 
 def _subset(n: int, k: int) -> list[int]:
@@ -95,11 +123,14 @@ def _train_vae(
     train = cfg.vae_train if steps is None else cfg.vae_train.model_copy(update={"steps": steps, "epochs": None})
 
     augment = cfg.options.vae_augment
+    m = cfg.latent_config()
+    # a range input repeats one value on its 3 channels: no turn or per-axis shift of the values
+    ranges = AugmentRanges(value_yaw_deg=0.0, value_shift=0.0) if m.pointmap_input == "range" else AugmentRanges()
 
     def loss_fn(batch: dict, step: int):
-        x, valid = _frames(batch, kind)
+        x, valid = _frames(batch, kind, m)
         if augment and vae.training:  # validation losses stay on the frames as they are
-            x, valid = augment_frames(x, valid)
+            x, valid = augment_frames(x, valid, ranges)
         return vae.reconstruction_loss(x, valid)
 
     Trainer(
@@ -116,19 +147,22 @@ def _train_vae(
 
 @torch.no_grad()
 def vae_metrics(
-    vae: KLAutoencoder, kind: str, frames: Dataset, norm: PointmapNormalizer, n: int = 256, batch: int = 16
+    vae: KLAutoencoder, kind: str, frames: Dataset, m: LatentModelConfig, n: int = 256, batch: int = 16
 ) -> dict[str, float]:
-    """Reconstruction quality on up to n frames: pointmap error in mm over valid pixels, or RGB PSNR."""
+    """Reconstruction quality on up to n frames: pointmap error in mm over valid pixels (the points the
+    decode rebuilds against the frame's own), or RGB PSNR."""
     vae.eval()
     dev = next(vae.parameters()).device
+    coding = pointmap_coding(m)
     errs, scores = [], []
     for b in _batches(frames, _subset(len(frames), n), batch):
-        x, valid = _frames(b, kind)
+        x, valid = _frames(b, kind, m)
         x = x.to(dev)
         rec = vae.reconstruct(x, None if valid is None else valid.to(dev))
         if kind == "pointmap":
+            metres, rays, origin, _ = (None if t is None else t.flatten(0, 1).to(dev) for t in _pointmap_truth(b, m))
             v = valid[:, 0].to(dev)
-            d = (input_to_pointmap(rec, norm) - input_to_pointmap(x, norm))[v].norm(dim=-1) * 1000.0
+            d = (coding.to_metres(rec, rays, origin) - metres)[v].norm(dim=-1) * 1000.0
             errs.append(d.cpu())
         else:
             scores.append((psnr(input_to_rgb(rec), input_to_rgb(x)), x.shape[0]))
@@ -142,12 +176,12 @@ def vae_metrics(
     return {"psnr": sum(s * k for s, k in scores) / sum(k for _, k in scores)}
 
 
-def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, n: int, dev: torch.device) -> None:
+def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, m: LatentModelConfig, n: int, dev: torch.device) -> None:
     """Measure the latent shift/scale of a trained VAE on up to n frames."""
     vae.eval()
     data = (
         (x.to(dev), None if v is None else v.to(dev))
-        for x, v in (_frames(b, kind) for b in _batches(frames, _subset(len(frames), n), 16))
+        for x, v in (_frames(b, kind, m) for b in _batches(frames, _subset(len(frames), n), 16))
     )
     calibrate_latent_stats(vae, data)
 
@@ -168,7 +202,6 @@ def run_vae_stage(
     else:
         frames_train = frames = frame_windows(ds, train_eps, m, 1, 1)
         val = frame_windows(ds, val_eps, m, 1, 1) if val_eps else None
-    norm = PointmapNormalizer(m.bounds_lo, m.bounds_hi)
     dev = dist.resolve_device(cfg.vae_train.device)
     final = {k: out / VAE_DIR / k for k in ("rgb", "pointmap")}
     opts = cfg.options
@@ -187,7 +220,7 @@ def run_vae_stage(
         if rgb_steps != 0:
             _train_vae(rgb, "rgb", frames_train, val, cfg, out / "vae_rgb", resume, rgb_steps)
         rgb.to(dev)
-        _calibrate(rgb, "rgb", frames, opts.calib_frames, dev)
+        _calibrate(rgb, "rgb", frames, m, opts.calib_frames, dev)
         if dist.is_main():
             save_vae(rgb, final["rgb"])
         dist.barrier()
@@ -199,19 +232,19 @@ def run_vae_stage(
         pm = init_pointmap_vae_from_rgb(rgb)
         _train_vae(pm, "pointmap", frames_train, val, cfg, out / "vae_pointmap", resume)
         pm.to(dev)
-        _calibrate(pm, "pointmap", frames, opts.calib_frames, dev)
+        _calibrate(pm, "pointmap", frames, m, opts.calib_frames, dev)
         if dist.is_main():
             save_vae(pm, final["pointmap"])
         dist.barrier()
 
     rgb.to(dev), pm.to(dev)
     report = {
-        "pointmap": {"train": vae_metrics(pm, "pointmap", frames, norm)},
-        "rgb": {"train": vae_metrics(rgb, "rgb", frames, norm)},
+        "pointmap": {"train": vae_metrics(pm, "pointmap", frames, m)},
+        "rgb": {"train": vae_metrics(rgb, "rgb", frames, m)},
     }
     if val is not None:
-        report["pointmap"]["val"] = vae_metrics(pm, "pointmap", val, norm)
-        report["rgb"]["val"] = vae_metrics(rgb, "rgb", val, norm)
+        report["pointmap"]["val"] = vae_metrics(pm, "pointmap", val, m)
+        report["rgb"]["val"] = vae_metrics(rgb, "rgb", val, m)
     if dist.is_main():
         (out / VAE_DIR / "metrics.json").write_text(json.dumps(report, indent=2))
     for split, r in report["pointmap"].items():
@@ -268,7 +301,7 @@ def build_latent_cache(
         pos = 0
         for b in _batches(frames, list(range(len(frames))), 16):
             for branch, arr in arrays.items():
-                x, valid = _frames(b, branch)  # (B*V, 3, H, W)
+                x, valid = _frames(b, branch, m)  # (B*V, 3, H, W)
                 dev = next(model.vaes[branch].parameters()).device
                 z = model.vaes[branch].encode(x.to(dev), None if valid is None else valid.to(dev))
                 arr[pos : pos + z.shape[0] // model.n_views] = z.reshape(-1, model.n_views, *z.shape[1:]).cpu().numpy()

@@ -33,6 +33,8 @@ def test_export_webdataset_cli_writes_resumes_and_refuses_other_options(tmp_path
     assert r.exit_code == 0, r.output
     index = json.loads((wds / "index.json").read_text())
     assert index["kind"] == "pretrain" and index["options"]["sampler"]["window"] == 2
+    sampler = index["options"]["sampler"]
+    assert sampler["pointmap_input"] == "range" and sampler["range_box"][0] < sampler["range_box"][1]  # tiny's
     train = index["splits"]["train"]
     assert train["samples"] == 16 and len(train["shards"]) > 1  # 2 of 3 episodes x 8 frames; 1 held out
     assert "train: 16 samples" in r.output and "val: 8 samples" in r.output
@@ -43,6 +45,27 @@ def test_export_webdataset_cli_writes_resumes_and_refuses_other_options(tmp_path
     assert r.exit_code != 0 and isinstance(r.exception, ConfigError) and "other options" in str(r.exception)
     r = runner.invoke(app, args[:-1] + ["lots"])
     assert r.exit_code != 0 and "expected a number" in str(r.exception)
+
+
+def test_a_range_run_from_an_export_without_its_range_box_is_refused_by_name(tmp_path):
+    from geomola.data.wds_meta import open_export
+    from geomola.runs.config import load_config
+    from geomola.runs.samples import fill_pretrain_from_dataset
+
+    ds = write_synthetic_dataset(tmp_path / "ds", n_episodes=3, length=8)
+    wds = tmp_path / "wds"
+    args = ["export", "webdataset", str(ds), str(wds), "--for", "pretrain", "--preset", "tiny"]
+    assert runner.invoke(app, args).exit_code == 0
+    cfg = load_config("pretrain/tiny")
+    filled = fill_pretrain_from_dataset(cfg, open_export(str(wds))).latent_config()
+    assert (filled.range_lo, filled.range_hi) == tuple(
+        json.loads((wds / "index.json").read_text())["options"]["sampler"]["range_box"]
+    )
+    index = json.loads((wds / "index.json").read_text())
+    del index["options"]["sampler"]["range_box"]  # as an export made before the range input
+    (wds / "index.json").write_text(json.dumps(index))
+    with pytest.raises(ConfigError, match=r"exported without rays and a range box.*pointmap_input=xyz"):
+        fill_pretrain_from_dataset(cfg, open_export(str(wds)))
 
 
 # --- DDP from an export under torchrun (2 gloo processes) ---------------------------------------

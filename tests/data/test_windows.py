@@ -200,3 +200,40 @@ def test_trains_through_the_trainer_with_workers(ds, tmp_path):
     data = FrameWindowDataset(ds, [0, 1], window=2, cameras="front")
     assert Trainer(head, loss_fn, data, cfg, tmp_path, collate_fn=collate_windows).fit().step == 4
     assert [r["n_instr"] for r in read_metrics(tmp_path)] == [4.0, 4.0]
+
+
+def test_rays_are_the_kept_pixels_unit_directions_known_answer():
+    from geomola.data.windows import encoder_rays
+    from geomola.geometry.backproject import RayCache
+
+    K = np.array([[[100.0, 0.0, 2.0], [0.0, 50.0, 1.0], [0.0, 0.0, 1.0]]])
+    c2w = np.eye(4)[None].copy()
+    c2w[0, :3, 3] = [1.0, 2.0, 3.0]
+    c2w[0, :3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # camera x -> world y
+    points = np.full((1, 4, 8, 3), np.nan, np.float32)
+    points[0, 2, 4] = [1.0, 5.0, 7.0]  # kept as output pixel (1, 2): 5 m from the centre
+    rays, origin, ranges = encoder_rays(K, c2w, points, (2, 4), RayCache())  # keeps rows 0, 2; columns 0, 2, 4, 6
+    assert rays.shape == (1, 3, 2, 4) and origin.shape == (1, 3, 1, 1) and ranges.shape == (1, 1, 2, 4)
+    assert np.allclose(origin[0, :, 0, 0], [1.0, 2.0, 3.0])
+    assert ranges[0, 0, 1, 2] == pytest.approx(5.0) and np.count_nonzero(ranges) == 1  # 0 where invalid
+    cam = np.array([(4 - 2) / 100.0, (2 - 1) / 50.0, 1.0])  # pixel (u=4, v=2): column 2, row 1 of the output
+    world = np.array([-cam[1], cam[0], cam[2]])
+    assert np.allclose(rays[0, :, 1, 2], world / np.linalg.norm(world), atol=1e-6)
+    assert np.allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
+
+
+def test_rays_point_at_the_stored_points_of_the_real_rlbench_sample(rlbench_converted):
+    from geomola.data.windows import _resize
+
+    ds = geomola.open_dataset(rlbench_converted)
+    windows = FrameWindowDataset(ds, [0], window=1, cameras="front", image_size=64, rays=True)
+    item = windows[10]
+    points = _resize(ds.episode(0).pointmap("front", [10]), (64, 64), nearest=True)[0]  # unclipped metres
+    rays, origin = item["rays_past"][0].numpy().transpose(1, 2, 0), item["origin_past"][0, :, 0, 0].numpy()
+    valid = np.isfinite(points).all(-1)
+    d = points[valid] - origin
+    cos = (d * rays[valid]).sum(-1) / np.linalg.norm(d, axis=-1)
+    angle = np.arccos(np.clip(cos, -1.0, 1.0))
+    assert valid.mean() > 0.5
+    assert np.median(angle) < 1e-4 and angle.max() < 2e-3  # float16 storage
+    assert np.allclose(item["range_past"][0, 0].numpy()[valid], np.linalg.norm(d, axis=-1), atol=1e-4)

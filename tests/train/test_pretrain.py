@@ -109,13 +109,15 @@ def test_model_fields_come_from_the_dataset(ds):
 
 
 @pytest.mark.slow
-def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
+@pytest.mark.parametrize("pointmap_input", ["range", "xyz"])  # tiny's and the paper's pointmap VAE input
+def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input):
     from typer.testing import CliRunner
 
     from geomola.cli.app import app
 
     out = tmp_path / "run"
     args = ["pretrain", "--data", str(ds.path), "--out", str(out), "--cache-latents"]
+    args += ["--set", f"model.pointmap_input={pointmap_input}"]
     for k, v in SMALL.items():
         args += ["--set", f"{k}={json.dumps(v)}"]
     res = CliRunner().invoke(app, args)
@@ -139,6 +141,7 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path):
     # the cache holds exactly what the frozen VAEs give, frame by frame
     cfg = load_config(None, out / "config.yaml")
     m = cfg.latent_config()
+    assert m.pointmap_input == pointmap_input
     from geomola.models.latent_model import LatentModel
 
     model = LatentModel.from_config(m, load_vaes(out, m)).eval()

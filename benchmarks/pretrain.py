@@ -2,7 +2,7 @@
 
     python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
                                   [--threads 2] [--workers 2] [--data CONVERTED]
-                                  [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M]]
+                                  [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M] [--decode D] [--windows N] [--json F]]
                                   [--whole-run DATA [DATA ...] [--whole-run-work DIR]]
 
 Per preset: samples/s of one training step of the motion-latent model (loss over the frozen
@@ -25,7 +25,8 @@ With --run, a finished pretraining run's future prediction is evaluated again fi
 `geomola pretrain --eval` does but writing nothing into the run: future-pointmap L1 and Chamfer
 over all pixels and over the moving ones (true displacement above --moving-threshold metres, the
 run's setting by default) beside copying the last frame raw and through the pointmap VAE, on its
-training and held-out windows.
+training and held-out windows (`--windows N` per split instead of the run's `options.eval_windows`;
+`--json F` writes the figures).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path[:] = [str(REPO)] + [p for p in sys.path if Path(p or ".").resolve() != REPO / "benchmarks"]
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from typing import Any  # noqa: E402
@@ -197,6 +199,8 @@ def main() -> None:
     parser.add_argument(
         "--decode", choices=FUTURE_DECODES, help="with --run: how latents become frames (default: the run's)"
     )
+    parser.add_argument("--windows", type=int, help="with --run: windows per split (default: the run's eval_windows)")
+    parser.add_argument("--json", type=Path, help="with --run: write the figures to this file")
     parser.add_argument(
         "--whole-run", type=Path, nargs="+", help="converted datasets: time the whole tiny run on each, then stop"
     )
@@ -217,11 +221,18 @@ def main() -> None:
 
         print(f"future prediction of {args.run} (evaluated again, nothing written):")
         try:
-            evaluate_pretrain(
-                args.run, log=print, moving_threshold_m=args.moving_threshold, write=False, decode=args.decode
+            report = evaluate_pretrain(
+                args.run,
+                log=print,
+                moving_threshold_m=args.moving_threshold,
+                write=False,
+                decode=args.decode,
+                windows=args.windows,
             )
         except GeomolaError as exc:
             sys.exit(f"error: {exc}")
+        if args.json:
+            args.json.write_text(json.dumps(report, indent=1))
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
         if data is None:

@@ -463,6 +463,7 @@ def evaluate_pretrain(
     write: bool = True,
     decode: str | None = None,
     data: Sequence[str | Path] | None = None,
+    windows: int | None = None,
 ) -> dict:
     """`geomola pretrain --eval RUN`: future prediction on the run's train and held-out windows again.
 
@@ -470,7 +471,8 @@ def evaluate_pretrain(
     `model.diffusion.decode` (how sampled latents become frames); with write=False nothing is
     written into the run (no eval.json, no pictures), only logged and returned. `data` (`--eval RUN
     --data OTHER`): evaluate on every episode of other converted datasets instead (split "other"),
-    with the run's windows and normalisation box; nothing is written.
+    with the run's windows and normalisation box; nothing is written. `windows` overrides the
+    run's `options.eval_windows` (windows per split).
     """
     if moving_threshold_m is not None and not moving_threshold_m > 0:
         raise ConfigError(f"the moving-pixel threshold must be > 0 metres, got {moving_threshold_m}")
@@ -492,6 +494,10 @@ def evaluate_pretrain(
         splits = (("train", train_eps), ("val", val_eps))
     write = write and not data
     m, opts = cfg.latent_config(), cfg.options
+    if windows is not None:
+        if windows < 1:
+            raise ConfigError(f"the evaluation needs at least one window per split, got {windows}")
+        opts = opts.model_copy(update={"eval_windows": int(windows)})
     threshold = opts.moving_threshold_m if moving_threshold_m is None else moving_threshold_m
     report = {}
     for split, eps in splits:

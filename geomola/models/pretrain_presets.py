@@ -165,7 +165,9 @@ def _tiny() -> LatentModelConfig:
     within a few thousand CPU steps; epsilon prediction over 2x2 patches sampled with 20 steps
     did not (worse than copying the last frame after 1500 steps). The pointmap VAE encodes range
     along the rays (`pointmap_input="range"`), which held-out frames of RLBench and ALOHA
-    reconstruct with a fraction of world xyz's error.
+    reconstruct with a fraction of world xyz's error, and predicted frames keep the observed last
+    frame where they show no motion (`decode="composite"`): the one decode that beats copy-last on
+    both datasets over all pixels and over the moving ones.
     """
     return LatentModelConfig(
         image_size=(64, 64),
@@ -189,6 +191,7 @@ def _tiny() -> LatentModelConfig:
             residual=True,
             prediction="sample",
             timestep_power=3.0,
+            decode="composite",
         ),
         text=TextConfig(dim=64, depth=1, heads=4, max_len=24),
     )

@@ -202,6 +202,38 @@ def test_perfect_decoder_gives_the_true_future_in_metres():
     torch.testing.assert_close(out["pointmap"][v], wb.metres[:, :, W:][v], atol=1e-5, rtol=1e-5)
 
 
+def with_rays(batch: dict, origin=(0.1, -0.2, -1.0)) -> dict:
+    """`batch` with what FrameWindowDataset(rays=True) adds: unit rays to its points from one camera
+    centre, the centre, and the points' ranges (0 and a made-up ray where invalid)."""
+    o = torch.tensor(origin)
+    for part in ("past", "future"):
+        metres = PointmapNormalizer(LO, HI).denormalize(batch[f"pointmap_{part}"].movedim(-3, -1))
+        valid = batch[f"valid_{part}"][:, :, 0]
+        d = metres - o
+        r = d.norm(dim=-1)
+        rays = torch.where(valid[..., None], d / r[..., None], torch.tensor([0.0, 0.0, 1.0]))
+        batch[f"rays_{part}"] = rays.movedim(-1, -3)
+        batch[f"origin_{part}"] = o.expand(*valid.shape[:2], 3)[..., None, None].clone()
+        batch[f"range_{part}"] = torch.where(valid, r, torch.zeros_like(r))[:, :, None]
+    return batch
+
+
+def test_range_input_through_a_perfect_decoder_gives_the_true_future_in_metres():
+    cfg = dataclasses.replace(tiny_cfg(("pointmap",)), pointmap_input="range", range_lo=0.2, range_hi=2.5)
+    torch.manual_seed(0)
+    m = LatentModel.from_config(cfg).eval()
+    batch = with_rays(window_batch(2))
+    wb = m.window_batch(batch)
+    x = m.pointmap_input(wb)
+    assert torch.equal(x[:, :, :, 0], x[:, :, :, 2])  # one range on every channel
+    m.vaes["pointmap"].decode_frames = lambda z: x[:, :, W:]  # an oracle decoder of the true future's ranges
+    out = m.predict_future(batch, steps=2)
+    v = wb.valid[:, :, W:, 0]
+    torch.testing.assert_close(out["pointmap"][v], wb.metres[:, :, W:][v], atol=1e-5, rtol=1e-5)
+    with pytest.raises(InputError, match="ray"):
+        m.predict_future(window_batch(2), steps=2)  # a batch without rays names what is missing
+
+
 def test_residual_decode_adds_the_decoded_change_to_the_observed_frame():
     m = build().eval()
     m.cfg.diffusion = dataclasses.replace(m.cfg.diffusion, decode="residual")

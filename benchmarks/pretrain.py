@@ -233,6 +233,8 @@ def main() -> None:
             sys.exit(f"error: {exc}")
         if args.json:
             args.json.write_text(json.dumps(report, indent=1))
+        if not args.presets:  # --presets "": the evaluation only
+            return
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
         if data is None:

@@ -115,38 +115,52 @@ def encoder_rgb(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return img.astype(np.float32).transpose(0, 3, 1, 2) / 127.5 - 1.0
 
 
+def encoder_points(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The pixels the model keeps of metric (F, H, W, 3) pointmaps (NaN invalid): float32 (F, H', W', 3),
+    nearest resize to `size` (no point is blended with its neighbours)."""
+    return _resize(frames.astype(np.float32), size, nearest=True)
+
+
 def encoder_pointmap(
     frames: np.ndarray, size: tuple[int, int], lo: Sequence[float], hi: Sequence[float]
 ) -> tuple[np.ndarray, np.ndarray]:
     """The motion encoder's pointmap input: metric (F, H, W, 3) pointmaps of one camera (NaN invalid) ->
     float32 (F, 3, H', W') normalised to [-1, 1] by the box [lo, hi], 0 where invalid, and valid (F, 1, H', W')."""
-    pm = _resize(frames.astype(np.float32), size, nearest=True)
+    pm = encoder_points(frames, size)
     valid = np.isfinite(pm).all(-1)
     pm = np.where(valid[..., None], normalize_points(pm, lo, hi), 0.0).astype(np.float32)
     return pm.transpose(0, 3, 1, 2), valid[:, None]
 
 
 def encoder_rays(
-    intrinsics: np.ndarray, extrinsics: np.ndarray, pointmaps: np.ndarray, size: tuple[int, int], cache: RayCache
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    points: np.ndarray,
+    stored_size: tuple[int, int],
+    cache: RayCache,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What rebuilds the points of the pixels `encoder_pointmap` keeps (nearest resize to `size`) from
-    a distance along their rays: float32 unit world directions (F, 3, H', W'), camera centres
+    """What rebuilds the kept pixels' points (`encoder_points` of frames stored at `stored_size` (H, W))
+    from a distance along their rays: float32 unit world directions (F, 3, H', W'), camera centres
     (F, 3, 1, 1) and each kept point's distance from its centre (F, 1, H', W'; unclipped by the scene
     box; 0 where invalid), from the frames' intrinsics (F, 3, 3), camera-to-world extrinsics (F, 4, 4)
-    and metric pointmaps (F, H, W, 3, NaN invalid)."""
+    and the kept metric points (F, H', W', 3, NaN invalid)."""
+    size = tuple(points.shape[1:3])
     rays = []
     for K, c2w in zip(intrinsics, extrinsics):
-        full = cache.rays(K, c2w, *pointmaps.shape[1:3])  # (H, W, 3), unit camera-z component
+        full = cache.rays(K, c2w, *stored_size)  # (H, W, 3), unit camera-z component
         kept = _resize(full[None], size, nearest=True)[0]
         rays.append(kept / np.linalg.norm(kept, axis=-1, keepdims=True))
     origin = np.asarray(extrinsics, np.float32)[:, :3, 3]
-    points = _resize(pointmaps.astype(np.float32), size, nearest=True)
     ranges = np.nan_to_num(np.linalg.norm(points - origin[:, None, None], axis=-1), nan=0.0)
     return (
         np.stack(rays).transpose(0, 3, 1, 2).astype(np.float32),
         origin[:, :, None, None],
         ranges[:, None].astype(np.float32),
     )
+
+
+# item key of windows whose pixel arrays all hold the current frame (`FrameWindowDataset.item(current_only=True)`)
+CURRENT_ONLY = "current_frame_only"
 
 
 class FrameWindowDataset(TorchDataset):
@@ -167,7 +181,9 @@ class FrameWindowDataset(TorchDataset):
                                       (not clipped by the box; 0 where invalid)
       instruction (str, paraphrase index % n), task (str), episode (int), frame (int: t),
       lang_embedding                  float32 (D,), or (0,) when the dataset stores none
-    `rgb=False` / `pointmap=False` skip those arrays (the ablations that switch a branch off).
+      current_frame_only              True, only in the items of `item(index, current_only=True)`
+    `rgb=False` / `pointmap=False` skip those arrays (the ablations that switch a branch off);
+    `current_only=True` makes every item an `item(index, current_only=True)` (what the VAEs train on).
     """
 
     def __init__(
@@ -183,6 +199,7 @@ class FrameWindowDataset(TorchDataset):
         future: str = "stride",
         bounds: tuple[Sequence[float], Sequence[float]] | None = None,
         rays: bool = False,
+        current_only: bool = False,
     ):
         if window < 1 or stride < 1:
             raise ConfigError(f"window ({window}) and stride ({stride}) must be >= 1")
@@ -191,6 +208,7 @@ class FrameWindowDataset(TorchDataset):
             raise ConfigError("rays rebuild pointmaps: FrameWindowDataset(rays=True) needs pointmap=True")
         self.ds, self.window, self.stride, self.future = ds, int(window), int(stride), future
         self.with_rgb, self.with_pointmap, self.with_rays = rgb, pointmap, rays
+        self.current_only = current_only
         self._ray_cache = RayCache(max_entries=16)
         self.episodes = list(range(len(ds))) if episodes is None else [int(e) for e in episodes]
         bad = [e for e in self.episodes if not 0 <= e < len(ds)]
@@ -244,17 +262,16 @@ class FrameWindowDataset(TorchDataset):
         for cam in self.cameras:
             if self.with_rgb:
                 out["rgb"].append(encoder_rgb(arrays[f"{cam}/rgb"], self.size))
+            if self.with_pointmap or self.with_rays:
+                stored = arrays[f"{cam}/pointmap"]
+                points = encoder_points(stored, self.size)  # one resize serves the pointmap and the rays
             if self.with_pointmap:
-                pm, valid = encoder_pointmap(arrays[f"{cam}/pointmap"], self.size, self.lo, self.hi)
+                pm, valid = encoder_pointmap(points, self.size, self.lo, self.hi)
                 out["pointmap"].append(pm)
                 out["valid"].append(valid)
             if self.with_rays:
                 geometry = encoder_rays(
-                    arrays[f"{cam}/intrinsics"],
-                    arrays[f"{cam}/extrinsics"],
-                    arrays[f"{cam}/pointmap"],
-                    self.size,
-                    self._ray_cache,
+                    arrays[f"{cam}/intrinsics"], arrays[f"{cam}/extrinsics"], points, stored.shape[1:3], self._ray_cache
                 )
                 for key, value in zip(("rays", "origin", "range"), geometry):
                     out[key].append(value)
@@ -262,10 +279,19 @@ class FrameWindowDataset(TorchDataset):
         return {k: (v[0] if axis is None else np.stack(v, axis=1)) for k, v in out.items() if v}
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.item(index, self.current_only)
+
+    def item(self, index: int, current_only: bool = False) -> dict[str, Any]:
+        """Window `index` (as `dataset[index]`). current_only: read frame t alone and repeat its arrays
+        over the window, for training on cached latents, where the model sees only the current frame's
+        pixels (a quarter of the reading at w = 2); such an item carries `CURRENT_ONLY` True."""
         episode, t = self.locate(int(index))
         rec = self.ds.episodes[episode]
         past, future, real_past, real_future = self.frame_indices(episode, t)
-        frames, inverse = np.unique(np.concatenate([past, future]), return_inverse=True)
+        if current_only:
+            frames, inverse = np.array([t]), np.zeros(2 * self.window, np.int64)
+        else:
+            frames, inverse = np.unique(np.concatenate([past, future]), return_inverse=True)
         arrays = self.ds.read_frames(episode, frames, self._names)
         per_frame = self._camera_arrays(arrays)
         per_frame["ee_state"] = np.asarray(arrays["ee_state"], np.float32)
@@ -282,6 +308,8 @@ class FrameWindowDataset(TorchDataset):
         item["lang_embedding"] = (
             torch.zeros(self.lang_dim) if emb is None else torch.as_tensor(np.asarray(emb, np.float32))
         )
+        if current_only:
+            item[CURRENT_ONLY] = True
         return item
 
 

@@ -19,12 +19,13 @@ from typing import Any
 import torch
 import torch.nn as nn
 
+from geomola.data.windows import CURRENT_ONLY
 from geomola.errors import InputError
 from geomola.models.future_diffusion import FutureBranch
 from geomola.models.motion_encoder import MotionEncoder
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M, MotionMasks, pixel_errors
 from geomola.models.nsvq import NSVQ
-from geomola.models.pointmap_coding import pointmap_coding
+from geomola.models.pointmap_coding import FrameGeometry, pointmap_coding
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.text import build_text_encoder
 from geomola.models.vae import (
@@ -64,6 +65,7 @@ class WindowBatch:
     frame_mask: torch.Tensor | None
     instructions: list[str] | None
     lang: torch.Tensor | None
+    current_only: bool = False  # every frame's pixels are the current frame's (cached-latent training windows)
 
     @staticmethod
     def from_batch(
@@ -136,7 +138,16 @@ class WindowBatch:
             frame_mask=fm,
             instructions=None if instr is None else [str(x) for x in instr],
             lang=lang,
+            current_only=bool(torch.as_tensor(batch.get(CURRENT_ONLY, False)).any()),
         )
+
+    def geometry(self, frames: slice = slice(None)) -> FrameGeometry:
+        """Points (B, V, T', H, W, 3) of the frames `frames`, with their rays where the batch has them."""
+
+        def cut(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t[:, :, frames]
+
+        return FrameGeometry(self.metres[:, :, frames], cut(self.rays), cut(self.origin), cut(self.ranges))
 
 
 # ----------------------------------------------------------------------------- the model
@@ -222,6 +233,7 @@ class LatentModel(nn.Module):
         """Standardised VAE latents (B, V, T, C, h, w) of a branch: cached, or encoded now."""
         if branch in wb.latents:
             return wb.latents[branch]
+        _needs_the_window(wb, f"encoding the {branch} latents")
         with torch.no_grad():
             if branch == "pointmap":
                 return self.vaes[branch].encode_frames(self.pointmap_input(wb), wb.valid)
@@ -229,26 +241,12 @@ class LatentModel(nn.Module):
 
     def pointmap_input(self, wb: WindowBatch, frames: slice = slice(None)) -> torch.Tensor:
         """The pointmap VAE's input (B, V, T', 3, H, W) of the batch's frames `frames`."""
-        ranges = self._geometry(wb, frames)[2]
-        return self.coding.to_input(wb.metres[:, :, frames], ranges)
+        return self.coding.encode(wb.geometry(frames))
 
     def pointmap_metres(self, wb: WindowBatch, x: torch.Tensor, frames: slice) -> torch.Tensor:
         """Metres (B, V, T', H, W, 3) of pointmap-VAE outputs x (B, V, T', 3, H, W), seen from the
         cameras of the batch's frames `frames`."""
-        rays, origin, _ = self._geometry(wb, frames)
-        return self.coding.to_metres(x, rays, origin)
-
-    def _geometry(self, wb: WindowBatch, frames: slice) -> tuple[torch.Tensor | None, ...]:
-        """Rays, camera centres and ranges of frames `frames` (None for a coding that needs none)."""
-        if not self.coding.needs_rays:
-            return None, None, None
-        if wb.rays is None or wb.origin is None or wb.ranges is None:
-            raise InputError(
-                None,
-                "model.pointmap_input 'range' needs each pixel's ray: the batch has no 'rays_past' "
-                "(build the windows with geomola.runs.samples.frame_windows, or FrameWindowDataset(rays=True))",
-            )
-        return wb.rays[:, :, frames], wb.origin[:, :, frames], wb.ranges[:, :, frames]
+        return self.coding.decode(x, wb.geometry(frames))
 
     # --------------------------------------------------------------- training
     def loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]:
@@ -302,6 +300,7 @@ class LatentModel(nn.Module):
         "pointmap" (B, V, w, H, W, 3) in metres; "rgb" (B, V, w, H, W, 3) in [0, 1].
         """
         wb = self.window_batch(batch)
+        _needs_the_window(wb, "predicting the future")
         if codes is None:
             codes = self.nsvq(self.features(wb), train=False).indices
         vec = self.code_vectors(codes)
@@ -392,6 +391,16 @@ class LatentModel(nn.Module):
             res["rgb_psnr"] = psnr(pred["rgb"], tgt)
             res["copy_last_rgb_psnr"] = psnr(input_to_rgb(wb.rgb[:, :, w - 1 : w]).expand_as(tgt), tgt)
         return res
+
+
+def _needs_the_window(wb: WindowBatch, what: str) -> None:
+    """InputError when a batch holds only its current frame's pixels but `what` needs the whole window's."""
+    if wb.current_only:
+        raise InputError(
+            None,
+            f"{what} needs every frame of the window, and this batch holds only the current frame's pixels "
+            "(FrameWindowDataset.item(current_only=True), for training on cached latents)",
+        )
 
 
 def latent_change_ratio(predicted: torch.Tensor, observed: torch.Tensor) -> float:

@@ -9,14 +9,42 @@ Two codings (`LatentModelConfig.pointmap_input`):
            fraction of the world-XYZ error (benchmarks/RESULTS.md). It needs each pixel's ray and
            camera centre (`FrameWindowDataset(rays=True)`).
 Both take and give metres as (..., H, W, 3) with NaN invalid, and VAE inputs as (..., 3, H, W).
+`encode(geometry)` and `decode(x, geometry)` are the one interface both share: a `FrameGeometry`
+holds whatever a coding may need of the frames (their points, and their rays where they were read).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
+from geomola.errors import InputError
 from geomola.models.pretrain_presets import LatentModelConfig
 from geomola.models.vae import PointmapNormalizer
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """Frames' points in metres (..., H, W, 3), NaN invalid, and where the frames were read with rays,
+    each pixel's unit world ray (..., H, W, 3), its camera centre (..., 3) and its point's distance from
+    that centre (..., H, W; unclipped)."""
+
+    metres: torch.Tensor
+    rays: torch.Tensor | None = None
+    origin: torch.Tensor | None = None
+    ranges: torch.Tensor | None = None
+
+    def flatten(self, start: int, end: int) -> FrameGeometry:
+        """The same frames with leading axes start..end merged (as `torch.flatten`)."""
+        return FrameGeometry(*(None if t is None else t.flatten(start, end) for t in self._tensors()))
+
+    def to(self, device: torch.device) -> FrameGeometry:
+        """The same frames on `device`."""
+        return FrameGeometry(*(None if t is None else t.to(device) for t in self._tensors()))
+
+    def _tensors(self) -> tuple[torch.Tensor | None, ...]:
+        return self.metres, self.rays, self.origin, self.ranges
 
 
 class XYZCoding:
@@ -27,16 +55,22 @@ class XYZCoding:
     def __init__(self, lo: tuple[float, ...], hi: tuple[float, ...]):
         self.normalizer = PointmapNormalizer(tuple(lo), tuple(hi))
 
-    def to_input(self, metres: torch.Tensor, ranges: torch.Tensor | None = None) -> torch.Tensor:
+    def to_input(self, metres: torch.Tensor) -> torch.Tensor:
         """(..., H, W, 3) metres, NaN invalid -> (..., 3, H, W) VAE input, clipped to the box, 0 invalid."""
         x, _ = self.normalizer.normalize(metres)
         return x.clamp(-1.0, 1.0).movedim(-1, -3)
 
-    def to_metres(
-        self, x: torch.Tensor, rays: torch.Tensor | None = None, origin: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def to_metres(self, x: torch.Tensor) -> torch.Tensor:
         """(..., 3, H, W) VAE output -> (..., H, W, 3) metres."""
         return self.normalizer.denormalize(x.float().movedim(-3, -1))
+
+    def encode(self, frames: FrameGeometry) -> torch.Tensor:
+        """The VAE input of `frames`: their points by the scene box."""
+        return self.to_input(frames.metres)
+
+    def decode(self, x: torch.Tensor, frames: FrameGeometry) -> torch.Tensor:
+        """Metres of VAE outputs x (the frames' cameras play no part in world xyz)."""
+        return self.to_metres(x)
 
 
 class RangeCoding:
@@ -71,6 +105,26 @@ class RangeCoding:
         lo = torch.as_tensor(self.box_lo, dtype=points.dtype, device=points.device)
         hi = torch.as_tensor(self.box_hi, dtype=points.dtype, device=points.device)
         return torch.minimum(torch.maximum(points, lo), hi)
+
+    def encode(self, frames: FrameGeometry) -> torch.Tensor:
+        """The VAE input of `frames`: their points' ranges; InputError if they were read without rays."""
+        _check_rays(frames)
+        return self.to_input(frames.metres, frames.ranges)
+
+    def decode(self, x: torch.Tensor, frames: FrameGeometry) -> torch.Tensor:
+        """Metres of VAE outputs x along the rays of `frames`' pixels; InputError without rays."""
+        _check_rays(frames)
+        return self.to_metres(x, frames.rays, frames.origin)
+
+
+def _check_rays(frames: FrameGeometry) -> None:
+    """InputError naming the fix when frames for the range coding were read without their rays."""
+    if frames.rays is None or frames.origin is None or frames.ranges is None:
+        raise InputError(
+            None,
+            "model.pointmap_input 'range' needs each pixel's ray: these frame windows have none (build them "
+            "with geomola.runs.samples.frame_windows, FrameWindowDataset(rays=True), or re-export for this config)",
+        )
 
 
 NEEDS_RAYS = "the range pointmap coding needs each pixel's ray, camera centre and range (FrameWindowDataset(rays=True))"

@@ -147,10 +147,11 @@ def frame_windows(
     window: int,
     stride: int = 1,
     future: str = "stride",
+    current_only: bool = False,
 ) -> FrameWindowDataset:
     """Frame windows of `episodes` at the model's image size, with a camera axis, pointmaps normalised
     by the model's scene box (a union's is over all its datasets), and the pixels' rays where the
-    pointmap VAE encodes ranges."""
+    pointmap VAE encodes ranges; current_only: each item's pixels are its current frame's alone."""
     return FrameWindowDataset(
         ds,
         episodes,
@@ -161,6 +162,7 @@ def frame_windows(
         future=future,
         bounds=(m.bounds_lo, m.bounds_hi),
         rays=m.pointmap_input == "range",
+        current_only=current_only,
     )
 
 

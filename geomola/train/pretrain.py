@@ -26,9 +26,9 @@ from geomola.data.wds_meta import ExportedDataset, open_export
 from geomola.data.wds_shards import is_webdataset_path
 from geomola.data.windows import FrameWindowDataset, collate_windows
 from geomola.errors import ConfigError, InputError
-from geomola.models.latent_model import LatentModel
+from geomola.models.latent_model import LatentModel, WindowBatch
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M
-from geomola.models.pointmap_coding import pointmap_coding
+from geomola.models.pointmap_coding import FrameGeometry, pointmap_coding
 from geomola.models.pretrain_presets import LatentModelConfig, check_latent_config
 from geomola.models.vae import (
     KLAutoencoder,
@@ -36,7 +36,6 @@ from geomola.models.vae import (
     build_vae,
     calibrate_latent_stats,
     init_pointmap_vae_from_rgb,
-    input_to_pointmap,
     input_to_rgb,
     load_diffusers_vae,
     psnr,
@@ -58,38 +57,32 @@ STAGES = ("all", "vae", "latents")
 
 
 # ----------------------------------------------------------------------------- dataset plumbing
-def _frames(batch: dict, kind: str, m: LatentModelConfig) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(N, 3, H, W) VAE inputs of the current frames of a window batch, and for pointmaps (coded as
-    `m.pointmap_input` says) their valid masks (N, 1, H, W)."""
-    x = batch[f"{kind}_past"][:, -1]  # (B, V, 3, H, W)
-    if kind != "pointmap":
-        return x.flatten(0, 1), None
-    valid = batch["valid_past"][:, -1].flatten(0, 1)
-    coding = pointmap_coding(m)
-    if coding.needs_rays:
-        metres, _, _, ranges = _pointmap_truth(batch, m)
-        x = coding.to_input(metres, ranges)
-    return x.flatten(0, 1), valid
+class CurrentFrames:
+    """The VAEs' view of window batches: each window's current frame (the last past one) as VAE input,
+    and its true points, coded as the model config says (`model.pointmap_input`)."""
 
+    def __init__(self, m: LatentModelConfig):
+        self.m = m
+        self.coding = pointmap_coding(m)
+        self.normalizer = PointmapNormalizer(m.bounds_lo, m.bounds_hi)
 
-def _pointmap_truth(batch: dict, m: LatentModelConfig) -> tuple[torch.Tensor, ...]:
-    """Metres (B, V, H, W, 3) of a window batch's current frames, NaN invalid, and, where the model's
-    pointmap coding needs them (else None), their rays (B, V, H, W, 3), camera centres (B, V, 3) and
-    ranges (B, V, H, W)."""
-    pm, valid = batch["pointmap_past"][:, -1].float(), batch["valid_past"][:, -1, :, 0].bool()
-    metres = input_to_pointmap(pm, PointmapNormalizer(m.bounds_lo, m.bounds_hi))
-    metres = torch.where(valid[..., None], metres, torch.full_like(metres, float("nan")))
-    if not pointmap_coding(m).needs_rays:
-        return metres, None, None, None
-    if "rays_past" not in batch:
-        raise InputError(
-            None,
-            "model.pointmap_input 'range' needs each pixel's ray: these windows have no 'rays_past' "
-            "(build them with geomola.runs.samples.frame_windows, or re-export for this config)",
-        )
-    rays = batch["rays_past"][:, -1].float().movedim(-3, -1)
-    origin = batch["origin_past"][:, -1, :, :, 0, 0].float()
-    return metres, rays, origin, batch["range_past"][:, -1, :, 0].float()
+    def _current(self, batch: dict) -> tuple[WindowBatch, slice]:
+        """The batch in model layout, and the time slice of its current frame."""
+        w = int(batch["rgb_past"].shape[1])
+        return WindowBatch.from_batch(batch, w, tuple(self.m.image_size), self.normalizer), slice(w - 1, w)
+
+    def inputs(self, batch: dict, kind: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(N, 3, H, W) VAE inputs of the batch's current frames (N = windows x views) of `kind` ("rgb"
+        or "pointmap"), and for pointmaps their valid masks (N, 1, H, W)."""
+        wb, now = self._current(batch)
+        if kind != "pointmap":
+            return wb.rgb[:, :, now].flatten(0, 2), None
+        return self.coding.encode(wb.geometry(now)).flatten(0, 2), wb.valid[:, :, now].flatten(0, 2)
+
+    def truth(self, batch: dict) -> FrameGeometry:
+        """The current frames' points (N, H, W, 3), NaN invalid, with their rays where read."""
+        wb, now = self._current(batch)
+        return wb.geometry(now).flatten(0, 2)
 
 
 def _subset(n: int, k: int) -> list[int]:
@@ -124,11 +117,13 @@ def _train_vae(
 
     augment = cfg.options.vae_augment
     m = cfg.latent_config()
-    # a range input repeats one value on its 3 channels: no turn or per-axis shift of the values
-    ranges = AugmentRanges(value_yaw_deg=0.0, value_shift=0.0) if m.pointmap_input == "range" else AugmentRanges()
+    current = CurrentFrames(m)
+    # a range input repeats one value on its 3 channels: no turn, and one shift for all three (the scene
+    # nearer or farther along the rays: held-out RLBench frames decode shifted by their distance)
+    ranges = AugmentRanges(value_yaw_deg=0.0, shared_shift=True) if m.pointmap_input == "range" else AugmentRanges()
 
     def loss_fn(batch: dict, step: int):
-        x, valid = _frames(batch, kind, m)
+        x, valid = current.inputs(batch, kind)
         if augment and vae.training:  # validation losses stay on the frames as they are
             x, valid = augment_frames(x, valid, ranges)
         return vae.reconstruction_loss(x, valid)
@@ -153,16 +148,16 @@ def vae_metrics(
     decode rebuilds against the frame's own), or RGB PSNR."""
     vae.eval()
     dev = next(vae.parameters()).device
-    coding = pointmap_coding(m)
+    current = CurrentFrames(m)
     errs, scores = [], []
     for b in _batches(frames, _subset(len(frames), n), batch):
-        x, valid = _frames(b, kind, m)
+        x, valid = current.inputs(b, kind)
         x = x.to(dev)
         rec = vae.reconstruct(x, None if valid is None else valid.to(dev))
         if kind == "pointmap":
-            metres, rays, origin, _ = (None if t is None else t.flatten(0, 1).to(dev) for t in _pointmap_truth(b, m))
+            truth = current.truth(b).to(dev)
             v = valid[:, 0].to(dev)
-            d = (coding.to_metres(rec, rays, origin) - metres)[v].norm(dim=-1) * 1000.0
+            d = (current.coding.decode(rec, truth) - truth.metres)[v].norm(dim=-1) * 1000.0
             errs.append(d.cpu())
         else:
             scores.append((psnr(input_to_rgb(rec), input_to_rgb(x)), x.shape[0]))
@@ -179,9 +174,10 @@ def vae_metrics(
 def _calibrate(vae: KLAutoencoder, kind: str, frames: Dataset, m: LatentModelConfig, n: int, dev: torch.device) -> None:
     """Measure the latent shift/scale of a trained VAE on up to n frames."""
     vae.eval()
+    current = CurrentFrames(m)
     data = (
         (x.to(dev), None if v is None else v.to(dev))
-        for x, v in (_frames(b, kind, m) for b in _batches(frames, _subset(len(frames), n), 16))
+        for x, v in (current.inputs(b, kind) for b in _batches(frames, _subset(len(frames), n), 16))
     )
     calibrate_latent_stats(vae, data)
 
@@ -200,8 +196,8 @@ def run_vae_stage(
     if isinstance(ds, ExportedDataset):  # webdataset export: stream its windows, evaluate on a few in memory
         frames_train, frames, val = pretrain_streams(ds, cfg.vae_train, cfg.options.calib_frames)
     else:
-        frames_train = frames = frame_windows(ds, train_eps, m, 1, 1)
-        val = frame_windows(ds, val_eps, m, 1, 1) if val_eps else None
+        frames_train = frames = frame_windows(ds, train_eps, m, 1, 1, current_only=True)  # all the VAEs see
+        val = frame_windows(ds, val_eps, m, 1, 1, current_only=True) if val_eps else None
     dev = dist.resolve_device(cfg.vae_train.device)
     final = {k: out / VAE_DIR / k for k in ("rgb", "pointmap")}
     opts = cfg.options
@@ -256,16 +252,26 @@ def run_vae_stage(
 
 # ----------------------------------------------------------------------------- latent cache
 class CachedLatentWindows(Dataset):
-    """A FrameWindowDataset whose items also carry cached VAE latents "latent_<branch>_past/_future"."""
+    """A FrameWindowDataset whose items also carry cached VAE latents "latent_<branch>_past/_future".
 
-    def __init__(self, windows: FrameWindowDataset, cache: dict[str, np.ndarray], starts: dict[int, int]):
-        self.windows, self.cache, self.starts = windows, cache, starts
+    current_only: the items' pixels are the current frame's alone (`FrameWindowDataset.item`), all the
+    latent model's training loss reads besides the latents; evaluation needs the true future's pixels.
+    """
+
+    def __init__(
+        self,
+        windows: FrameWindowDataset,
+        cache: dict[str, np.ndarray],
+        starts: dict[int, int],
+        current_only: bool = False,
+    ):
+        self.windows, self.cache, self.starts, self.current_only = windows, cache, starts, current_only
 
     def __len__(self) -> int:
         return len(self.windows)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        item = self.windows[index]
+        item = self.windows.item(index, self.current_only)
         ep = int(item["episode"])
         past, future, _, _ = self.windows.frame_indices(ep, int(item["frame"]))
         base = self.starts[ep]
@@ -291,17 +297,17 @@ def build_latent_cache(
     cached = json.loads(meta_path.read_text()).get("frames") if meta_path.is_file() else None
     if dist.is_main() and cached != total:
         folder.mkdir(parents=True, exist_ok=True)
-        frames = frame_windows(ds, list(range(len(ds))), m, 1, 1)
+        frames = frame_windows(ds, list(range(len(ds))), m, 1, 1, current_only=True)
         arrays = {}
         for branch in model.branches:
             vae = model.vaes[branch]
             c, f = vae.latent_channels, vae.downsample
             shape = (total, model.n_views, c, m.image_size[0] // f, m.image_size[1] // f)
             arrays[branch] = np.lib.format.open_memmap(folder / f".{branch}.npy.tmp", "w+", np.float16, shape)
-        pos = 0
+        pos, current = 0, CurrentFrames(m)
         for b in _batches(frames, list(range(len(frames))), 16):
             for branch, arr in arrays.items():
-                x, valid = _frames(b, branch, m)  # (B*V, 3, H, W)
+                x, valid = current.inputs(b, branch)  # (B*V, 3, H, W)
                 dev = next(model.vaes[branch].parameters()).device
                 z = model.vaes[branch].encode(x.to(dev), None if valid is None else valid.to(dev))
                 arr[pos : pos + z.shape[0] // model.n_views] = z.reshape(-1, model.n_views, *z.shape[1:]).cpu().numpy()
@@ -373,7 +379,8 @@ def run_latent_stage(
     if opts.cache_latents and not isinstance(ds, ExportedDataset):
         model.to(dist.resolve_device(cfg.train.device))
         cache, starts = build_latent_cache(model, ds, out, log)
-        train_set = train_eval = CachedLatentWindows(train_set, cache, starts)
+        train_eval = CachedLatentWindows(train_set, cache, starts)
+        train_set = CachedLatentWindows(train_set, cache, starts, current_only=True)
         val_set = CachedLatentWindows(val_set, cache, starts) if val_set is not None else None
 
     def loss_fn(batch: dict, step: int):

@@ -12,6 +12,7 @@ from torch.utils.data import DataLoader
 
 import geomola
 from geomola.data.windows import (
+    CURRENT_ONLY,
     FrameWindowDataset,
     collate_windows,
     denormalize_points,
@@ -133,6 +134,20 @@ def test_future_of_t_is_past_of_t_plus_w(ds):
     assert a["pad_future"].all() and b["pad_past"].all()
 
 
+def test_current_only_items_repeat_the_current_frame_and_say_so(ds):
+    whole = FrameWindowDataset(ds, window=2, cameras=["front", "wrist"], stride=2, rays=True)
+    current = FrameWindowDataset(ds, window=2, cameras=["front", "wrist"], stride=2, rays=True, current_only=True)
+    a, b = whole[13], current[13]  # episode 1, t = 3
+    assert CURRENT_ONLY not in a and b[CURRENT_ONLY] is True
+    for key in ("rgb", "pointmap", "valid", "rays", "origin", "range", "ee_state"):
+        now = a[f"{key}_past"][-1]
+        assert torch.equal(b[f"{key}_past"], now.expand_as(a[f"{key}_past"])), key
+        assert torch.equal(b[f"{key}_future"], now.expand_as(a[f"{key}_future"])), key
+    for key in ("pad_past", "pad_future", "frame", "episode", "instruction"):
+        assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key  # where the window is, unchanged
+    assert whole.item(13, current_only=True).keys() == b.keys()
+
+
 def test_edge_padding_masks(ds):
     wd = FrameWindowDataset(ds, [1], window=4, cameras="front")
     start, end = wd[0], wd[len(wd) - 1]
@@ -203,7 +218,7 @@ def test_trains_through_the_trainer_with_workers(ds, tmp_path):
 
 
 def test_rays_are_the_kept_pixels_unit_directions_known_answer():
-    from geomola.data.windows import encoder_rays
+    from geomola.data.windows import encoder_points, encoder_rays
     from geomola.geometry.backproject import RayCache
 
     K = np.array([[[100.0, 0.0, 2.0], [0.0, 50.0, 1.0], [0.0, 0.0, 1.0]]])
@@ -212,7 +227,8 @@ def test_rays_are_the_kept_pixels_unit_directions_known_answer():
     c2w[0, :3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # camera x -> world y
     points = np.full((1, 4, 8, 3), np.nan, np.float32)
     points[0, 2, 4] = [1.0, 5.0, 7.0]  # kept as output pixel (1, 2): 5 m from the centre
-    rays, origin, ranges = encoder_rays(K, c2w, points, (2, 4), RayCache())  # keeps rows 0, 2; columns 0, 2, 4, 6
+    kept = encoder_points(points, (2, 4))  # keeps rows 0, 2; columns 0, 2, 4, 6
+    rays, origin, ranges = encoder_rays(K, c2w, kept, points.shape[1:3], RayCache())
     assert rays.shape == (1, 3, 2, 4) and origin.shape == (1, 3, 1, 1) and ranges.shape == (1, 1, 2, 4)
     assert np.allclose(origin[0, :, 0, 0], [1.0, 2.0, 3.0])
     assert ranges[0, 0, 1, 2] == pytest.approx(5.0) and np.count_nonzero(ranges) == 1  # 0 where invalid

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from geomola.errors import ConfigError
-from geomola.models.pointmap_coding import RangeCoding, XYZCoding, pointmap_coding, range_box
+from geomola.errors import ConfigError, InputError
+from geomola.models.pointmap_coding import FrameGeometry, RangeCoding, XYZCoding, pointmap_coding, range_box
 from geomola.models.pretrain_presets import (
     LatentModelConfig,
     check_latent_config,
@@ -52,6 +52,24 @@ def test_range_coding_refuses_to_run_without_rays():
         coding.to_metres(torch.zeros(3, 1, 1), None, None)
     with pytest.raises(ValueError, match="lo < hi"):
         RangeCoding(2.0, 1.0, *BIG_BOX)
+
+
+def test_both_codings_share_encode_and_decode_over_the_frames_geometry():
+    metres = torch.tensor([[[[1.0, 2.0, 2.0]]]])  # (1, 1, 1, 3)
+    frames = FrameGeometry(
+        metres, torch.tensor([[[[1 / 3, 2 / 3, 2 / 3]]]]), torch.zeros(1, 3), torch.tensor([[[3.0]]])
+    )
+    for coding in (RangeCoding(1.0, 5.0, *BIG_BOX), XYZCoding(*BIG_BOX)):
+        x = coding.encode(frames)
+        assert x.shape == (1, 3, 1, 1)
+        assert torch.allclose(coding.decode(x, frames), metres, atol=1e-6)
+    flat = FrameGeometry(torch.zeros(2, 4, 5, 6, 3), torch.zeros(2, 4, 5, 6, 3), torch.zeros(2, 4, 3), None).flatten(
+        0, 1
+    )
+    assert flat.metres.shape == (8, 5, 6, 3) and flat.origin.shape == (8, 3) and flat.ranges is None
+    with pytest.raises(InputError, match="ray"):  # frames read without rays: the fix is named
+        RangeCoding(1.0, 5.0, *BIG_BOX).encode(FrameGeometry(metres))
+    assert XYZCoding(*BIG_BOX).encode(FrameGeometry(metres)).shape == (1, 3, 1, 1)  # xyz needs none
 
 
 def test_xyz_coding_is_the_scene_box_mapping_clipped():

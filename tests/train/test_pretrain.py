@@ -11,13 +11,15 @@ import pytest
 import torch
 
 import geomola
-from geomola.errors import ConfigError
+from geomola.data.windows import collate_windows
+from geomola.errors import ConfigError, InputError
+from geomola.models.vae import PointmapNormalizer
 from geomola.runs.config import load_config
 from geomola.runs.latent_run import load_latent_model, load_vaes
 from geomola.runs.pretrain_config import PretrainConfig
 from geomola.runs.samples import fill_pretrain_from_dataset as fill_from_dataset
 from geomola.runs.samples import frame_windows
-from geomola.train.pretrain import CachedLatentWindows, build_latent_cache
+from geomola.train.pretrain import CachedLatentWindows, CurrentFrames, build_latent_cache
 
 if str(Path(__file__).resolve().parents[2]) not in sys.path:
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -97,6 +99,36 @@ def test_cached_latents_follow_the_window_frames(ds):
     assert item["latent_pointmap_future"].flatten().tolist() == [16 + f for f in future]
 
 
+@pytest.mark.parametrize("pointmap_input", ["range", "xyz"])
+def test_the_vaes_see_each_windows_current_frame_as_coded(ds, pointmap_input):
+    """CurrentFrames gives the last past frame of every window and view: xyz as the windows normalise it,
+    range as each point's distance from its camera, and the points those inputs decode back to."""
+    cfg = fill_from_dataset(load_config("pretrain/tiny", None, {"model.pointmap_input": pointmap_input}), ds)
+    m = cfg.latent_config()
+    windows = frame_windows(ds, [0, 1], m, 2)
+    batch = collate_windows([windows[i] for i in (0, 3, 9)])
+    current = CurrentFrames(m)
+    x, valid = current.inputs(batch, "pointmap")
+    v = batch["valid_past"][:, -1].flatten(0, 1)
+    assert x.shape == (3, 3, 64, 64) and torch.equal(valid, v)
+    truth = current.truth(batch)
+    stored = PointmapNormalizer(m.bounds_lo, m.bounds_hi).denormalize(batch["pointmap_past"][:, -1].movedim(-3, -1))
+    torch.testing.assert_close(truth.metres[v[:, 0]], stored.flatten(0, 1)[v[:, 0]])
+    if pointmap_input == "xyz":
+        torch.testing.assert_close(x * v, batch["pointmap_past"][:, -1].flatten(0, 1), atol=1e-6, rtol=0)
+    else:  # the windows' unclipped range, scaled by the run's range box, on all three channels
+        r = batch["range_past"][:, -1].flatten(0, 1)
+        expect = (2 * (r - m.range_lo) / (m.range_hi - m.range_lo) - 1).clamp(-1, 1) * v
+        torch.testing.assert_close(x, expect.expand(-1, 3, -1, -1), atol=1e-6, rtol=0)
+        assert truth.rays.shape == (3, 64, 64, 3) and truth.origin.shape == (3, 3)
+    back = current.coding.decode(x, truth)  # an exact VAE gives back the frame's points inside the range box
+    inside = v[:, 0] & (x[:, 0].abs() < 1) if pointmap_input == "range" else v[:, 0]
+    assert inside.float().mean() > 0.9
+    assert float((back - truth.metres)[inside].norm(dim=-1).max()) < 1e-3  # float16 storage: under a millimetre
+    rgb, none = current.inputs(batch, "rgb")
+    assert none is None and torch.equal(rgb, batch["rgb_past"][:, -1].flatten(0, 1))
+
+
 def test_model_fields_come_from_the_dataset(ds):
     cfg = fill_from_dataset(load_config("pretrain/tiny"), ds)
     m = cfg.latent_config()
@@ -152,6 +184,25 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input):
     fresh = model.latents(wb, "pointmap")[0, 0]  # (2w, C, h, w)
     got = torch.cat([item["latent_pointmap_past"], item["latent_pointmap_future"]])[:, 0]
     torch.testing.assert_close(got, fresh, atol=2e-2, rtol=2e-2)  # float16 storage
+
+    # training windows read only the current frame's pixels: the loss is the same as on the whole window,
+    # and what needs the true window refuses them
+    def batch_of(windows):
+        return collate_windows([windows[i] for i in (0, 3, 5)])
+
+    windows = frame_windows(ds, [1], m, m.window, 1)
+    whole, current = (
+        batch_of(CachedLatentWindows(windows, cache, starts)),
+        batch_of(CachedLatentWindows(windows, cache, starts, current_only=True)),
+    )
+    assert torch.equal(current["rgb_future"][:, -1], whole["rgb_past"][:, -1])  # the current frame, repeated
+    losses = []
+    for b in (whole, current):
+        torch.manual_seed(5)
+        losses.append(model.loss(b)[0])
+    torch.testing.assert_close(losses[0], losses[1], atol=0, rtol=0)
+    with pytest.raises(InputError, match="current frame"):
+        model.evaluate_future(current, steps=1)
 
     # an existing run is not overwritten without --resume
     again = CliRunner().invoke(app, args)

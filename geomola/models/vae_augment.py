@@ -26,6 +26,9 @@ class AugmentRanges:
     value_scale: tuple[float, float] = (0.8, 1.2)
     value_yaw_deg: float = 30.0
     value_shift: float = 0.2
+    # one shift for all three channels (a range input repeats one distance on them: the scene moved along
+    # the rays) instead of one per axis
+    shared_shift: bool = False
 
 
 def _uniform(n: int, lo: float, hi: float, gen: torch.Generator | None, device: torch.device) -> torch.Tensor:
@@ -52,7 +55,8 @@ def _value_similarity(x: torch.Tensor, ranges: AugmentRanges, gen: torch.Generat
     c, s = torch.cos(yaw), torch.sin(yaw)
     rot = torch.zeros(n, 3, 3, device=dev)
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-    shift = _uniform(3 * n, -ranges.value_shift, ranges.value_shift, gen, dev).view(n, 3, 1, 1)
+    draws = 1 if ranges.shared_shift else 3
+    shift = _uniform(draws * n, -ranges.value_shift, ranges.value_shift, gen, dev).view(n, draws, 1, 1)
     return torch.einsum("nij,njhw->nihw", rot * scale.view(n, 1, 1), x) + shift
 
 

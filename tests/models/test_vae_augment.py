@@ -50,3 +50,17 @@ def test_zooming_out_leaves_an_invalid_border_around_the_shrunk_frame():
     centre = out[0][:, ~border].T  # each output point is one of the input's points
     inputs = x[0].flatten(1).T
     assert all(bool((inputs == p).all(dim=1).any()) for p in centre)
+
+
+def test_a_shared_shift_moves_all_three_channels_by_one_draw_per_frame():
+    """shared_shift: a range input (one distance on three channels) stays one distance, moved per frame."""
+    r = torch.rand(4, 1, 8, 8) * 0.5
+    x, valid = r.expand(4, 3, 8, 8).clone(), torch.ones(4, 1, 8, 8, dtype=torch.bool)
+    ranges = AugmentRanges(**{**IDENTITY, "value_shift": 0.3, "shared_shift": True})
+    out, _ = augment_frames(x, valid, ranges, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out[:, 0], out[:, 1]) and torch.equal(out[:, 0], out[:, 2])
+    moved = (out - x)[:, 0].flatten(1)
+    assert torch.allclose(moved, moved[:, :1].expand_as(moved), atol=1e-6)  # one shift per frame
+    assert moved[:, 0].abs().max() <= 0.3 and len(set(moved[:, 0].tolist())) == 4
+    per_axis, _ = augment_frames(x, valid, AugmentRanges(**{**IDENTITY, "value_shift": 0.3}))
+    assert not torch.equal(per_axis[:, 0], per_axis[:, 1])  # the default draws one per axis

@@ -50,8 +50,6 @@ class FrameGeometry:
 class XYZCoding:
     """World XYZ by the scene box (the paper's pointmap input); needs no rays."""
 
-    needs_rays = False
-
     def __init__(self, lo: tuple[float, ...], hi: tuple[float, ...]):
         self.normalizer = PointmapNormalizer(tuple(lo), tuple(hi))
 
@@ -77,29 +75,23 @@ class RangeCoding:
     """Distance from the camera centre along each pixel's ray, by the range box [lo, hi] metres; the
     points rebuilt are clipped to the scene box [box_lo, box_hi], as the windows' points are."""
 
-    needs_rays = True
-
     def __init__(self, lo: float, hi: float, box_lo: tuple[float, ...], box_hi: tuple[float, ...]):
         if not hi > lo >= 0.0:
             raise ValueError(f"range box must have 0 <= lo < hi, got [{lo}, {hi}]")
         self.lo, self.hi = float(lo), float(hi)
         self.box_lo, self.box_hi = tuple(box_lo), tuple(box_hi)
 
-    def to_input(self, metres: torch.Tensor, ranges: torch.Tensor | None) -> torch.Tensor:
+    def to_input(self, metres: torch.Tensor, ranges: torch.Tensor) -> torch.Tensor:
         """Ranges (..., H, W) in metres of the points (..., H, W, 3) (NaN invalid) -> (..., 3, H, W)
         VAE input, the range box mapped to [-1, 1] on every channel, 0 invalid."""
-        if ranges is None:
-            raise ValueError(NEEDS_RAYS)
         valid = torch.isfinite(metres).all(dim=-1)
         x = (2.0 * (ranges.float() - self.lo) / (self.hi - self.lo) - 1.0).clamp(-1.0, 1.0)
         x = torch.where(valid, x, torch.zeros_like(x))
         return x.unsqueeze(-3).expand(*x.shape[:-2], 3, *x.shape[-2:])
 
-    def to_metres(self, x: torch.Tensor, rays: torch.Tensor | None, origin: torch.Tensor | None) -> torch.Tensor:
+    def to_metres(self, x: torch.Tensor, rays: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
         """(..., 3, H, W) VAE output (the channels' mean is the range) -> (..., H, W, 3) metres along
         the unit rays (..., H, W, 3) from origin (..., 3), clipped to the scene box."""
-        if rays is None or origin is None:
-            raise ValueError(NEEDS_RAYS)
         r = (x.float().mean(dim=-3) + 1.0) * 0.5 * (self.hi - self.lo) + self.lo
         points = origin[..., None, None, :] + r[..., None] * rays
         lo = torch.as_tensor(self.box_lo, dtype=points.dtype, device=points.device)
@@ -125,9 +117,6 @@ def _check_rays(frames: FrameGeometry) -> None:
             "model.pointmap_input 'range' needs each pixel's ray: these frame windows have none (build them "
             "with geomola.runs.samples.frame_windows, FrameWindowDataset(rays=True), or re-export for this config)",
         )
-
-
-NEEDS_RAYS = "the range pointmap coding needs each pixel's ray, camera centre and range (FrameWindowDataset(rays=True))"
 
 
 def pointmap_coding(cfg: LatentModelConfig) -> XYZCoding | RangeCoding:

@@ -66,23 +66,31 @@ class CurrentFrames:
         self.coding = pointmap_coding(m)
         self.normalizer = PointmapNormalizer(m.bounds_lo, m.bounds_hi)
 
-    def _current(self, batch: dict) -> tuple[WindowBatch, slice]:
-        """The batch in model layout, and the time slice of its current frame."""
+    def view(self, batch: dict) -> WindowBatch:
+        """The batch cut to each window's current frame, in model layout (one frame: cheap to build)."""
         w = int(batch["rgb_past"].shape[1])
-        return WindowBatch.from_batch(batch, w, tuple(self.m.image_size), self.normalizer), slice(w - 1, w)
+        one = {k: v for k, v in batch.items() if not k.endswith(("_past", "_future"))}
+        for key, value in batch.items():
+            if key.endswith("_past"):  # the current frame stands in for the future too: only its pixels are used
+                now = torch.as_tensor(value)[:, w - 1 : w]
+                one[key], one[key[: -len("_past")] + "_future"] = now, now
+        return WindowBatch.from_batch(one, 1, tuple(self.m.image_size), self.normalizer)
 
     def inputs(self, batch: dict, kind: str) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(N, 3, H, W) VAE inputs of the batch's current frames (N = windows x views) of `kind` ("rgb"
         or "pointmap"), and for pointmaps their valid masks (N, 1, H, W)."""
-        wb, now = self._current(batch)
-        if kind != "pointmap":
-            return wb.rgb[:, :, now].flatten(0, 2), None
-        return self.coding.encode(wb.geometry(now)).flatten(0, 2), wb.valid[:, :, now].flatten(0, 2)
+        return self.inputs_of(self.view(batch), kind)
 
-    def truth(self, batch: dict) -> FrameGeometry:
-        """The current frames' points (N, H, W, 3), NaN invalid, with their rays where read."""
-        wb, now = self._current(batch)
-        return wb.geometry(now).flatten(0, 2)
+    def inputs_of(self, view: WindowBatch, kind: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`inputs` of a batch already cut by `view` (several kinds from one cut)."""
+        now = slice(0, 1)
+        if kind != "pointmap":
+            return view.rgb[:, :, now].flatten(0, 2), None
+        return self.coding.encode(view.geometry(now)).flatten(0, 2), view.valid[:, :, now].flatten(0, 2)
+
+    def truth(self, view: WindowBatch) -> FrameGeometry:
+        """The current frames' points (N, H, W, 3), NaN invalid, with their rays where read, of a `view`."""
+        return view.geometry(slice(0, 1)).flatten(0, 2)
 
 
 def _subset(n: int, k: int) -> list[int]:
@@ -151,11 +159,12 @@ def vae_metrics(
     current = CurrentFrames(m)
     errs, scores = [], []
     for b in _batches(frames, _subset(len(frames), n), batch):
-        x, valid = current.inputs(b, kind)
+        view = current.view(b)
+        x, valid = current.inputs_of(view, kind)
         x = x.to(dev)
         rec = vae.reconstruct(x, None if valid is None else valid.to(dev))
         if kind == "pointmap":
-            truth = current.truth(b).to(dev)
+            truth = current.truth(view).to(dev)
             v = valid[:, 0].to(dev)
             d = (current.coding.decode(rec, truth) - truth.metres)[v].norm(dim=-1) * 1000.0
             errs.append(d.cpu())
@@ -306,8 +315,9 @@ def build_latent_cache(
             arrays[branch] = np.lib.format.open_memmap(folder / f".{branch}.npy.tmp", "w+", np.float16, shape)
         pos, current = 0, CurrentFrames(m)
         for b in _batches(frames, list(range(len(frames))), 16):
+            view = current.view(b)  # cut once, read by every branch
             for branch, arr in arrays.items():
-                x, valid = current.inputs(b, branch)  # (B*V, 3, H, W)
+                x, valid = current.inputs_of(view, branch)  # (B*V, 3, H, W)
                 dev = next(model.vaes[branch].parameters()).device
                 z = model.vaes[branch].encode(x.to(dev), None if valid is None else valid.to(dev))
                 arr[pos : pos + z.shape[0] // model.n_views] = z.reshape(-1, model.n_views, *z.shape[1:]).cpu().numpy()

@@ -46,10 +46,11 @@ def test_range_output_is_the_channels_mean_along_the_ray_clipped_to_the_scene_bo
 
 def test_range_coding_refuses_to_run_without_rays():
     coding = RangeCoding(0.0, 1.0, *BIG_BOX)
-    with pytest.raises(ValueError, match="ray"):
-        coding.to_input(torch.zeros(1, 1, 3), None)
-    with pytest.raises(ValueError, match="ray"):
-        coding.to_metres(torch.zeros(3, 1, 1), None, None)
+    frames = FrameGeometry(torch.zeros(1, 1, 3), torch.zeros(1, 1, 3), torch.zeros(3), None)  # no ranges
+    with pytest.raises(InputError, match="ray"):
+        coding.encode(frames)
+    with pytest.raises(InputError, match="ray"):
+        coding.decode(torch.zeros(3, 1, 1), FrameGeometry(torch.zeros(1, 1, 3)))
     with pytest.raises(ValueError, match="lo < hi"):
         RangeCoding(2.0, 1.0, *BIG_BOX)
 

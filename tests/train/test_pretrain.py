@@ -111,7 +111,9 @@ def test_the_vaes_see_each_windows_current_frame_as_coded(ds, pointmap_input):
     x, valid = current.inputs(batch, "pointmap")
     v = batch["valid_past"][:, -1].flatten(0, 1)
     assert x.shape == (3, 3, 64, 64) and torch.equal(valid, v)
-    truth = current.truth(batch)
+    view = current.view(batch)  # the current frame only, standing in for the future too
+    assert view.metres.shape[2] == 2 and torch.equal(view.rgb[:, :, 0], view.rgb[:, :, 1])
+    truth = current.truth(view)
     stored = PointmapNormalizer(m.bounds_lo, m.bounds_hi).denormalize(batch["pointmap_past"][:, -1].movedim(-3, -1))
     torch.testing.assert_close(truth.metres[v[:, 0]], stored.flatten(0, 1)[v[:, 0]])
     if pointmap_input == "xyz":

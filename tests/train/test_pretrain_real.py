@@ -1,4 +1,9 @@
-"""The `tiny` pretraining preset on the real RLBench sample: it must learn, not only run (slow)."""
+"""The `tiny` pretraining preset on the real RLBench sample: it must learn, not only run (slow).
+
+The pointmap VAE trains 600 steps instead of the preset's 1500, on one thread: the overfit bars hold with
+wide margins there (measured: VAE 3.9 mm, futures 0.62x copy-last and 0.52x copy-last through the VAE;
+benchmarks/RESULTS.md), and the test takes 6 minutes instead of 12 beside the suite's other long test.
+"""
 
 from __future__ import annotations
 
@@ -10,19 +15,19 @@ from geomola.train.pretrain import run_pretrain
 
 
 @pytest.fixture
-def two_threads():
-    """Both cores for the one long test (other test modules pin torch to one thread)."""
+def one_thread():
+    """One thread, as the figures above were measured (the thread count changes the rounding)."""
     before = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
 
 
-@pytest.mark.slow(minutes=12)
+@pytest.mark.slow(minutes=6)
 @pytest.mark.timeout(1800)
-def test_tiny_preset_beats_copy_last_frame_on_the_real_rlbench_sample(rlbench_converted, tmp_path, two_threads):
+def test_tiny_preset_beats_copy_last_frame_on_the_real_rlbench_sample(rlbench_converted, tmp_path, one_thread):
     """Overfitting check: VAE under 10 mm, future pointmaps better than copying the last frame."""
-    cfg = load_config("pretrain/tiny", None, {})
+    cfg = load_config("pretrain/tiny", None, {"vae_train.steps": 600})
     report = run_pretrain(cfg, rlbench_converted, tmp_path / "run", log=lambda m: None)
 
     vae = report["vae"]["pointmap"]["train"]

@@ -146,18 +146,22 @@ def whole_run_seconds(data: Path, out: Path) -> dict[str, float]:
     return {"episodes": len(ds), "frames": frames, **times, "total": sum(times.values()), "figures": figures}
 
 
-def report_whole_runs(paths: list[Path], work: Path | None = None) -> None:
+def report_whole_runs(paths: list[Path], work: Path | None = None, matmul_n: int = 1024) -> None:
     """Time the tiny run on each dataset (in `work`, kept, or a temporary folder); print seconds per stage,
-    the 10-minute goal, the run's VAE and future-prediction figures, and the growth."""
+    the 10-minute goal, the run's VAE and future-prediction figures, and the growth. A matmul's FLOP/s,
+    measured just before and after each run, is the machine's speed beside the time (machines differ)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, data in enumerate(paths):
+            before = measure_matmul_flops(matmul_n, torch.float32, "cpu")
             r = whole_run_seconds(data, (work or Path(tmp)) / f"run{i}")
+            after = measure_matmul_flops(matmul_n, torch.float32, "cpu")
             rows.append(r)
             print(
                 f"tiny run on {data}: {r['episodes']} episodes, {r['frames']} frames: VAEs {r['vae']:.0f} s, "
                 f"latent model {r['latents']:.0f} s, total {r['total']:.0f} s = {r['total'] / 60:.1f} min "
-                f"(goal <= {WHOLE_RUN_GOAL_S / 60:.0f} min for 10 demos); {machine_line()}",
+                f"(goal <= {WHOLE_RUN_GOAL_S / 60:.0f} min for 10 demos); reference matmul {before / 1e9:.1f} "
+                f"GFLOP/s before, {after / 1e9:.1f} after; {machine_line()}",
                 *r["figures"],
                 sep="\n",
                 flush=True,
@@ -213,7 +217,7 @@ def main() -> None:
     import geomola
 
     if args.whole_run:
-        report_whole_runs(args.whole_run, args.whole_run_work)
+        report_whole_runs(args.whole_run, args.whole_run_work, args.matmul_n)
         return
     if args.run is not None:
         from geomola.errors import GeomolaError

@@ -25,7 +25,7 @@ from geomola.models.future_diffusion import FutureBranch
 from geomola.models.motion_encoder import MotionEncoder
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M, MotionMasks, pixel_errors
 from geomola.models.nsvq import NSVQ
-from geomola.models.pointmap_coding import FrameGeometry, pointmap_coding
+from geomola.models.pointmap_coding import FrameGeometry, lowpass_channels, pointmap_coding
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
 from geomola.models.text import build_text_encoder
 from geomola.models.vae import (
@@ -185,7 +185,10 @@ class LatentModel(nn.Module):
     def from_config(cls, cfg: LatentModelConfig, vaes: Mapping[str, KLAutoencoder] | None = None) -> LatentModel:
         """Build from a config; VAEs default to fresh ones of shape cfg.vae (load weights after)."""
         if vaes is None:
-            vaes = {b: build_vae(cfg.vae, cfg.image_size[0]) for b in check_branches(cfg.branches)}
+            vaes = {
+                b: build_vae(cfg.vae, cfg.image_size[0], lowpass_channels(cfg) if b == "pointmap" else 0)
+                for b in check_branches(cfg.branches)
+            }
         return cls(cfg, vaes)
 
     def train(self, mode: bool = True) -> LatentModel:

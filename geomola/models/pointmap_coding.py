@@ -119,6 +119,13 @@ def _check_rays(frames: FrameGeometry) -> None:
         )
 
 
+def lowpass_channels(cfg: LatentModelConfig) -> int:
+    """Channels of the pointmap VAE's low-pass grid (`pointmap_lowpass`): one range, or x, y and z; 0 off."""
+    if not cfg.pointmap_lowpass:
+        return 0
+    return 1 if cfg.pointmap_input == "range" else 3
+
+
 def pointmap_coding(cfg: LatentModelConfig) -> XYZCoding | RangeCoding:
     """The coding a latent model config names (`pointmap_input`), with its boxes."""
     if cfg.pointmap_input == "range":

@@ -153,6 +153,10 @@ class LatentModelConfig:
     # box, filled at run start (geomola.runs.samples.fill_pretrain_from_dataset)
     range_lo: float = 0.0
     range_hi: float = 1.0
+    # the pointmap VAE's latent also carries its input's low-pass grid, each latent cell's mean (one
+    # channel for "range", three for "xyz"; geomola.models.lowpass), and the VAE codes only the rest:
+    # the level of every region then passes through unlearned to frames of unseen scenes
+    pointmap_lowpass: bool = False
 
 
 def _tiny() -> LatentModelConfig:

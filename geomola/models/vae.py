@@ -4,7 +4,9 @@ Both VAEs see 3-channel images in [-1, 1], channels first: RGB from uint8, point
 world-frame metres mapped by a box (`PointmapNormalizer`). Invalid pointmap pixels (NaN) are
 filled with 0 before encoding and masked out of the loss, so their stored values never matter.
 Latents are standardised as (mode - shift) * scale, with shift/scale measured on the data
-(`calibrate_latent_stats`) and kept as buffers so they travel with the weights.
+(`calibrate_latent_stats`) and kept as buffers so they travel with the weights. A pointmap VAE may
+also carry its input's low-pass grid as extra latent channels and code only the rest
+(`geomola.models.lowpass`, `LatentModelConfig.pointmap_lowpass`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 import torch.nn as nn
 
 from geomola.errors import InputError
+from geomola.models.lowpass import lowpass_grid, upsample_grid
 from geomola.models.pretrain_presets import VAEConfig
 
 LATENT_STATS_FILE = "geomola_latent_stats.json"
@@ -85,33 +88,54 @@ def _has_temporal_decoder(vae: nn.Module) -> bool:
 
 
 class KLAutoencoder(nn.Module):
-    """A diffusers KL autoencoder with standardised latents and a masked reconstruction loss."""
+    """A diffusers KL autoencoder with standardised latents and a masked reconstruction loss.
 
-    def __init__(self, vae: nn.Module, loss: str = "l1", kl_weight: float = 1e-4):
+    With `lowpass_channels` c > 0 the latent ends with c more channels: the input's low-pass grid (the
+    mean of each latent cell's valid pixels, standardised by its own shift/scale), and the diffusers
+    VAE codes the input minus that grid's bilinear upsampling; decoding adds the upsampling back.
+    """
+
+    def __init__(self, vae: nn.Module, loss: str = "l1", kl_weight: float = 1e-4, lowpass_channels: int = 0):
         super().__init__()
         if loss not in ("l1", "mse"):
             raise ValueError(f"VAE loss must be 'l1' or 'mse', got {loss!r}")
+        if lowpass_channels not in (0, 1, 3):
+            raise ValueError(f"lowpass_channels must be 0, 1 or 3, got {lowpass_channels}")
         self.vae = vae
         self.loss_kind = loss
         self.kl_weight = float(kl_weight)
+        self.lowpass_channels = int(lowpass_channels)
         self.register_buffer("latent_shift", torch.zeros(()))
         self.register_buffer("latent_scale", torch.ones(()))
+        if self.lowpass_channels:  # only then, so the weights of VAEs without it keep their keys
+            self.register_buffer("lowpass_shift", torch.zeros(()))
+            self.register_buffer("lowpass_scale", torch.ones(()))
 
     @property
     def latent_channels(self) -> int:
-        """Channels of the latent."""
-        return int(self.vae.config.latent_channels)
+        """Channels of the latent (the VAE's own, then the low-pass grid's)."""
+        return int(self.vae.config.latent_channels) + self.lowpass_channels
 
     @property
     def downsample(self) -> int:
         """Spatial factor from image to latent."""
         return 2 ** (len(self.vae.config.block_out_channels) - 1)
 
+    def split(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """What the diffusers VAE codes of x (B, 3, H, W) (invalid pixels 0), and the raw low-pass grid
+        (B, c, h, w) (None without one): with a grid, x minus its upsampling."""
+        v = None if valid is None else valid.to(x.dtype)
+        if v is not None:
+            x = x * v
+        if not self.lowpass_channels:
+            return x, None
+        grid = lowpass_grid(x, valid, self.downsample, self.lowpass_channels)
+        rest = x - upsample_grid(grid, self.downsample, x.shape[1])
+        return (rest if v is None else rest * v), grid
+
     def posterior(self, x: torch.Tensor, valid: torch.Tensor | None = None):
-        """The diagonal-Gaussian posterior of x (B, 3, H, W); invalid pixels are zeroed first."""
-        if valid is not None:
-            x = x * valid.to(x.dtype)
-        return self.vae.encode(x).latent_dist
+        """The diagonal-Gaussian posterior of x (B, 3, H, W) (of its residual with a low-pass grid)."""
+        return self.vae.encode(self.split(x, valid)[0]).latent_dist
 
     def encode(
         self,
@@ -120,14 +144,24 @@ class KLAutoencoder(nn.Module):
         sample: bool = False,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Standardised latents (B, C, h, w): posterior mode (or a sample), shifted and scaled."""
-        post = self.posterior(x, valid)
+        """Standardised latents (B, C, h, w): posterior mode (or a sample), shifted and scaled, then the
+        standardised low-pass grid where there is one."""
+        rest, grid = self.split(x, valid)
+        post = self.vae.encode(rest).latent_dist
         z = post.sample(generator) if sample else post.mode()
-        return (z - self.latent_shift) * self.latent_scale
+        z = (z - self.latent_shift) * self.latent_scale
+        if grid is None:
+            return z
+        return torch.cat([z, (grid - self.lowpass_shift) * self.lowpass_scale], dim=1)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Images (B, 3, H, W) in the normalised space from standardised latents (B, C, h, w)."""
-        return self._decode_raw(z / self.latent_scale + self.latent_shift)
+        if not self.lowpass_channels:
+            return self._decode_raw(z / self.latent_scale + self.latent_shift)
+        c = self.lowpass_channels
+        rest = self._decode_raw(z[:, :-c] / self.latent_scale + self.latent_shift)
+        grid = z[:, -c:] / self.lowpass_scale + self.lowpass_shift
+        return rest + upsample_grid(grid, self.downsample, rest.shape[1])
 
     def _decode_raw(self, raw: torch.Tensor) -> torch.Tensor:
         """Decode unstandardised latents, each frame on its own."""
@@ -152,10 +186,12 @@ class KLAutoencoder(nn.Module):
     def reconstruction_loss(
         self, x: torch.Tensor, valid: torch.Tensor | None = None, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, dict]:
-        """Masked L1/MSE over valid pixels + kl_weight * KL per latent element; (loss, metrics)."""
-        post = self.posterior(x, valid)
+        """Masked L1/MSE over valid pixels + kl_weight * KL per latent element; (loss, metrics). With a
+        low-pass grid the target is the residual (its upsampling is added back exactly on decode)."""
+        target = self.split(x, valid)[0]
+        post = self.vae.encode(target).latent_dist
         recon = self._decode_raw(post.sample(generator))
-        rec = masked_mean(_pixel_error(recon, x, self.loss_kind), valid)
+        rec = masked_mean(_pixel_error(recon, target, self.loss_kind), valid)
         kl = post.kl().mean() / post.mean[0].numel()
         loss = rec + self.kl_weight * kl
         return loss, {"rec": float(rec.detach()), "kl": float(kl.detach()), "loss": float(loss.detach())}
@@ -180,8 +216,9 @@ def masked_mean(err: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
     return (err * m).sum() / m.sum().clamp_min(1.0)
 
 
-def build_vae(cfg: VAEConfig, sample_size: int = 64) -> KLAutoencoder:
-    """A randomly initialised KL autoencoder of the configured shape."""
+def build_vae(cfg: VAEConfig, sample_size: int = 64, lowpass_channels: int = 0) -> KLAutoencoder:
+    """A randomly initialised KL autoencoder of the configured shape (with a low-pass grid of
+    `lowpass_channels` channels; 0: none)."""
     from diffusers import AutoencoderKL
 
     n = len(cfg.block_out_channels)
@@ -197,7 +234,7 @@ def build_vae(cfg: VAEConfig, sample_size: int = 64) -> KLAutoencoder:
         sample_size=sample_size,
         mid_block_add_attention=cfg.mid_block_attention,
     )
-    return KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight)
+    return KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight, lowpass_channels=lowpass_channels)
 
 
 def _diffusers_folder(path: Path) -> Path:
@@ -228,12 +265,29 @@ def load_diffusers_vae(path: str | Path, cfg: VAEConfig | None = None) -> KLAuto
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(folder, f"cannot load VAE weights: {exc}") from exc
     cfg = cfg or VAEConfig()
-    model = KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight)
     stats = folder / LATENT_STATS_FILE
-    if stats.is_file():
-        s = json.loads(stats.read_text())
+    s = json.loads(stats.read_text()) if stats.is_file() else {}
+    model = KLAutoencoder(
+        vae, loss=cfg.loss, kl_weight=cfg.kl_weight, lowpass_channels=int(s.get("lowpass_channels", 0))
+    )
+    if s:
         model.latent_shift.fill_(float(s["shift"]))
         model.latent_scale.fill_(float(s["scale"]))
+    if model.lowpass_channels:
+        model.lowpass_shift.fill_(float(s["lowpass_shift"]))
+        model.lowpass_scale.fill_(float(s["lowpass_scale"]))
+    return model
+
+
+def check_lowpass(model: KLAutoencoder, expected: int, folder: str | Path) -> KLAutoencoder:
+    """The loaded VAE if its low-pass grid has the channels the config expects; InputError naming the
+    folder otherwise (e.g. a VAE trained before `model.pointmap_lowpass` was switched on)."""
+    if model.lowpass_channels != expected:
+        raise InputError(
+            folder,
+            f"this VAE carries a low-pass grid of {model.lowpass_channels} channel(s), the config expects "
+            f"{expected} (model.pointmap_lowpass): train the VAEs again for this config",
+        )
     return model
 
 
@@ -242,15 +296,22 @@ def save_vae(model: KLAutoencoder, folder: str | Path) -> Path:
     folder = Path(folder)
     model.vae.save_pretrained(folder, safe_serialization=True)
     stats = {"shift": float(model.latent_shift), "scale": float(model.latent_scale)}
+    if model.lowpass_channels:
+        stats.update(
+            lowpass_channels=model.lowpass_channels,
+            lowpass_shift=float(model.lowpass_shift),
+            lowpass_scale=float(model.lowpass_scale),
+        )
     (folder / LATENT_STATS_FILE).write_text(json.dumps(stats))
     return folder
 
 
-def init_pointmap_vae_from_rgb(rgb_vae: KLAutoencoder) -> KLAutoencoder:
-    """A pointmap VAE starting from the RGB VAE's weights (the paper's initialisation)."""
-    pm = copy.deepcopy(rgb_vae)
-    pm.latent_shift.zero_()
-    pm.latent_scale.fill_(1.0)
+def init_pointmap_vae_from_rgb(rgb_vae: KLAutoencoder, lowpass_channels: int = 0) -> KLAutoencoder:
+    """A pointmap VAE starting from the RGB VAE's weights (the paper's initialisation), with a low-pass
+    grid of `lowpass_channels` channels (0: none)."""
+    pm = KLAutoencoder(
+        copy.deepcopy(rgb_vae.vae), rgb_vae.loss_kind, rgb_vae.kl_weight, lowpass_channels=lowpass_channels
+    )
     pm.requires_grad_(True)
     return pm
 
@@ -259,20 +320,42 @@ def init_pointmap_vae_from_rgb(rgb_vae: KLAutoencoder) -> KLAutoencoder:
 def calibrate_latent_stats(
     model: KLAutoencoder, batches: Iterable[tuple[torch.Tensor, torch.Tensor | None]]
 ) -> tuple[float, float]:
-    """Set shift = mean and scale = 1/std of the raw latents (posterior mode) over `batches`."""
-    total, s1, s2 = 0, 0.0, 0.0
+    """Set shift = mean and scale = 1/std of the raw latents (posterior mode) over `batches`, and the
+    same of the low-pass grid where the model has one; returns the latents' (shift, scale)."""
+    latents, grids = _Moments(), _Moments()
     for x, valid in batches:
-        z = model.posterior(x, valid).mode().double()
-        total += z.numel()
-        s1 += float(z.sum())
-        s2 += float((z * z).sum())
-    if total == 0:
+        rest, grid = model.split(x, valid)
+        latents.add(model.vae.encode(rest).latent_dist.mode())
+        if grid is not None:
+            grids.add(grid)
+    if latents.count == 0:
         raise ValueError("calibrate_latent_stats needs at least one batch")
-    mean = s1 / total
-    std = max((s2 / total - mean * mean), 1e-12) ** 0.5
+    mean, std = latents.mean_std()
     model.latent_shift.fill_(mean)
     model.latent_scale.fill_(1.0 / std)
+    if model.lowpass_channels:
+        grid_mean, grid_std = grids.mean_std()
+        model.lowpass_shift.fill_(grid_mean)
+        model.lowpass_scale.fill_(1.0 / grid_std)
     return mean, 1.0 / std
+
+
+class _Moments:
+    """Running count, sum and sum of squares of tensors' elements (float64)."""
+
+    def __init__(self) -> None:
+        self.count, self.s1, self.s2 = 0, 0.0, 0.0
+
+    def add(self, t: torch.Tensor) -> None:
+        t = t.double()
+        self.count += t.numel()
+        self.s1 += float(t.sum())
+        self.s2 += float((t * t).sum())
+
+    def mean_std(self) -> tuple[float, float]:
+        """Mean and standard deviation (at least 1e-6) of everything added."""
+        mean = self.s1 / self.count
+        return mean, max(self.s2 / self.count - mean * mean, 1e-12) ** 0.5
 
 
 # ----------------------------------------------------------------------------- metrics

@@ -12,8 +12,9 @@ import torch
 
 from geomola.errors import InputError
 from geomola.models.latent_model import LatentModel
+from geomola.models.pointmap_coding import lowpass_channels
 from geomola.models.pretrain_presets import LatentModelConfig, check_branches
-from geomola.models.vae import KLAutoencoder, load_diffusers_vae
+from geomola.models.vae import KLAutoencoder, check_lowpass, load_diffusers_vae
 from geomola.runs.checkpoint import (
     CKPT_DIR,
     FORMAT_VERSION,
@@ -35,7 +36,8 @@ def load_vaes(run: Path, m: LatentModelConfig) -> dict[str, KLAutoencoder]:
         folder = run / VAE_DIR / branch
         if not (folder / "config.json").is_file():
             raise InputError(folder, "no trained VAE here: run `geomola pretrain --stage vae` first")
-        vaes[branch] = load_diffusers_vae(folder, m.vae)
+        expected = lowpass_channels(m) if branch == "pointmap" else 0
+        vaes[branch] = check_lowpass(load_diffusers_vae(folder, m.vae), expected, folder)
     return vaes
 
 

@@ -28,13 +28,14 @@ from geomola.data.windows import FrameWindowDataset, collate_windows
 from geomola.errors import ConfigError, InputError
 from geomola.models.latent_model import LatentModel, WindowBatch
 from geomola.models.motion_pixels import MOVING_THRESHOLD_M
-from geomola.models.pointmap_coding import FrameGeometry, pointmap_coding
+from geomola.models.pointmap_coding import FrameGeometry, lowpass_channels, pointmap_coding
 from geomola.models.pretrain_presets import LatentModelConfig, check_latent_config
 from geomola.models.vae import (
     KLAutoencoder,
     PointmapNormalizer,
     build_vae,
     calibrate_latent_stats,
+    check_lowpass,
     init_pointmap_vae_from_rgb,
     input_to_rgb,
     load_diffusers_vae,
@@ -231,10 +232,10 @@ def run_vae_stage(
         dist.barrier()
 
     if (final["pointmap"] / "config.json").is_file():
-        pm = load_diffusers_vae(final["pointmap"], m.vae)
+        pm = check_lowpass(load_diffusers_vae(final["pointmap"], m.vae), lowpass_channels(m), final["pointmap"])
         log(f"pointmap VAE: reusing {final['pointmap']}")
     else:
-        pm = init_pointmap_vae_from_rgb(rgb)
+        pm = init_pointmap_vae_from_rgb(rgb, lowpass_channels(m))
         _train_vae(pm, "pointmap", frames_train, val, cfg, out / "vae_pointmap", resume)
         pm.to(dev)
         _calibrate(pm, "pointmap", frames, m, opts.calib_frames, dev)

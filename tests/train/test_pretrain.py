@@ -143,15 +143,21 @@ def test_model_fields_come_from_the_dataset(ds):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("pointmap_input", ["range", "xyz"])  # tiny's and the paper's pointmap VAE input
-def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input):
+# tiny's and the paper's pointmap VAE input, and range with the low-pass grid in the latent
+@pytest.mark.parametrize("pointmap_input, lowpass", [("range", False), ("xyz", False), ("range", True)])
+def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input, lowpass):
     from typer.testing import CliRunner
 
     from geomola.cli.app import app
 
     out = tmp_path / "run"
     args = ["pretrain", "--data", str(ds.path), "--out", str(out), "--cache-latents"]
-    args += ["--set", f"model.pointmap_input={pointmap_input}"]
+    args += [
+        "--set",
+        f"model.pointmap_input={pointmap_input}",
+        "--set",
+        f"model.pointmap_lowpass={json.dumps(lowpass)}",
+    ]
     for k, v in SMALL.items():
         args += ["--set", f"{k}={json.dumps(v)}"]
     res = CliRunner().invoke(app, args)
@@ -175,11 +181,12 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input):
     # the cache holds exactly what the frozen VAEs give, frame by frame
     cfg = load_config(None, out / "config.yaml")
     m = cfg.latent_config()
-    assert m.pointmap_input == pointmap_input
+    assert m.pointmap_input == pointmap_input and m.pointmap_lowpass == lowpass
     from geomola.models.latent_model import LatentModel
 
     model = LatentModel.from_config(m, load_vaes(out, m)).eval()
     cache, starts = build_latent_cache(model, ds, out)
+    assert cache["pointmap"].shape[2] == m.vae.latent_channels + int(lowpass)  # the grid's one channel
     cached = CachedLatentWindows(frame_windows(ds, [1], m, m.window, 1), cache, starts)
     item = cached[3]
     wb = model.window_batch({k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in item.items()})

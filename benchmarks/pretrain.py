@@ -3,7 +3,7 @@
     python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
                                   [--threads 2] [--workers 2] [--data CONVERTED]
                                   [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M] [--decode D] [--windows N] [--json F]]
-                                  [--whole-run DATA [DATA ...] [--whole-run-work DIR]]
+                                  [--whole-run DATA [DATA ...] [--whole-run-work DIR] [--set KEY=VALUE ...]]
 
 Per preset: samples/s of one training step of the motion-latent model (loss over the frozen
 VAEs from raw frames, backward, AdamW on the trainable parameters) on a batch of --batch frame
@@ -128,15 +128,16 @@ def loader_rate(ds: Any, args: argparse.Namespace) -> tuple[float, int]:
 WHOLE_RUN_GOAL_S = 600.0  # issue 19: the tiny run on 10 demos of 100-200 frames within 10 minutes
 
 
-def whole_run_seconds(data: Path, out: Path) -> dict[str, float]:
-    """Seconds of each stage of the `tiny` pretraining preset on one converted dataset, and its frames."""
+def whole_run_seconds(data: Path, out: Path, overrides: dict[str, Any] | None = None) -> dict[str, float]:
+    """Seconds of each stage of the `tiny` pretraining preset (with `overrides`, as `--set` takes them) on
+    one converted dataset, and its frames."""
     from geomola.data.dataset import open_dataset
     from geomola.runs.config import load_config
     from geomola.train.pretrain import run_pretrain
 
     ds = open_dataset(data)
     frames = ds.num_frames
-    cfg = load_config("pretrain/tiny", None, {})
+    cfg = load_config("pretrain/tiny", None, overrides or {})
     times, lines = {}, []
     for stage in ("vae", "latents"):
         start = time.perf_counter()
@@ -146,7 +147,9 @@ def whole_run_seconds(data: Path, out: Path) -> dict[str, float]:
     return {"episodes": len(ds), "frames": frames, **times, "total": sum(times.values()), "figures": figures}
 
 
-def report_whole_runs(paths: list[Path], work: Path | None = None, matmul_n: int = 1024) -> None:
+def report_whole_runs(
+    paths: list[Path], work: Path | None = None, matmul_n: int = 1024, overrides: dict[str, Any] | None = None
+) -> None:
     """Time the tiny run on each dataset (in `work`, kept, or a temporary folder); print seconds per stage,
     the 10-minute goal, the run's VAE and future-prediction figures, and the growth. A matmul's FLOP/s,
     measured just before and after each run, is the machine's speed beside the time (machines differ)."""
@@ -154,7 +157,7 @@ def report_whole_runs(paths: list[Path], work: Path | None = None, matmul_n: int
     with tempfile.TemporaryDirectory() as tmp:
         for i, data in enumerate(paths):
             before = measure_matmul_flops(matmul_n, torch.float32, "cpu")
-            r = whole_run_seconds(data, (work or Path(tmp)) / f"run{i}")
+            r = whole_run_seconds(data, (work or Path(tmp)) / f"run{i}", overrides)
             after = measure_matmul_flops(matmul_n, torch.float32, "cpu")
             rows.append(r)
             print(
@@ -209,6 +212,9 @@ def main() -> None:
         "--whole-run", type=Path, nargs="+", help="converted datasets: time the whole tiny run on each, then stop"
     )
     parser.add_argument("--whole-run-work", type=Path, help="with --whole-run: keep the runs here (default: temporary)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="with --whole-run: a config override"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -217,7 +223,10 @@ def main() -> None:
     import geomola
 
     if args.whole_run:
-        report_whole_runs(args.whole_run, args.whole_run_work, args.matmul_n)
+        from geomola.runs.config import parse_override
+
+        overrides = dict(parse_override(o) for o in args.set)
+        report_whole_runs(args.whole_run, args.whole_run_work, args.matmul_n, overrides)
         return
     if args.run is not None:
         from geomola.errors import GeomolaError

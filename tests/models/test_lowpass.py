@@ -7,7 +7,6 @@ import torch
 
 from geomola.errors import InputError
 from geomola.models.lowpass import lowpass_grid, upsample_grid
-from geomola.models.pretrain_presets import VAEConfig
 from geomola.models.vae import (
     build_vae,
     calibrate_latent_stats,
@@ -16,11 +15,7 @@ from geomola.models.vae import (
     load_diffusers_vae,
     save_vae,
 )
-
-torch.set_num_threads(1)
-TINY = VAEConfig(
-    block_out_channels=(8, 16), layers_per_block=1, latent_channels=4, norm_num_groups=4, mid_block_attention=False
-)
+from tests.models.test_vae import TINY  # the same 16-pixel, 2-level VAE
 
 
 def lowpass_vae(channels: int = 1, seed: int = 0):

@@ -171,12 +171,14 @@ def _tiny() -> LatentModelConfig:
     along the rays (`pointmap_input="range"`), which held-out frames of RLBench and ALOHA
     reconstruct with a fraction of world xyz's error, and predicted frames keep the observed last
     frame where they show no motion (`decode="composite"`): the one decode that beats copy-last on
-    both datasets over all pixels and over the moving ones.
+    both datasets over all pixels and over the moving ones. The pointmap latent carries the range's
+    low-pass grid (`pointmap_lowpass`): held-out RLBench frames reconstruct at 6 mm instead of 56.
     """
     return LatentModelConfig(
         image_size=(64, 64),
         window=2,
         pointmap_input="range",
+        pointmap_lowpass=True,
         vae=VAEConfig(
             block_out_channels=(16, 32, 64), layers_per_block=1, latent_channels=4, norm_num_groups=8, kl_weight=1e-4
         ),

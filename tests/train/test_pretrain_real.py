@@ -1,8 +1,8 @@
 """The `tiny` pretraining preset on the real RLBench sample: it must learn, not only run (slow).
 
 The pointmap VAE trains 600 steps instead of the preset's 1500, on one thread: the overfit bars hold with
-wide margins there (measured: VAE 3.9 mm, futures 0.62x copy-last and 0.52x copy-last through the VAE;
-benchmarks/RESULTS.md), and the test takes 6 minutes instead of 12 beside the suite's other long test.
+wide margins there (measured with the low-pass grid: VAE 2.0 mm, futures 0.70x copy-last and 0.64x
+copy-last through the VAE; benchmarks/RESULTS.md), and the test takes half the time of the full preset.
 """
 
 from __future__ import annotations

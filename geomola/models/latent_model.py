@@ -186,8 +186,7 @@ class LatentModel(nn.Module):
         """Build from a config; VAEs default to fresh ones of shape cfg.vae (load weights after)."""
         if vaes is None:
             vaes = {
-                b: build_vae(cfg.vae, cfg.image_size[0], lowpass_channels(cfg) if b == "pointmap" else 0)
-                for b in check_branches(cfg.branches)
+                b: build_vae(cfg.vae, cfg.image_size[0], lowpass_channels(cfg, b)) for b in check_branches(cfg.branches)
             }
         return cls(cfg, vaes)
 

@@ -119,9 +119,10 @@ def _check_rays(frames: FrameGeometry) -> None:
         )
 
 
-def lowpass_channels(cfg: LatentModelConfig) -> int:
-    """Channels of the pointmap VAE's low-pass grid (`pointmap_lowpass`): one range, or x, y and z; 0 off."""
-    if not cfg.pointmap_lowpass:
+def lowpass_channels(cfg: LatentModelConfig, branch: str = "pointmap") -> int:
+    """Channels of a branch's VAE low-pass grid (`pointmap_lowpass`): for the pointmap VAE one range, or
+    x, y and z; 0 when off and for the RGB VAE."""
+    if branch != "pointmap" or not cfg.pointmap_lowpass:
         return 0
     return 1 if cfg.pointmap_input == "range" else 3
 

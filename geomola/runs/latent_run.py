@@ -36,8 +36,7 @@ def load_vaes(run: Path, m: LatentModelConfig) -> dict[str, KLAutoencoder]:
         folder = run / VAE_DIR / branch
         if not (folder / "config.json").is_file():
             raise InputError(folder, "no trained VAE here: run `geomola pretrain --stage vae` first")
-        expected = lowpass_channels(m) if branch == "pointmap" else 0
-        vaes[branch] = check_lowpass(load_diffusers_vae(folder, m.vae), expected, folder)
+        vaes[branch] = check_lowpass(load_diffusers_vae(folder, m.vae), lowpass_channels(m, branch), folder)
     return vaes
 
 

@@ -55,6 +55,7 @@ def test_a_shifted_scene_decodes_shifted_by_exactly_as_much():
     with torch.no_grad():
         gap = vae.reconstruct(far) - vae.reconstruct(near)
     torch.testing.assert_close(gap, torch.full_like(gap, 0.7), atol=1e-5, rtol=0)
+    torch.manual_seed(0)
     plain = build_vae(TINY, sample_size=16).eval()  # without the grid the level goes through the VAE
     with torch.no_grad():
         assert float((plain.reconstruct(far) - plain.reconstruct(near) - 0.7).abs().max()) > 0.1
@@ -98,3 +99,13 @@ def test_a_pointmap_vae_started_from_the_rgb_vae_gets_its_grid():
     assert pm.encode(x).shape == (1, 7, 8, 8)
     with pytest.raises(ValueError, match="lowpass_channels"):
         build_vae(TINY, lowpass_channels=2)
+
+
+def test_only_the_pointmap_vae_gets_a_grid_and_its_channels_follow_the_input():
+    from geomola.models.pointmap_coding import lowpass_channels
+    from geomola.models.pretrain_presets import LatentModelConfig
+
+    on = LatentModelConfig(pointmap_input="range", pointmap_lowpass=True)
+    assert lowpass_channels(on) == 1 and lowpass_channels(on, "rgb") == 0
+    assert lowpass_channels(LatentModelConfig(pointmap_input="xyz", pointmap_lowpass=True)) == 3
+    assert lowpass_channels(LatentModelConfig(pointmap_input="range")) == 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -265,18 +266,41 @@ def load_diffusers_vae(path: str | Path, cfg: VAEConfig | None = None) -> KLAuto
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(folder, f"cannot load VAE weights: {exc}") from exc
     cfg = cfg or VAEConfig()
-    stats = folder / LATENT_STATS_FILE
-    s = json.loads(stats.read_text()) if stats.is_file() else {}
-    model = KLAutoencoder(
-        vae, loss=cfg.loss, kl_weight=cfg.kl_weight, lowpass_channels=int(s.get("lowpass_channels", 0))
-    )
+    s = read_latent_stats(folder / LATENT_STATS_FILE)
+    model = KLAutoencoder(vae, loss=cfg.loss, kl_weight=cfg.kl_weight, lowpass_channels=s.get("lowpass_channels", 0))
     if s:
-        model.latent_shift.fill_(float(s["shift"]))
-        model.latent_scale.fill_(float(s["scale"]))
+        model.latent_shift.fill_(s["shift"])
+        model.latent_scale.fill_(s["scale"])
     if model.lowpass_channels:
-        model.lowpass_shift.fill_(float(s["lowpass_shift"]))
-        model.lowpass_scale.fill_(float(s["lowpass_scale"]))
+        model.lowpass_shift.fill_(s["lowpass_shift"])
+        model.lowpass_scale.fill_(s["lowpass_scale"])
     return model
+
+
+def read_latent_stats(path: Path) -> dict[str, float]:
+    """The latent shift/scale (and low-pass grid) that `save_vae` wrote, checked; {} when the file is absent
+    (a VAE from elsewhere, not yet calibrated). InputError naming the file for anything malformed."""
+    if not path.is_file():
+        return {}
+    try:
+        s = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(path, f"unreadable latent statistics: {exc}") from exc
+    if not isinstance(s, dict):
+        raise InputError(path, f"expected a JSON object of latent statistics, got {type(s).__name__}")
+    channels = s.get("lowpass_channels", 0)
+    if channels not in (0, 1, 3) or isinstance(channels, bool):
+        raise InputError(path, f"lowpass_channels is {channels!r}; expected 0, 1 or 3")
+    keys = ("shift", "scale") + (("lowpass_shift", "lowpass_scale") if channels else ())
+    out: dict[str, float] = {"lowpass_channels": channels}
+    for key in keys:
+        value = s.get(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise InputError(path, f"{key} is {value!r}; expected a finite number")
+        if key.endswith("scale") and value <= 0:
+            raise InputError(path, f"{key} is {value!r}; a scale must be positive")
+        out[key] = float(value)
+    return out
 
 
 def check_lowpass(model: KLAutoencoder, expected: int, folder: str | Path) -> KLAutoencoder:

@@ -180,3 +180,24 @@ def test_chamfer_and_psnr_known_answers():
     assert chamfer_mm(a, ones, a, half) == pytest.approx((0 + 0 + 1000 + 2000) / 4 / 2, rel=1e-4)
     t = torch.full((2, 8, 8, 3), 0.5)
     assert psnr(t + 0.1, t) == pytest.approx(20.0, rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("{not json", "unreadable latent statistics"),
+        ("[1, 2]", "expected a JSON object"),
+        ('{"shift": 0.1}', "scale is None"),
+        ('{"shift": "0.1", "scale": 2.0}', "shift is '0.1'"),
+        ('{"shift": 0.1, "scale": 0.0}', "a scale must be positive"),
+        ('{"shift": 0.1, "scale": 2.0, "lowpass_channels": 2}', "lowpass_channels is 2"),
+        ('{"shift": 0.1, "scale": 2.0, "lowpass_channels": 1}', "lowpass_shift is None"),
+    ],
+)
+def test_a_hand_edited_stats_file_is_refused_by_name(tmp_path, text, problem):
+    save_vae(tiny_vae(3), tmp_path / "pm")
+    stats = tmp_path / "pm" / "geomola_latent_stats.json"
+    stats.write_text(text)
+    with pytest.raises(InputError, match=problem) as info:
+        load_diffusers_vae(tmp_path / "pm", TINY)
+    assert str(stats) in str(info.value)

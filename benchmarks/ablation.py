@@ -3,7 +3,7 @@ future branches add to closed-loop success at 10 and 25 labelled demos.
 
     python benchmarks/ablation.py [--work DIR] [--video-demos 200] [--labelled 10,25] [--seeds 3]
                                   [--variants no-latents,full,no-rgb,no-pointmap] [--episodes 50]
-                                  [--heldout 20] [--policy-steps 4000] [--pretrain-steps 300] [--latent-steps 2000]
+                                  [--heldout 20] [--policy-steps 4000] [--pretrain-steps N] [--latent-steps 2000]
                                   [--jobs 2] [--threads 1] [--budget-minutes 100] [--size 64x64]
                                   [--max-steps 600] [--set KEY=VALUE ...] [--json FILE] [--plot FILE]
                                   [--report-only]
@@ -104,7 +104,7 @@ class Settings:
     episodes: int
     heldout: int
     policy_steps: int
-    pretrain_steps: int
+    pretrain_steps: int | None  # steps per VAE (None: the tiny preset's, 200 RGB and 1500 pointmap)
     size: tuple[int, int]
     max_steps: int
     threads: int
@@ -541,7 +541,12 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     ap.add_argument("--episodes", type=int, default=50, help="rollouts per policy (seeds from 100000)")
     ap.add_argument("--heldout", type=int, default=20, help="held-out demos (seeds from 200000) for the offline error")
     ap.add_argument("--policy-steps", type=int, default=4000, help="optimiser steps of every policy")
-    ap.add_argument("--pretrain-steps", type=int, default=300, help="steps per VAE")
+    ap.add_argument(
+        "--pretrain-steps",
+        type=int,
+        default=None,
+        help="steps per VAE (default: the tiny preset's, 200 RGB, 1500 pointmap)",
+    )
     ap.add_argument("--latent-steps", type=int, default=2000, help="steps per latent model (the tiny preset's)")
     ap.add_argument("--jobs", type=int, default=2, help="jobs at once (one per core)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per job")
@@ -564,7 +569,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, S
     if not labelled or labelled[0] < 1 or labelled[-1] > args.video_demos:
         ap.error(f"--labelled: each N must be in 1..--video-demos ({args.video_demos}), got {args.labelled!r}")
     for name in ("video_demos", "seeds", "episodes", "heldout", "policy_steps", "pretrain_steps", "jobs", "threads"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: must be at least 1")
     if args.latent_steps < 1:
         ap.error("--latent-steps: must be at least 1")

@@ -110,8 +110,12 @@ def record_and_convert(work: Path, demos: int, size: tuple[int, int], seed: int 
     return data, info
 
 
-def pretrain_overrides(steps: int) -> dict:
-    """The benchmarks' changes to the tiny pretraining preset: `steps` per VAE and for the latent model."""
+def pretrain_overrides(steps: int | None) -> dict:
+    """The benchmarks' changes to the tiny pretraining preset: `steps` per VAE and for the latent model
+    (None: the preset's steps), and a short evaluation and calibration."""
+    shorter = {"options.eval_windows": 8, "options.calib_frames": 128}
+    if steps is None:
+        return shorter
     return {
         "train.steps": steps,
         "train.epochs": None,
@@ -119,8 +123,7 @@ def pretrain_overrides(steps: int) -> dict:
         "vae_train.steps": steps,
         "vae_train.ckpt_every": steps,
         "options.rgb_vae_steps": steps,
-        "options.eval_windows": 8,
-        "options.calib_frames": 128,
+        **shorter,
     }
 
 

@@ -1,7 +1,7 @@
 """Pretraining speed: latent-model training step per preset, the window loader, FLOP/s against a matmul.
 
     python benchmarks/pretrain.py [--presets tiny,rlbench] [--batch 8] [--repeats 3] [--warmup 1]
-                                  [--threads 2] [--workers 2] [--data CONVERTED]
+                                  [--threads N] [--workers 2] [--data CONVERTED]
                                   [--episodes 3 --length 24 --size 64] [--run RUN [--moving-threshold M] [--decode D] [--windows N] [--json F]]
                                   [--whole-run DATA [DATA ...] [--whole-run-work DIR] [--set KEY=VALUE ...]]
 
@@ -194,7 +194,13 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads of the step (0: leave as is)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (0: leave as is; default 2, and for --whole-run what `geomola pretrain` picks: "
+        "the preset's max_threads at most)",
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--matmul-n", type=int, default=1024)
     parser.add_argument("--data", type=Path, help="a converted dataset (default: a synthetic one)")
@@ -216,16 +222,19 @@ def main() -> None:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="with --whole-run: a config override"
     )
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    from geomola.runs.config import load_config, parse_override
+    from geomola.runs.threads import set_threads
+
+    overrides = dict(parse_override(o) for o in args.set)
+    if args.whole_run and args.threads is None:  # as `geomola pretrain --preset tiny` picks
+        set_threads(None, load_config("pretrain/tiny", None, overrides).options.max_threads)
+    elif args.threads != 0:
+        torch.set_num_threads(args.threads or 2)
     print(machine_line(), flush=True)
 
     import geomola
 
     if args.whole_run:
-        from geomola.runs.config import parse_override
-
-        overrides = dict(parse_override(o) for o in args.set)
         report_whole_runs(args.whole_run, args.whole_run_work, args.matmul_n, overrides)
         return
     if args.run is not None:

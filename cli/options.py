@@ -56,19 +56,20 @@ Threads = Annotated[
         "--threads",
         min=1,
         help="torch CPU threads (default: OMP_NUM_THREADS, else the CPUs this process may use less those "
-        "the load average shows busy; at least 1)",
+        "the load average shows busy, at most the preset's max_threads; at least 1)",
         show_default=False,
     ),
 ]
 
 
-def apply_threads(threads: int | None) -> int:
-    """Run torch on --threads THREADS (None: the default) in this process; print the setting (rank 0)."""
+def apply_threads(threads: int | None, most: int | None = None) -> int:
+    """Run torch on --threads THREADS (None: the default, at most `most`) in this process; print the
+    setting (rank 0)."""
     from geomola.cli.console import console
     from geomola.data.dist_env import is_main
     from geomola.runs.threads import set_threads
 
-    setting = set_threads(threads)
+    setting = set_threads(threads, most)
     if is_main():
         console.print(setting.describe(), style="dim")
     return setting.threads

@@ -99,7 +99,7 @@ def pretrain(
     if steps is not None:
         values["train.epochs"] = None
     cfg = command_config("pretrain", preset, config, values, out, resume)
-    apply_threads(threads)
+    apply_threads(threads, cfg.options.max_threads)
     with run_folder_lock(out):
         run_pretrain(cfg, data, out, stage=stage, resume=resume, log=console.print)
     cleanup()  # under torchrun: leave the process group together, not at interpreter teardown

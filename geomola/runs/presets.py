@@ -67,8 +67,9 @@ _LATENT_TRAIN = {  # stage latents loop overrides of the shared per-benchmark se
         train=dict(batch_size=8, steps=2000, epochs=None, log_every=100, ckpt_every=2000, val_every=0, keep_last=1),
     ),
 }
-_OPTIONS = {  # tiny: a short RGB VAE (it only seeds the pointmap VAE), 4-frame stride, cached latents
-    "tiny": dict(rgb_vae_steps=200, stride=4, cache_latents=True),
+_OPTIONS = {  # tiny: a short RGB VAE (it only seeds the pointmap VAE), 4-frame stride, cached latents, and
+    # one thread: its steps ran no faster on two (VAE) or slower (latent model; benchmarks/RESULTS.md)
+    "tiny": dict(rgb_vae_steps=200, stride=4, cache_latents=True, max_threads=1),
 }
 
 

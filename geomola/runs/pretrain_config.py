@@ -47,6 +47,12 @@ class PretrainOptions(Section):
         gt=0,
         description="true displacement (m) above which a future pixel counts as moving in the evaluation",
     )
+    max_threads: int | None = Field(
+        None,
+        ge=1,
+        description="the most torch threads `pretrain` picks by default (--threads and OMP_NUM_THREADS "
+        "override): models too small for a second thread to speed their steps up",
+    )
 
 
 class PretrainDataConfig(DataConfig):

@@ -39,12 +39,13 @@ def _positive_env(name: str) -> int | None:
     return value if value > 0 else None
 
 
-def default_threads() -> int:
+def default_threads(most: int | None = None) -> int:
     """The thread count a command uses without --threads.
 
     OMP_NUM_THREADS when the user set it; otherwise the CPUs this process may use, less the CPUs the
     1-minute load average shows busy (rounded), shared among the ranks torchrun started on this machine
-    (LOCAL_WORLD_SIZE); at least 1. A quiet 2-core machine gives 2, the same machine beside one busy job 1.
+    (LOCAL_WORLD_SIZE), at most `most` (a run's `max_threads`: models too small for a second thread to
+    speed up); at least 1. A quiet 2-core machine gives 2, the same machine beside one busy job 1.
     """
     chosen = _positive_env("OMP_NUM_THREADS")
     if chosen is not None:
@@ -55,7 +56,8 @@ def default_threads() -> int:
         idle = (os.cpu_count() or cpus) - load[0]
         cpus = min(cpus, int(idle + 0.5))
     ranks = _positive_env("LOCAL_WORLD_SIZE") or 1
-    return max(1, cpus // ranks)
+    share = cpus // ranks
+    return max(1, share if most is None else min(share, most))
 
 
 def wait_policy() -> str:
@@ -95,14 +97,14 @@ def current_setting() -> ThreadSetting:
     )
 
 
-def set_threads(threads: int | None = None) -> ThreadSetting:
-    """Run torch on THREADS CPU threads in this process (None: `default_threads()`); returns the setting.
+def set_threads(threads: int | None = None, most: int | None = None) -> ThreadSetting:
+    """Run torch on THREADS CPU threads in this process (None: `default_threads(most)`); returns the setting.
 
     Sets the intra-op threads, and the inter-op threads while torch still allows it (once, before any
     inter-op work). The wait policy is the environment's: `geomola.cli.options.prefer_passive_wait` sets
     it before torch starts.
     """
-    n = default_threads() if threads is None else int(threads)
+    n = default_threads(most) if threads is None else int(threads)
     if n < 1:
         raise ValueError(f"threads must be at least 1, got {n}")
     import torch

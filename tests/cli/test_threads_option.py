@@ -78,9 +78,21 @@ def test_threads_reach_torch_before_training(trainers, tmp_path, torch_threads):
 def test_without_threads_the_load_decides(trainers, tmp_path, torch_threads, machine):
     for load, expected in ((0.1, 2), (1.2, 1)):
         machine(cpus=2, load=load)
-        r = runner.invoke(app, ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / f"run{load}")])
+        out = tmp_path / f"run{load}"
+        r = runner.invoke(app, ["pretrain", "--data", str(tmp_path), "--out", str(out), "--preset", "rlbench"])
         assert r.exit_code == 0, r.output
         assert trainers["pretrain"] == expected
+
+
+def test_the_tiny_preset_takes_one_thread_unless_told_otherwise(trainers, tmp_path, torch_threads, machine):
+    machine(cpus=2, load=0.0)  # quiet: two idle CPUs, yet tiny's options.max_threads is 1
+    cases = (([], 1), (["--threads", "2"], 2), (["--set", "options.max_threads=2"], 2))
+    for i, (extra, expected) in enumerate(cases):
+        out = tmp_path / f"run{i}"
+        r = runner.invoke(app, ["pretrain", "--data", str(tmp_path), "--out", str(out), "--preset", "tiny", *extra])
+        assert r.exit_code == 0, r.output
+        assert trainers["pretrain"] == expected
+        assert f"torch {expected} thread" in r.output
 
 
 def wait_policy_seen(env: dict[str, str], tmp_path) -> tuple[str, subprocess.CompletedProcess]:

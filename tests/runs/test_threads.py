@@ -82,3 +82,21 @@ def test_set_threads_without_a_count_uses_the_default(torch_threads, machine):
 def test_set_threads_refuses_less_than_one(torch_threads, bad):
     with pytest.raises(ValueError, match="at least 1"):
         threads.set_threads(bad)
+
+
+def test_a_runs_max_threads_caps_the_default_but_not_the_users_choice(torch_threads, machine, monkeypatch):
+    machine(cpus=2, load=0.0)  # quiet: two idle CPUs
+    assert threads.default_threads(most=1) == 1
+    assert threads.default_threads(most=4) == 2  # a cap above what is idle changes nothing
+    assert threads.set_threads(None, most=1).threads == torch.get_num_threads() == 1
+    assert threads.set_threads(2, most=1).threads == 2  # --threads overrides the cap
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    assert threads.default_threads(most=1) == 2  # so does OMP_NUM_THREADS
+
+
+def test_the_tiny_pretraining_preset_runs_on_one_thread():
+    from geomola.runs.config import load_config
+
+    # its VAE steps ran no faster on two threads and its latent-model steps slower (benchmarks/RESULTS.md)
+    assert load_config("pretrain/tiny", None, {}).options.max_threads == 1
+    assert load_config("pretrain/rlbench", None, {}).options.max_threads is None

@@ -143,8 +143,8 @@ def test_model_fields_come_from_the_dataset(ds):
 
 
 @pytest.mark.slow
-# tiny's and the paper's pointmap VAE input, and range with the low-pass grid in the latent
-@pytest.mark.parametrize("pointmap_input, lowpass", [("range", False), ("xyz", False), ("range", True)])
+# tiny's and the paper's pointmap VAE input, each also with the low-pass grid in the latent
+@pytest.mark.parametrize("pointmap_input, lowpass", [("range", False), ("xyz", False), ("range", True), ("xyz", True)])
 def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input, lowpass):
     from typer.testing import CliRunner
 
@@ -186,7 +186,8 @@ def test_pretrain_end_to_end_with_cached_latents(ds, tmp_path, pointmap_input, l
 
     model = LatentModel.from_config(m, load_vaes(out, m)).eval()
     cache, starts = build_latent_cache(model, ds, out)
-    assert cache["pointmap"].shape[2] == m.vae.latent_channels + int(lowpass)  # the grid's one channel
+    grid_channels = {"range": 1, "xyz": 3}[pointmap_input] if lowpass else 0  # one per input channel kind
+    assert cache["pointmap"].shape[2] == m.vae.latent_channels + grid_channels
     cached = CachedLatentWindows(frame_windows(ds, [1], m, m.window, 1), cache, starts)
     item = cached[3]
     wb = model.window_batch({k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in item.items()})

@@ -292,7 +292,7 @@ def read_latent_stats(path: Path) -> dict[str, float]:
     if channels not in (0, 1, 3) or isinstance(channels, bool):
         raise InputError(path, f"lowpass_channels is {channels!r}; expected 0, 1 or 3")
     keys = ("shift", "scale") + (("lowpass_shift", "lowpass_scale") if channels else ())
-    out: dict[str, float] = {"lowpass_channels": channels}
+    out: dict[str, float] = {"lowpass_channels": int(channels)}
     for key in keys:
         value = s.get(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):

@@ -80,13 +80,27 @@ def ridge_path(x: np.ndarray, y: np.ndarray, lambdas: tuple[float, ...]) -> list
     Closed form through one SVD of the centred x; the intercept (the training mean of y) is not penalised.
     """
     y_mean = y.mean(0)
-    u, s, vt = np.linalg.svd(x - x.mean(0), full_matrices=False)
-    uty = u.T @ (y - y_mean)
+    xc = x - x.mean(0)
+    try:
+        u, s, vt = np.linalg.svd(xc, full_matrices=False)
+        uty = u.T @ (y - y_mean)
+    except np.linalg.LinAlgError:  # LAPACK's divide-and-conquer SVD fails to converge on some degenerate x
+        s, vt, uty = _svd_by_eigh(xc, y - y_mean)
     fits = []
     for lam in lambdas:
         w = vt.T @ ((s / (s**2 + lam))[:, None] * uty)
         fits.append((w, y_mean - x.mean(0) @ w))
     return fits
+
+
+def _svd_by_eigh(xc: np.ndarray, yc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Singular values s, right vectors vt and U^T yc of xc from the eigendecomposition of xc^T xc (it
+    converges where the SVD may not; less exact for tiny singular values, so directions of no variance
+    are dropped, as the ridge shrinks them to nothing anyway)."""
+    e, v = np.linalg.eigh(xc.T @ xc)
+    keep = e > max(float(e.max(initial=0.0)), 1e-300) * 1e-12  # eigh's error is about 1e-16 of the largest
+    s, vt = np.sqrt(e[keep]), v[:, keep].T
+    return s, vt, (vt @ (xc.T @ yc)) / s[:, None]
 
 
 def _fit_predict(

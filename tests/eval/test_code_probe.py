@@ -49,6 +49,24 @@ def test_ridge_closed_form_known_answer():
     assert w2.item() == pytest.approx(0.5) and b2.item() == pytest.approx(1.0)
 
 
+def test_ridge_falls_back_when_lapacks_svd_does_not_converge(monkeypatch):
+    # one-hot codes with a repeated column and a constant one: rank-deficient, as the probe's features are
+    rng = np.random.default_rng(0)
+    x = np.eye(6)[rng.integers(0, 6, 200)]
+    x = np.concatenate([x, x[:, :1], np.ones((200, 1))], axis=1)
+    y = x @ rng.normal(size=(8, 2)) + 0.1 * rng.normal(size=(200, 2))
+    lambdas = cp.LAMBDAS
+    expected = cp.ridge_path(x, y, lambdas)
+
+    def no_convergence(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(np.linalg, "svd", no_convergence)
+    for (w, b), (w_ref, b_ref) in zip(cp.ridge_path(x, y, lambdas), expected):
+        np.testing.assert_allclose(x @ w + b, x @ w_ref + b_ref, atol=1e-8)  # the same fitted values
+        np.testing.assert_allclose(w, w_ref, atol=1e-6)
+
+
 def test_standardizer_drops_constant_columns_and_fills_nan_with_the_mean():
     x = np.array([[1.0, 5.0, np.nan], [3.0, 5.0, 2.0], [5.0, 5.0, 4.0]])
     std = cp.Standardizer.fit(x)

@@ -1,7 +1,7 @@
 """Conversion speed against the bare decode of the same raw files, where each frame's time goes,
 and peak memory vs. episode count.
 
-    python benchmarks/convert.py [--sources rlbench,calvin,aloha] [--repeats 3] [--rss] [--json FILE]
+    python benchmarks/convert.py [--sources rlbench,calvin,aloha] [--stores pointmap,depth] [--repeats 3] [--rss] [--json FILE]
     python benchmarks/convert.py --codecs            # compressors side by side on the stored images
     python benchmarks/convert.py --frames-per-task 4,8,16,32
 
@@ -11,6 +11,9 @@ jobs, and the ratios the issue sets goals for (1 job >= 70 % of the bare decode;
 one job). Then one more run of each, timed per stage (geomola.data.stage_times), prints
 milliseconds per frame per stage beside the floor's own read and decode: with 2 jobs the
 parent's stages and the workers' (summed over both) apart, `wait` being the parent idle on them.
+Each figure is measured per `--stores` choice (pointmaps, or depth with the cameras), with the
+milliseconds a reader then spends per pointmap (derived from depth where depth is stored) and per
+RGB frame, one frame per call in random order.
 With --rss, peak RSS of a conversion subprocess for fixtures of 10 and of 100 episodes. --codecs
 prints, per blosc compressor, level, shuffle and thread count, the stored fraction and the compress and
 decompress time per frame of each source's RGB and float16 pointmaps; --frames-per-task the 1-job
@@ -91,8 +94,9 @@ def timed(fn) -> tuple[StageTimes, float]:
     return times, wall
 
 
-def bench_source(name: str, repeats: int) -> dict | None:
-    """Bare decode vs convert with 1 and 2 jobs for one source, then the per-stage times of each."""
+def bench_source(name: str, repeats: int, store: str = "pointmap") -> dict | None:
+    """Bare decode vs convert with 1 and 2 jobs for one source (points stored as `store`), then the
+    per-stage times of each, and the read time of its pointmaps."""
     from geomola.pipelines.driver import ConvertOptions, convert
 
     made = make_source(name)
@@ -101,14 +105,14 @@ def bench_source(name: str, repeats: int) -> dict | None:
         return None
     source, raw, bare = made
     n_frames = bare()
-    result = {"source": name, "frames": n_frames, "bare_fps": n_frames / best_time(bare, repeats)}
+    result = {"source": name, "store": store, "frames": n_frames, "bare_fps": n_frames / best_time(bare, repeats)}
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-{name}-"))
     runs = {}
     for jobs in (1, 2):
         outs = iter(tmp / f"out{jobs}-{i}" for i in range(1_000_000))  # a fresh folder per run: no removal timed
 
         def run(times: StageTimes | None = None, jobs=jobs, outs=outs):
-            convert(source, raw, next(outs), ConvertOptions(jobs=jobs, show_progress=False, times=times))
+            convert(source, raw, next(outs), ConvertOptions(jobs=jobs, show_progress=False, times=times, store=store))
 
         result[f"convert_{jobs}job_fps"] = n_frames / best_time(run, repeats)
         runs[jobs] = run
@@ -122,12 +126,34 @@ def bench_source(name: str, repeats: int) -> dict | None:
         run(times)
         breakdown[f"{jobs} job"] = (times, time.perf_counter() - start)
     result["bytes_per_frame"] = _stored_bytes(tmp / "out1-0") / n_frames
+    result["read_ms"] = bench_read(tmp / "out1-0", repeats)
     shutil.rmtree(tmp, ignore_errors=True)
     result["ms_per_frame"] = {
         label: {**{k: 1e3 * v / n_frames for k, v in t.seconds.items()}, "wall": 1e3 * wall / n_frames}
         for label, (t, wall) in breakdown.items()
     }
     return result
+
+
+def bench_read(data: Path, repeats: int, frames: int = 200) -> dict[str, float]:
+    """Milliseconds per frame of what a data loader reads: one pointmap per call (`Episode.pointmap`, up to
+    `frames` frames in a seeded random order) and one RGB frame per call, in a fresh `open_dataset` each repeat."""
+    import geomola
+
+    ds = geomola.open_dataset(data)
+    rng = np.random.default_rng(0)
+    picks = [(e, t) for e in range(len(ds)) for t in range(ds.episodes[e].length)]
+    picks = [picks[i] for i in rng.permutation(len(picks))[:frames]]
+    cameras = [c.name for c in ds.manifest.cameras if c.has_depth]
+
+    def read(kind: str):
+        fresh = geomola.open_dataset(data)
+        for e, t in picks:
+            ep = fresh.episode(e)
+            for cam in cameras:
+                ep.pointmap(cam, t) if kind == "pointmap" else ep.rgb(cam, t)
+
+    return {kind: 1e3 * best_time(lambda k=kind: read(k), repeats) / len(picks) for kind in ("pointmap", "rgb")}
 
 
 def bench_frames_per_task(name: str, repeats: int, sizes: list[int]) -> dict[int, float]:
@@ -283,6 +309,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     ap.add_argument("--codecs", action="store_true", help="only compare compressors on each source's stored images")
     ap.add_argument("--frames-per-task", help="only compare these frames per decode call, e.g. 4,8,16,32 (1 job)")
+    ap.add_argument("--stores", default="pointmap", help="how points are stored, each measured: pointmap,depth")
     args = ap.parse_args()
     print(load_line())
     results = []
@@ -297,17 +324,19 @@ def main() -> None:
             fps = bench_frames_per_task(name, args.repeats, sizes)
             print(f"{name:8s} 1 job, frames per task: " + ", ".join(f"{k}: {v:.1f} fr/s" for k, v in fps.items()))
             results.append({"source": name, "frames_per_task_fps": fps})
-    for name in [] if args.codecs or args.frames_per_task else args.sources.split(","):
-        r = bench_source(name, args.repeats)
+    plain = [] if args.codecs or args.frames_per_task else args.sources.split(",")
+    for name, store in [(n, st) for n in plain for st in args.stores.split(",")]:
+        r = bench_source(name, args.repeats, store)
         if r is None:
             continue
         print(
-            f"{name:8s} {r['frames']:5d} frames | bare decode {r['bare_fps']:8.1f} fr/s | convert 1 job {r['convert_1job_fps']:7.1f} fr/s "
+            f"{name:8s} --store {store:8s} {r['frames']:5d} frames | bare decode {r['bare_fps']:8.1f} fr/s | convert 1 job {r['convert_1job_fps']:7.1f} fr/s "
             f"({r['ratio_1job_vs_bare']:.0%} of bare; goal >= 70%) | 2 jobs {r['convert_2job_fps']:7.1f} fr/s ({r['speedup_2jobs']:.2f}x; goal >= 1.6x)"
-            f" | {r['bytes_per_frame'] / 1e3:.1f} kB stored per frame"
+            f" | {r['bytes_per_frame'] / 1e3:.1f} kB stored per frame | read {r['read_ms']['pointmap']:.3f} ms per pointmap,"
+            f" {r['read_ms']['rgb']:.3f} ms per RGB frame"
         )
         print_breakdown(r["ms_per_frame"])
-        if args.rss:
+        if args.rss and store == "pointmap":
             rss = bench_rss(name)
             r["peak_rss_mb"] = rss
             print(

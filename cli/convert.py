@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
 
@@ -18,10 +19,24 @@ ON_ERROR = typer.Option(
 OVERWRITE = typer.Option(False, "--overwrite", help="replace an existing dataset at OUT")
 PER_SHARD = typer.Option(16, "--episodes-per-shard", help="episodes per shard folder")
 QUIET = typer.Option(False, "--quiet", "-q", help="no progress bar or summary")
+STORE = typer.Option(
+    "pointmap",
+    "--store",
+    help="pointmap: world xyz per pixel (float16); depth: depth with the cameras, 3x fewer bytes, pointmaps derived on read",
+)
+Store = Literal["pointmap", "depth"]
 
 
 def run_conversion(
-    source, raw: Path, out: Path, jobs: int, on_error: OnError, overwrite: bool, episodes_per_shard: int, quiet: bool
+    source,
+    raw: Path,
+    out: Path,
+    jobs: int,
+    on_error: OnError,
+    overwrite: bool,
+    episodes_per_shard: int,
+    quiet: bool,
+    store: Store = "pointmap",
 ) -> None:
     """Run the shared driver and print a one-paragraph summary."""
     from geomola.pipelines.driver import ConvertOptions, convert
@@ -32,6 +47,7 @@ def run_conversion(
         overwrite=overwrite,
         episodes_per_shard=episodes_per_shard,
         show_progress=not quiet,
+        store=store,
     )
     manifest = convert(source, raw, out, opts)
     if not quiet:
@@ -56,12 +72,13 @@ def convert_rlbench(
     overwrite: bool = OVERWRITE,
     episodes_per_shard: int = PER_SHARD,
     quiet: bool = QUIET,
+    store: Store = STORE,
 ) -> None:
     """RLBench demos -> OUT. Example: geomola convert rlbench data/open_drawer out/open_drawer --jobs 2"""
     from geomola.pipelines.rlbench import RLBenchSource
 
     source = RLBenchSource(cameras=parse_list(cameras), image_size=parse_size(image_size))
-    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet)
+    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet, store)
 
 
 def _register_other_sources() -> None:

@@ -7,7 +7,7 @@ from typing import Literal
 
 import typer
 
-from geomola.cli.convert import JOBS, ON_ERROR, OVERWRITE, PER_SHARD, QUIET, run_conversion
+from geomola.cli.convert import JOBS, ON_ERROR, OVERWRITE, PER_SHARD, QUIET, STORE, Store, run_conversion
 from geomola.cli.options import OnError, parse_list, parse_size
 
 
@@ -46,6 +46,7 @@ def convert_aloha(
     overwrite: bool = OVERWRITE,
     episodes_per_shard: int = PER_SHARD,
     quiet: bool = QUIET,
+    store: Store = STORE,
 ) -> None:
     """ALOHA -> OUT. Example: geomola convert aloha data/sim_transfer_cube out/transfer --calibration cams.json --instruction "transfer the cube" """
     from geomola.pipelines.aloha import AlohaSource
@@ -61,7 +62,7 @@ def convert_aloha(
         image_size=parse_size(image_size),
         ee_pose=ee_pose,
     )
-    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet)
+    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet, store)
 
 
 def register(app: typer.Typer) -> None:

@@ -7,7 +7,7 @@ from typing import Literal
 
 import typer
 
-from geomola.cli.convert import JOBS, ON_ERROR, OVERWRITE, PER_SHARD, QUIET, run_conversion
+from geomola.cli.convert import JOBS, ON_ERROR, OVERWRITE, PER_SHARD, QUIET, STORE, Store, run_conversion
 from geomola.cli.options import OnError, parse_list, parse_size
 
 
@@ -38,6 +38,7 @@ def convert_calvin(
     overwrite: bool = OVERWRITE,
     episodes_per_shard: int = PER_SHARD,
     quiet: bool = QUIET,
+    store: Store = STORE,
 ) -> None:
     """CALVIN -> OUT. Example: geomola convert calvin task_D_D/training out/calvin_d --tasks open_drawer --jobs 2"""
     from geomola.pipelines.calvin import CalvinSource
@@ -49,7 +50,7 @@ def convert_calvin(
         keyposes=keyposes,
         image_size=parse_size(image_size),
     )
-    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet)
+    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet, store)
 
 
 def register(app: typer.Typer) -> None:

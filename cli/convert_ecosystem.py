@@ -13,6 +13,8 @@ from geomola.cli.convert import (
     OVERWRITE,
     PER_SHARD,
     QUIET,
+    STORE,
+    Store,
     run_conversion,
 )
 from geomola.cli.options import OnError, parse_list
@@ -45,6 +47,7 @@ def convert_lerobot(
     overwrite: bool = OVERWRITE,
     episodes_per_shard: int = PER_SHARD,
     quiet: bool = QUIET,
+    store: Store = STORE,
 ) -> None:
     """LeRobot -> OUT. Example: geomola convert lerobot lerobot/pusht out/pusht --rgb-only"""
     from geomola.pipelines.lerobot import LeRobotSource
@@ -56,7 +59,7 @@ def convert_lerobot(
         depth_scale=depth_scale,
         ee_key=ee_key,
     )
-    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet)
+    run_conversion(source, raw, out, jobs, on_error, overwrite, episodes_per_shard, quiet, store)
     if source.lacks and not quiet:
         console.print("[yellow]the dataset lacks[/] " + "; ".join(source.lacks))
 

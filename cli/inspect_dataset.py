@@ -23,9 +23,7 @@ def info(
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
-    cams = ", ".join(
-        f"{c['name']} {c['height']}x{c['width']}{'' if c['depth'] else ' (rgb only)'}" for c in summary["cameras"]
-    )
+    cams = ", ".join(f"{c['name']} {c['height']}x{c['width']}{_stored(c)}" for c in summary["cameras"])
     console.print(
         f"[bold]{summary['path']}[/]  source {summary['source']}, {summary['episodes']} episodes, {summary['frames']} frames "
         f"at {summary['fps']:g} fps, {summary['n_arms']} arm(s), cameras {cams}, keyposes {summary['keypose_method']['name']}, "
@@ -82,3 +80,10 @@ def register(app: typer.Typer) -> None:
     app.command("info")(info)
     app.command("validate")(validate)
     app.command("preview")(preview)
+
+
+def _stored(camera: dict) -> str:
+    """How a camera's points are kept, for the one-line summary: '' (pointmaps), ' (depth)' or ' (rgb only)'."""
+    if not camera["depth"]:
+        return " (rgb only)"
+    return " (depth)" if camera.get("geometry") == "depth" else ""

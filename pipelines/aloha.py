@@ -27,9 +27,8 @@ import numpy as np
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.stage_times import stage
 from geomola.errors import ConfigError, InputError
-from geomola.geometry import RayCache, matrix_to_quat_xyzw, quat_normalize, quat_xyzw_to_matrix
+from geomola.geometry import matrix_to_quat_xyzw, quat_normalize, quat_xyzw_to_matrix
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import gripper_stop_keyposes
 from geomola.schemas.calibration import AlohaCalibration, load_calibration, missing_calibration_message
 from geomola.schemas.models import CameraSpec, KeyposeMethod
@@ -42,7 +41,6 @@ ARM_JOINTS = (slice(0, 6), slice(7, 13))
 KEYPOSE_PARAMS = {"stop_delta": 0.1, "threshold": 0.5, "min_gap": 5}
 EE_SOURCES = ("auto", "file", "fk")
 _NUM = re.compile(r"(\d+)")
-_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 def depth_paths(cam: str) -> tuple[str, str]:
@@ -436,16 +434,15 @@ class AlohaSource:
                     raise InputError(
                         path, f"{cam.rgb}[{t}] is {rgb.shape[:2]}, the episode's frames are {context.shapes[name]}"
                     )
-                pm = None
+                metres = None
                 if cam.depth is not None:
                     with stage("decode"):
-                        metres = _depth_metres(data[cam.depth][i], cam, path, t)
+                        metres = _depth_metres(data[cam.depth][i], cam, path, t)  # 0 (no surface) and NaN: no point
                     if metres.shape != rgb.shape[:2]:
                         raise InputError(path, f"{cam.depth}[{t}] is {metres.shape}, the RGB frame {rgb.shape[:2]}")
-                    with stage("backproject"):
-                        pm = _RAYS.backproject(metres, cam.K, cam.c2w)  # 0 (no surface) and NaN become NaN
-                frame = CameraFrame(rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, pointmap=pm)
-                cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
+                cams[name] = CameraFrame(
+                    rgb=rgb, intrinsics=cam.K, extrinsics=cam.c2w, depth=metres, size=context.image_size
+                )
             out.append(frame_at(context, t, cams))
         return out
 

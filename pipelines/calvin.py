@@ -28,7 +28,6 @@ from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.stage_times import stage
 from geomola.errors import ConfigError, InputError
 from geomola.geometry import (
-    RayCache,
     euler_xyz_to_matrix,
     euler_xyz_to_quat_xyzw,
     intrinsics_from_fov,
@@ -37,7 +36,6 @@ from geomola.geometry import (
     rpy_matrix,
 )
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.images import resize_camera_frame
 from geomola.pipelines.keyposes import dda_calvin_keyposes, gripper_stop_keyposes
 from geomola.pipelines.safe_pickle import RestrictedUnpickler, StandIn
 from geomola.schemas.models import CameraSpec, KeyposeMethod
@@ -52,7 +50,6 @@ KEYPOSE_METHODS = {
     "gripper-stop": ("gripper_stop", {"stop_delta": 0.1, "threshold": 0.5, "min_gap": 5}),
 }
 _FRAME = re.compile(r"episode_(\d+)\.npz$")
-_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 @dataclass(frozen=True)
@@ -552,10 +549,8 @@ class CalvinSource:
                     )
                 K, c2w = context.intrinsics[name], context.extrinsics[name][t]
                 # Depth at (or beyond) the far plane means the ray hit nothing.
-                with stage("backproject"):
-                    pm = _RAYS.backproject(depth, K, c2w, valid=depth < cam.far * (1 - 1e-6))
-                frame = CameraFrame(rgb=rgb, intrinsics=K, extrinsics=c2w, pointmap=pm)
-                cams[name] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
+                metres = np.where(depth < cam.far * (1 - 1e-6), depth, np.nan).astype(np.float32)
+                cams[name] = CameraFrame(rgb=rgb, intrinsics=K, extrinsics=c2w, depth=metres, size=context.image_size)
             out.append(frame_at(context, t, cams))
         return out
 

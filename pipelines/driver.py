@@ -9,6 +9,7 @@ new dataset in only when complete. A lock beside OUT keeps a second conversion o
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -22,6 +23,7 @@ from pathlib import Path
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 import geomola
+from geomola.data.camera_storage import GEOMETRIES
 from geomola.data.dataset import LOW_DIM_ARRAYS, MANIFEST_NAME
 from geomola.data.locks import folder_lock
 from geomola.data.memory import heap_fragmentation_limited
@@ -50,10 +52,13 @@ class ConvertOptions:
     seed: int = 0
     times: StageTimes | None = None  # where each stage's wall time goes (benchmarks/convert.py); None: untimed
     frames_per_task: int = FRAMES_PER_TASK  # frames decoded per call (and per task sent to a worker)
+    store: str = "pointmap"  # each depth camera's points: "pointmap" (world xyz) or "depth" (pointmaps derived on read)
 
     def __post_init__(self) -> None:
         if self.on_error not in ("fail", "skip"):
             raise GeomolaError(f"--on-error must be 'fail' or 'skip', not {self.on_error!r}")
+        if self.store not in GEOMETRIES:
+            raise GeomolaError(f"--store must be one of {', '.join(GEOMETRIES)}, not {self.store!r}")
         if self.jobs < 1 or self.episodes_per_shard < 1 or self.frames_per_task < 1:
             raise GeomolaError("--jobs, --episodes-per-shard and frames per task must be at least 1")
 
@@ -172,6 +177,7 @@ def _plan(source: Source, items: list[EpisodeInput], opts: ConvertOptions) -> di
         "source": source.name,
         "options": source.options(),
         "seed": opts.seed,
+        "store": opts.store,
         "shards": groups,
         "version": geomola.__version__,
         "inputs": input_fingerprints(source, items),
@@ -409,6 +415,7 @@ def _finish(run: _Run, plan: dict) -> Manifest:
             "options": run.source.options(),
             "episodes_per_shard": run.opts.episodes_per_shard,
             "seed": run.opts.seed,
+            "store": run.opts.store,
         },
         extras={k: list(v) for k, v in layout.extras.items()},
         statistics=statistics,
@@ -448,6 +455,12 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
         return manifest
 
 
+def stored_as(layout: DatasetLayout, geometry: str) -> DatasetLayout:
+    """The layout with every depth camera's points stored as `geometry` ("pointmap" or "depth")."""
+    cameras = [c.model_copy(update={"geometry": geometry}) if c.has_depth else c for c in layout.cameras]
+    return dataclasses.replace(layout, cameras=cameras)
+
+
 def _convert_into(
     source: Source, raw: Path, work: Path, items: list[EpisodeInput], plan: dict, resuming: bool, opts: ConvertOptions
 ) -> Manifest:
@@ -459,7 +472,7 @@ def _convert_into(
             first = _kept(run, item, _try_open(source, item))
             if first is not None:
                 try:
-                    run.layout = source.layout(first)
+                    run.layout = stored_as(source.layout(first), opts.store)
                 except InputError:
                     raise
                 except Exception as exc:  # noqa: BLE001 - e.g. a first image that cv2 cannot read

@@ -1,4 +1,4 @@
-"""Image decoding and resizing shared by the converters."""
+"""Image decoding shared by the converters (resizing is the store's: geomola.data.camera_storage)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geomola.data.frames import CameraFrame
 from geomola.data.stage_times import stage
 from geomola.errors import InputError
-from geomola.geometry import scale_intrinsics
 
 cv2.setNumThreads(1)  # converters parallelise over processes; nested threads only contend
 
@@ -46,15 +44,3 @@ def decode_image_bytes(data: np.ndarray, path: str | Path) -> np.ndarray:
     if bgr is None:
         raise InputError(path, "cannot be decoded (truncated or not an image)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def resize_camera_frame(frame: CameraFrame, size: tuple[int, int]) -> CameraFrame:
-    """Resize to (height, width): RGB with area interpolation, pointmap nearest, intrinsics scaled."""
-    h, w = size
-    H, W = frame.rgb.shape[:2]
-    if (H, W) == (h, w):
-        return frame
-    rgb = cv2.resize(frame.rgb, (w, h), interpolation=cv2.INTER_AREA if h < H else cv2.INTER_LINEAR)
-    pm = None if frame.pointmap is None else cv2.resize(frame.pointmap, (w, h), interpolation=cv2.INTER_NEAREST)
-    K = scale_intrinsics(np.asarray(frame.intrinsics, np.float64), w / W, h / H)
-    return CameraFrame(rgb=rgb, intrinsics=K, extrinsics=frame.extrinsics, pointmap=pm)

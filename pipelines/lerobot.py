@@ -27,7 +27,7 @@ from geomola.data.arrow_columns import arrow, read_columns
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.video import VideoBlocks
 from geomola.errors import ConfigError, InputError
-from geomola.geometry import RayCache, quat_normalize
+from geomola.geometry import quat_normalize
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.keyposes import gripper_change_keyposes
 from geomola.schemas.calibration import AlohaCalibration, load_calibration
@@ -35,7 +35,6 @@ from geomola.schemas.models import CameraSpec, KeyposeMethod
 
 DEPTH_KEYS = ("observation.depth.{cam}", "observation.images.{cam}_depth")
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 @dataclass
@@ -463,14 +462,15 @@ class LeRobotSource:
                     )
                 else:
                     K, c2w = c.K, c.c2w
-                pm = None
+                pm = metres = None
                 if c.pointmap_key:
                     pm = np.asarray(cols[c.pointmap_key][i], np.float32)
                 elif c.depth_key:
                     d = video[c.depth_key][i][..., 0] if c.depth_kind == "video" else np.asarray(cols[c.depth_key][i])
-                    metres = np.asarray(d, np.float64).reshape(c.size) * c.depth_scale
-                    pm = _RAYS.backproject(metres, K, c2w)
-                cams[name] = CameraFrame(rgb=np.asarray(rgb, np.uint8), intrinsics=K, extrinsics=c2w, pointmap=pm)
+                    metres = (np.asarray(d, np.float64).reshape(c.size) * c.depth_scale).astype(np.float32)
+                cams[name] = CameraFrame(
+                    rgb=np.asarray(rgb, np.uint8), intrinsics=K, extrinsics=c2w, pointmap=pm, depth=metres
+                )
             out.append(frame_at(context, t, cams))
         return out
 

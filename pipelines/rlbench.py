@@ -19,9 +19,9 @@ import numpy as np
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.stage_times import stage
 from geomola.errors import InputError
-from geomola.geometry import RayCache, decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
+from geomola.geometry import decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
-from geomola.pipelines.images import png_size, read_image, resize_camera_frame
+from geomola.pipelines.images import png_size, read_image
 from geomola.pipelines.keyposes import peract_keyposes
 from geomola.pipelines.safe_pickle import load_restricted
 from geomola.schemas.models import CameraSpec, KeyposeMethod
@@ -30,7 +30,6 @@ CAMERAS = ("front", "left_shoulder", "right_shoulder", "overhead", "wrist")
 RLBENCH_FPS = 20.0  # RLBench records at the simulator's 20 Hz control rate (dt = 0.05 s)
 _NUM = re.compile(r"(\d+)$")
 KEYPOSE_PARAMS = {"stop_delta": 0.1, "stop_buffer": 4}
-_RAYS = RayCache()  # ray tables kept across the decode tasks of this process
 
 
 def _number(name: str) -> int:
@@ -276,15 +275,15 @@ class RLBenchSource:
                     if d01.shape != rgb.shape[:2]:
                         raise _size_mismatch(ep, cam, t, rgb.shape[:2], d01.shape)
                     metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
-                # A pixel at the far plane saw nothing: it has no valid point.
-                with stage("backproject"):
-                    pm = _RAYS.backproject(
-                        metres, context.intrinsics[cam][t], context.extrinsics[cam][t], valid=d01 < 1.0
-                    )
-                frame = CameraFrame(
-                    rgb=rgb, intrinsics=context.intrinsics[cam][t], extrinsics=context.extrinsics[cam][t], pointmap=pm
+                    # A pixel at the far plane saw nothing: it has no valid point.
+                    metres = np.where(d01 < 1.0, metres, np.float32(np.nan)).astype(np.float32)
+                cams[cam] = CameraFrame(
+                    rgb=rgb,
+                    intrinsics=context.intrinsics[cam][t],
+                    extrinsics=context.extrinsics[cam][t],
+                    depth=metres,
+                    size=context.image_size,
                 )
-                cams[cam] = resize_camera_frame(frame, context.image_size) if context.image_size else frame
             out.append(frame_at(context, t, cams))
         return out
 

@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.1"  # 1.1: a crc32c per chunk of every array (geomola.data.checksums)
+SCHEMA_VERSION = "1.2"  # 1.1: a crc32c per chunk of every array (geomola.data.checksums); 1.2: CameraSpec.geometry
 
 
 class _Strict(BaseModel):
@@ -37,6 +37,11 @@ class CameraSpec(_Strict):
     height: int = Field(gt=0)
     width: int = Field(gt=0)
     has_depth: bool = True
+    geometry: Literal["pointmap", "depth"] = Field(
+        "pointmap",
+        description="how its 3D points are stored: pointmap (float16 world xyz per pixel) or depth (float16 camera-z "
+        "metres per pixel, with the per-frame cameras: the pointmap is derived on read)",
+    )
 
 
 class ArrayStats(_Strict):

@@ -16,11 +16,13 @@ from pydantic import ValidationError
 
 from geomola.data.store import ShardReader, half_to_float
 from geomola.errors import InputError
-from geomola.schemas.models import EpisodeRecord, Manifest, Statistics
+from geomola.geometry.backproject import DepthPointmaps
+from geomola.schemas.models import CameraSpec, EpisodeRecord, Manifest, Statistics
 
 MANIFEST_NAME = "manifest.json"
 LOW_DIM_ARRAYS = ("ee_pose", "gripper", "gripper_raw", "joints")
-CAMERA_ARRAYS = ("rgb", "pointmap", "intrinsics", "extrinsics")
+CAMERA_ARRAYS = ("rgb", "pointmap", "depth", "intrinsics", "extrinsics")
+GEOMETRY_FROM = ("depth", "intrinsics", "extrinsics")  # what a pointmap is derived from where depth is stored
 
 FrameSelection = int | slice | Sequence[int] | np.ndarray | None
 
@@ -88,6 +90,15 @@ class Dataset:
         """Names of the stored cameras, in manifest order."""
         return [c.name for c in self.manifest.cameras]
 
+    def camera(self, name: str) -> CameraSpec:
+        """The manifest's spec of camera `name`."""
+        return next(c for c in self.manifest.cameras if c.name == name)
+
+    @cached_property
+    def pointmaps_of_depth(self) -> DepthPointmaps:
+        """Derives pointmaps from stored depth (ray tables cached per camera)."""
+        return DepthPointmaps()
+
     def episode(self, index: int) -> Episode:
         """Episode `index` (global), reading its arrays lazily."""
         if not 0 <= index < len(self.episodes):
@@ -152,8 +163,9 @@ class Episode:
         return start + idx
 
     def get(self, name: str, frames: FrameSelection = None) -> np.ndarray:
-        """Array `name` at `frames`: 'CAM/rgb|pointmap|intrinsics|extrinsics', 'ee_pose', 'gripper',
-        'gripper_raw', 'joints', 'ee_state', or 'extras/NAME'."""
+        """Array `name` at `frames`: 'CAM/rgb|pointmap|intrinsics|extrinsics', 'CAM/depth' (where a dataset stores
+        depth; its pointmaps are then derived from it), 'ee_pose', 'gripper', 'gripper_raw', 'joints', 'ee_state',
+        or 'extras/NAME'."""
         rows = self._rows(frames)
         if name == "ee_state":
             pose = self.get("ee_pose", frames)
@@ -162,11 +174,24 @@ class Episode:
             cam, field = name.split("/", 1)
             if cam not in self.dataset.camera_names or field not in CAMERA_ARRAYS:
                 raise KeyError(f"unknown array {name!r}; cameras {self.dataset.camera_names}, fields {CAMERA_ARRAYS}")
+            spec = self.dataset.camera(cam)
+            if field == "pointmap" and spec.geometry == "depth":
+                return self._derived_pointmap(cam, rows)
+            if field in ("pointmap", "depth") and (not spec.has_depth or field != spec.geometry):
+                stores = spec.geometry if spec.has_depth else "RGB only"
+                raise KeyError(f"camera {cam!r} stores {stores}; it has no {field!r} array")
             out = self._read_sorted(f"cameras/{cam}/{field}", rows)
-            return half_to_float(out) if field == "pointmap" else out
+            return half_to_float(out) if field in ("pointmap", "depth") else out
         if name not in LOW_DIM_ARRAYS and not name.startswith("extras/"):
             raise KeyError(f"unknown array {name!r}")
         return self._read_sorted(name, rows)
+
+    def _derived_pointmap(self, cam: str, rows) -> np.ndarray:
+        """float32 world pointmaps of camera `cam` at shard `rows`, derived from its stored depth and cameras."""
+        depth, K, c2w = (self._read_sorted(f"cameras/{cam}/{f}", rows) for f in GEOMETRY_FROM)
+        if depth.ndim == 2:  # one frame
+            return self.dataset.pointmaps_of_depth(depth[None], K[None], c2w[None])[0]
+        return self.dataset.pointmaps_of_depth(depth, K, c2w)
 
     def _read_sorted(self, name: str, rows) -> np.ndarray:
         """Read rows in any order, going to the store in ascending order."""

@@ -21,10 +21,12 @@ import torch
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
+from geomola.data.camera_storage import geometry_array, geometry_shape, stored_camera
 from geomola.data.checksums import CRC_BYTES, ChecksumMismatch, has_chunk_checksums, seal, unseal
 from geomola.data.frames import EpisodeMeta, Frame
 from geomola.data.stage_times import stage
 from geomola.errors import InputError
+from geomola.geometry.backproject import pixel_points
 from geomola.schemas.models import CameraSpec, EpisodeRecord, ShardMeta
 
 BLOCK_FRAMES = 32
@@ -57,13 +59,13 @@ def frame_layout(
         shapes[f"cameras/{cam.name}/intrinsics"] = ((3, 3), "float32")
         shapes[f"cameras/{cam.name}/extrinsics"] = ((4, 4), "float32")
         if cam.has_depth:
-            shapes[f"cameras/{cam.name}/pointmap"] = ((h, w, 3), "float16")
+            shapes[geometry_array(cam)] = (geometry_shape(cam), "float16")
     return shapes
 
 
 def is_image_array(name: str) -> bool:
-    """Images and pointmaps get one inner chunk per frame; everything else is low-dim."""
-    return name.endswith("/rgb") or name.endswith("/pointmap")
+    """Images, pointmaps and depth get one inner chunk per frame; everything else is low-dim."""
+    return name.endswith(("/rgb", "/pointmap", "/depth"))
 
 
 @dataclass
@@ -89,8 +91,8 @@ class FrameEncoder:
             cname=IMAGE_BLOSC["cname"], clevel=IMAGE_BLOSC["clevel"], shuffle=numcodecs.Blosc.SHUFFLE
         )
 
-    def _flatten(self, frame: Frame, source: str) -> dict[str, np.ndarray]:
-        """A Frame as the store's array names."""
+    def _flatten(self, frame: Frame, source: str, index: int) -> dict[str, np.ndarray]:
+        """A Frame as the store's array names, each camera resized and its points in the stored geometry."""
         out = {
             "ee_pose": frame.ee_pose,
             "gripper": frame.gripper,
@@ -102,45 +104,55 @@ class FrameEncoder:
             cf = frame.cameras.get(cam.name)
             if cf is None:
                 raise InputError(source, f"camera {cam.name!r} missing from frame")
-            out[f"cameras/{cam.name}/rgb"] = cf.rgb
-            out[f"cameras/{cam.name}/intrinsics"] = cf.intrinsics
-            out[f"cameras/{cam.name}/extrinsics"] = cf.extrinsics
-            if cam.has_depth:
-                out[f"cameras/{cam.name}/pointmap"] = cf.pointmap
+            out.update({f"cameras/{cam.name}/{k}": v for k, v in stored_camera(cf, cam, source, index).items()})
         return out
 
     def encode(self, frame: Frame, source: str, index: int) -> EncodedFrame:
         """Check shapes (InputError naming `source` and the frame), compress images, sample points."""
-        values = self._flatten(frame, source)
+        values = self._flatten(frame, source, index)
         if set(values) != set(self.shapes):
             missing, unknown = sorted(set(self.shapes) - set(values)), sorted(set(values) - set(self.shapes))
             raise InputError(
                 source, f"frame {index}: arrays differ from the dataset layout: missing {missing}, unknown {unknown}"
             )
-        images, low_dim, samples = {}, {}, []
+        images, low_dim, typed = {}, {}, {}
         for name, value in values.items():
             shape, dtype = self.shapes[name]
             value = np.asarray(value)
             if value.shape != shape:
                 raise InputError(source, f"frame {index}: {name} has shape {value.shape}, expected {shape}")
-            value = _as_dtype(value, dtype)
+            typed[name] = value = _as_dtype(value, dtype)
             if is_image_array(name):
                 with stage("compress"):
                     images[name] = seal(self._blosc.encode(value))  # zarr's crc32c codec layout
-                if name.endswith("/pointmap"):
-                    with stage("statistics"):
-                        samples.append(self._sample(value, source, index))
             else:
                 low_dim[name] = value
+        with stage("statistics"):
+            samples = [
+                self._sample(
+                    typed[geometry_array(cam)],
+                    typed[f"cameras/{cam.name}/intrinsics"],
+                    typed[f"cameras/{cam.name}/extrinsics"],
+                    source,
+                    index,
+                )
+                for cam in self.cameras
+                if cam.has_depth
+            ]
         scene = np.concatenate(samples) if samples else np.zeros((0, 3), np.float32)
         return EncodedFrame(images=images, low_dim=low_dim, scene_sample=scene)
 
-    def _sample(self, pointmap: np.ndarray, source: str, index: int) -> np.ndarray:
-        """A strided subset of valid points with a seeded offset, for the scene statistics."""
-        pts = pointmap.reshape(-1, 3)
-        stride = max(1, pts.shape[0] // SCENE_SAMPLES_PER_FRAME)
+    def _sample(self, stored: np.ndarray, K: np.ndarray, c2w: np.ndarray, source: str, index: int) -> np.ndarray:
+        """A strided subset of valid world points with a seeded offset, for the scene statistics: of the stored
+        pointmap, or of the stored depth back-projected at the picked pixels (as a reader derives them)."""
+        pixels = stored.shape[0] * stored.shape[1]
+        stride = max(1, pixels // SCENE_SAMPLES_PER_FRAME)
         offset = zlib.crc32(f"{self.seed}:{source}:{index}".encode()) % stride
-        picked = pts[offset::stride].astype(np.float32)
+        if stored.ndim == 3:
+            picked = stored.reshape(-1, 3)[offset::stride].astype(np.float32)
+        else:
+            flat = np.arange(offset, pixels, stride)
+            picked = pixel_points(stored.reshape(-1)[flat], flat, stored.shape[1], K, c2w)
         return picked[np.isfinite(picked[:, 0])]
 
 
@@ -353,7 +365,7 @@ class ShardReader:
         self._arrays: dict[str, zarr.Array] = {}
         self._low_dim: dict[str, np.ndarray] = {}
         self._fast: dict[str, tuple[int, tuple[int, ...], np.dtype, bool] | None] = {}
-        self._index: dict[tuple[str, int], np.ndarray] = {}
+        self._index: dict[tuple[str, int], tuple[Path, np.ndarray]] = {}  # per block: its file and chunk index
 
     def __getstate__(self) -> dict:
         """Pickle as the path only (DataLoader workers reopen the shard themselves)."""
@@ -418,14 +430,14 @@ class ShardReader:
         """One frame of an image array decoded from its shard file, the crc32c of its index and chunk checked."""
         per_file, shape, dtype, sealed = layout
         block, within = divmod(row, per_file)
-        path = self.path / name / "c" / str(block) / "0" / "0" / "0"
         key = (name, block)
+        cached = self._index.get(key)
+        path = cached[0] if cached else self.path / name / "c" / str(block) / "0" / "0" / "0"
         try:
             with open(path, "rb") as f:
-                index = self._index.get(key)
-                if index is None:
-                    index = self._block_index(f, path, name, block, per_file)
-                    self._index[key] = index
+                if cached is None:
+                    cached = self._index[key] = (path, self._block_index(f, path, name, block, per_file))
+                index = cached[1]
                 offset, nbytes = index[within]
                 if offset == _EMPTY:
                     return np.zeros(shape, dtype)

@@ -33,7 +33,10 @@ def dataset_summary(ds: Dataset) -> dict:
         "n_arms": m.n_arms,
         "episodes": m.num_episodes,
         "frames": m.num_frames,
-        "cameras": [{"name": c.name, "height": c.height, "width": c.width, "depth": c.has_depth} for c in m.cameras],
+        "cameras": [
+            {"name": c.name, "height": c.height, "width": c.width, "depth": c.has_depth, "geometry": c.geometry}
+            for c in m.cameras
+        ],
         "keypose_method": m.keypose_method.model_dump(),
         "shards": len(m.shards),
         "skipped": [s.model_dump() for s in m.skipped],

@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 from geomola.data.array_checks import checksum_note as array_checksum_note
 from geomola.data.array_checks import corrupt_arrays
+from geomola.data.camera_storage import geometry_array, geometry_shape
 from geomola.data.dataset import MANIFEST_NAME, Dataset
 from geomola.errors import GeomolaError
 from geomola.geometry import is_rigid
@@ -102,7 +103,7 @@ def _check_shards(ds: Dataset) -> list[Problem]:
         names = ["ee_pose", "gripper", "gripper_raw", "joints"]
         for cam in ds.manifest.cameras:
             names += [f"cameras/{cam.name}/{f}" for f in ("rgb", "intrinsics", "extrinsics")]
-            names += [f"cameras/{cam.name}/pointmap"] if cam.has_depth else []
+            names += [geometry_array(cam)] if cam.has_depth else []
         names += [f"extras/{e}" for e in ds.manifest.extras]
         for name in names:
             if not reader.has(name):
@@ -129,7 +130,7 @@ def _expected_shapes(ds: Dataset) -> dict[str, tuple[tuple[int, ...], str]]:
         shapes[f"cameras/{cam.name}/intrinsics"] = ((3, 3), "float32")
         shapes[f"cameras/{cam.name}/extrinsics"] = ((4, 4), "float32")
         if cam.has_depth:
-            shapes[f"cameras/{cam.name}/pointmap"] = ((cam.height, cam.width, 3), "float16")
+            shapes[geometry_array(cam)] = (geometry_shape(cam), "float16")
     for name, shape in m.extras.items():
         shapes[f"extras/{name}"] = (tuple(shape), "float32")
     return shapes
@@ -151,7 +152,7 @@ def _check_episode(ds: Dataset, index: int, unreadable: set[tuple[int, str]] = f
     corrupt = {name for shard, name in unreadable if shard == ep.record.shard}
     try:
         for cam in ds.manifest.cameras:
-            if corrupt & {f"cameras/{cam.name}/{f}" for f in ("extrinsics", "intrinsics", "pointmap")}:
+            if corrupt & {f"cameras/{cam.name}/{f}" for f in ("extrinsics", "intrinsics", "pointmap", "depth")}:
                 continue
             E = ep.extrinsics(cam.name)
             if not cam.has_depth and np.isnan(E).all() and np.isnan(ep.intrinsics(cam.name)).all():

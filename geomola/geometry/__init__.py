@@ -1,6 +1,7 @@
 """Geometry: OpenCV cameras, back-projection, rotations (xyzw quaternions, Euler, 6D), FPS, crops."""
 
 from geomola.geometry.backproject import (
+    DepthPointmaps,
     RayCache,
     backproject_np,
     backproject_torch,
@@ -74,6 +75,7 @@ __all__ = [
     "project_points",
     "invert_rigid",
     # back-projection and depth encodings
+    "DepthPointmaps",
     "RayCache",
     "backproject_np",
     "backproject_torch",

@@ -196,3 +196,58 @@ class RayCache:
             np.multiply(depth, planar[axis], out=coord)
             coord += origin[axis]
         return points
+
+
+def pixel_points(depth: np.ndarray, flat: np.ndarray, width: int, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """World points (N, 3) float32 of N pixels given by flat row-major index and their depth; NaN where the
+    depth is not finite or <= 0 (the scene samples of a dataset that stores depth)."""
+    d = np.asarray(depth, np.float64)
+    v, u = np.divmod(np.asarray(flat, np.int64), width)
+    grid = np.stack([u, v, np.ones_like(u)], axis=-1).astype(np.float64)
+    E = np.asarray(c2w, np.float64)
+    rays = grid @ (E[:3, :3] @ _inverse_intrinsics(NP, np.asarray(K, np.float64))).T
+    points = np.where((np.isfinite(d) & (d > 0))[:, None], d[:, None] * rays + E[:3, 3], np.nan)
+    return points.astype(np.float32)
+
+
+class DepthPointmaps:
+    """World pointmaps from stored depth and each frame's camera, for readers of datasets that store depth.
+
+    The world ray of pixel (u, v) is u A + v B + C, with A, B, C the columns of R K^-1: separable, so a
+    camera's ray planes (3, H, W) cost two broadcasts, and they are kept per camera (the last
+    `max_entries` rotations and intrinsics; a moving camera recomputes them per frame). A frame then
+    costs one fused multiply-add per plane and one interleave into (H, W, 3). NaN depth gives NaN points.
+    """
+
+    def __init__(self, max_entries: int = 8):
+        self.max_entries = max_entries
+        self._planes: OrderedDict[bytes, torch.Tensor] = OrderedDict()
+
+    def _ray_planes(self, K: np.ndarray, c2w: np.ndarray, height: int, width: int) -> torch.Tensor:
+        """(3, H, W) float32 world directions with unit camera-z component."""
+        key = np.asarray(K).tobytes() + np.asarray(c2w)[:3, :3].tobytes() + bytes(f"{height}x{width}", "ascii")
+        planes = self._planes.get(key)
+        if planes is None:
+            M = np.asarray(c2w, np.float64)[:3, :3] @ _inverse_intrinsics(NP, np.asarray(K, np.float64))
+            A, B, C = (torch.from_numpy(M[:, k].astype(np.float32))[:, None, None] for k in range(3))
+            u = torch.arange(width, dtype=torch.float32)[None, None, :]
+            v = torch.arange(height, dtype=torch.float32)[None, :, None]
+            planes = u * A + (v * B + C)
+            if len(self._planes) >= self.max_entries:
+                self._planes.popitem(last=False)
+            self._planes[key] = planes
+        else:
+            self._planes.move_to_end(key)
+        return planes
+
+    def __call__(self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+        """(F, H, W, 3) float32 world points of depth (F, H, W) (any float dtype) under K (F, 3, 3), c2w (F, 4, 4)."""
+        frames, height, width = depth.shape
+        out = np.empty((frames, height, width, 3), np.float32)
+        d = torch.from_numpy(np.ascontiguousarray(depth))
+        origins = torch.from_numpy(np.asarray(c2w, np.float32)[:, :3, 3].copy())
+        for f in range(frames):
+            planes = self._ray_planes(K[f], c2w[f], height, width)
+            points = torch.addcmul(origins[f][:, None, None], d[f].float()[None], planes)
+            torch.from_numpy(out[f]).copy_(points.permute(1, 2, 0))
+        return out

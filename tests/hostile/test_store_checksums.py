@@ -148,7 +148,7 @@ def test_sound_store_has_checksums_everywhere_and_validates(small_dataset):
     reader = ds.shard(0)
     names = [p for p, node in reader.group.members(max_depth=None) if isinstance(node, zarr.Array)]
     assert len(names) == 13 and all(reader.has_checksums(n) for n in names)
-    assert ds.manifest.schema_version == "1.1" and validate_dataset(small_dataset) == []
+    assert ds.manifest.schema_version == "1.2" and validate_dataset(small_dataset) == []
     assert checksum_note(small_dataset) is None
 
 

@@ -63,11 +63,11 @@ def real_episode(tmp_path_factory):
 def test_real_static_pointmap_equals_calvin_deprojection(real_episode):
     raw, _, frame, _ = real_episode
     ref = calvin_deproject_reference(raw["depth_static"], 10.0, static_view_matrix(DEFAULT_CAMERAS["static"]))
-    ours = frame.cameras["static"].pointmap
+    ours = frame.cameras["static"].world_points()
     assert np.isfinite(ours).all()  # every static pixel sees something nearer than the far plane
     np.testing.assert_allclose(ours, ref, atol=2e-5)
     gref = calvin_deproject_reference(raw["depth_gripper"], 75.0, gripper_view_matrix(raw["robot_obs"]))
-    np.testing.assert_allclose(frame.cameras["gripper"].pointmap, gref, atol=2e-5)
+    np.testing.assert_allclose(frame.cameras["gripper"].world_points(), gref, atol=2e-5)
 
 
 def test_real_stored_pointmap_is_the_deprojection_in_float16(real_episode, tmp_path):
@@ -89,14 +89,17 @@ def _table_height(points: np.ndarray) -> float:
 
 def test_real_static_and_gripper_cameras_agree_on_the_table(real_episode):
     _, _, frame, _ = real_episode
-    static, gripper = _table_height(frame.cameras["static"].pointmap), _table_height(frame.cameras["gripper"].pointmap)
+    static, gripper = (
+        _table_height(frame.cameras["static"].world_points()),
+        _table_height(frame.cameras["gripper"].world_points()),
+    )
     assert static == pytest.approx(0.44, abs=0.01)
     assert abs(static - gripper) < 0.01
 
 
 def test_real_blocks_land_on_points_of_their_colour(real_episode):
     raw, _, frame, _ = real_episode
-    pts = frame.cameras["static"].pointmap.reshape(-1, 3)
+    pts = frame.cameras["static"].world_points().reshape(-1, 3)
     r, g, b = frame.cameras["static"].rgb.reshape(-1, 3).astype(int).T
     colours = {
         "red": (r > 120) & (g < 60) & (b < 60),

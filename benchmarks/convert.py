@@ -5,7 +5,9 @@ and peak memory vs. episode count.
     python benchmarks/convert.py --codecs            # compressors side by side on the stored images
     python benchmarks/convert.py --frames-per-task 4,8,16,32
 
-For each source, in one run: frames/s of only reading and decoding the raw files the converter
+Each source has `--episodes` episodes (16: one full shard, so that the run's fixed cost is spread as in a
+real conversion; RLBench links its 3 real demos in turn). For each source, in one run: frames/s of only
+reading and decoding the raw files the converter
 reads (the floor: PNG/npz/HDF5+JPEG decode and pickle loads), frames/s of `convert` with 1 and 2
 jobs, and the ratios the issue sets goals for (1 job >= 70 % of the bare decode; 2 jobs >= 1.6x
 one job). Then one more run of each, timed per stage (geomola.data.stage_times), prints
@@ -42,6 +44,7 @@ from geomola.data.stage_times import STAGES, StageTimes, recording, stage  # noq
 
 SHARED = REPO.parent / "shared" / "data"
 WORKERS = "workers/"
+EPISODES = 16  # one full shard at the default --episodes-per-shard: a run's fixed cost spread as in real use
 
 
 def rlbench_bare_decode(raw: Path, cameras=("front",)) -> int:
@@ -66,21 +69,35 @@ def rlbench_bare_decode(raw: Path, cameras=("front",)) -> int:
     return frames
 
 
-def make_source(name: str):
-    """The source object, raw folder and bare-decode function of a benchmark, or None if its inputs are missing."""
+def repeated_rlbench(sample: Path, n_episodes: int) -> Path:
+    """A task folder of `n_episodes` episodes linking to the real sample's demos in turn (0, 1, 2, 0, ...)."""
+    demos = sorted((sample / "all_variations" / "episodes").iterdir(), key=lambda p: int(p.name[7:]))
+    episodes = Path(tempfile.mkdtemp(prefix="bench-rlbench-")) / "open_drawer" / "all_variations" / "episodes"
+    episodes.mkdir(parents=True)
+    for i in range(n_episodes):
+        (episodes / f"episode{i}").symlink_to(demos[i % len(demos)], target_is_directory=True)
+    return episodes.parent.parent
+
+
+def make_source(name: str, episodes: int = EPISODES):
+    """The source object, raw folder and bare-decode function of a benchmark (`episodes` episodes), or None if
+    its inputs are missing."""
     if name == "rlbench":
         from geomola.pipelines.rlbench import RLBenchSource
 
-        raw = SHARED / "rlbench" / "open_drawer"
-        return (RLBenchSource(), raw, lambda: rlbench_bare_decode(raw)) if raw.exists() else None
+        sample = SHARED / "rlbench" / "open_drawer"
+        if not sample.exists():
+            return None
+        raw = repeated_rlbench(sample, episodes)
+        return RLBenchSource(), raw, lambda: rlbench_bare_decode(raw)
     if name == "calvin":
         from benchmarks.fixtures_for_bench import calvin_bench
 
-        return calvin_bench()
+        return calvin_bench(n_episodes=episodes)
     if name == "aloha":
         from benchmarks.fixtures_for_bench import aloha_bench
 
-        return aloha_bench()
+        return aloha_bench(n_episodes=episodes)
     raise SystemExit(f"unknown source {name}")
 
 
@@ -94,12 +111,12 @@ def timed(fn) -> tuple[StageTimes, float]:
     return times, wall
 
 
-def bench_source(name: str, repeats: int, store: str = "pointmap") -> dict | None:
+def bench_source(name: str, repeats: int, store: str = "pointmap", episodes: int = EPISODES) -> dict | None:
     """Bare decode vs convert with 1 and 2 jobs for one source (points stored as `store`), then the
     per-stage times of each, and the read time of its pointmaps."""
     from geomola.pipelines.driver import ConvertOptions, convert
 
-    made = make_source(name)
+    made = make_source(name, episodes)
     if made is None:
         print(f"{name}: inputs not available, skipped")
         return None
@@ -156,11 +173,11 @@ def bench_read(data: Path, repeats: int, frames: int = 200) -> dict[str, float]:
     return {kind: 1e3 * best_time(lambda k=kind: read(k), repeats) / len(picks) for kind in ("pointmap", "rgb")}
 
 
-def bench_frames_per_task(name: str, repeats: int, sizes: list[int]) -> dict[int, float]:
+def bench_frames_per_task(name: str, repeats: int, sizes: list[int], episodes: int = EPISODES) -> dict[int, float]:
     """Frames/s of a 1-job conversion per number of frames decoded per call (and per worker task)."""
     from geomola.pipelines.driver import ConvertOptions, convert
 
-    made = make_source(name)
+    made = make_source(name, episodes)
     if made is None:
         return {}
     source, raw, bare = made
@@ -191,7 +208,11 @@ def print_breakdown(ms: dict[str, dict[str, float]]) -> None:
             f"  {n:14s} " + " ".join(f"{'' if c is None else f'{c:.3f}':>{w}s}" for c, w in zip(cells, (7, 7, 15, 8)))
         )
     other = [m["wall"] - sum(v for k, v in m.items() if k != "wall" and not k.startswith(WORKERS)) for m in ms.values()]
-    print(f"  {'other':14s} " + " ".join(f"{c:>{w}.3f}" for c, w in zip(other, (7, 7, 15))))
+    print(
+        f"  {'other':14s} "
+        + " ".join(f"{c:>{w}.3f}" for c, w in zip(other, (7, 7, 15)))
+        + "   (driver: discovery, plan, metadata)"
+    )
     walls = [m["wall"] for m in ms.values()]
     print(f"  {'wall':14s} " + " ".join(f"{c:>{w}.3f}" for c, w in zip(walls, (7, 7, 15))))
 
@@ -209,7 +230,7 @@ CODECS = [  # (cname, clevel, shuffle): the store's default first
 ]
 
 
-def bench_codecs(name: str, repeats: int, threads=(1, 2)) -> list[dict]:
+def bench_codecs(name: str, repeats: int, threads=(1, 2), episodes: int = EPISODES) -> list[dict]:
     """Compress and decompress time per frame and stored size of each codec in CODECS (and blosc thread
     count), on the RGB and half-precision pointmaps `convert` stores for this source's benchmark inputs."""
     import numcodecs
@@ -217,7 +238,7 @@ def bench_codecs(name: str, repeats: int, threads=(1, 2)) -> list[dict]:
     from geomola.data.store import ShardReader, is_image_array
     from geomola.pipelines.driver import ConvertOptions, convert
 
-    made = make_source(name)
+    made = make_source(name, episodes)
     if made is None:
         return []
     source, raw, _ = made
@@ -310,23 +331,26 @@ def main() -> None:
     ap.add_argument("--codecs", action="store_true", help="only compare compressors on each source's stored images")
     ap.add_argument("--frames-per-task", help="only compare these frames per decode call, e.g. 4,8,16,32 (1 job)")
     ap.add_argument("--stores", default="pointmap", help="how points are stored, each measured: pointmap,depth")
+    ap.add_argument(
+        "--episodes", type=int, default=EPISODES, help="episodes per source (RLBench: the 3 real demos in turn)"
+    )
     args = ap.parse_args()
     print(load_line())
     results = []
     if args.codecs:
         for name in args.sources.split(","):
-            rows = bench_codecs(name, args.repeats)
+            rows = bench_codecs(name, args.repeats, episodes=args.episodes)
             print_codecs(name, rows)
             results.append({"source": name, "codecs": rows})
     if args.frames_per_task:
         sizes = [int(v) for v in args.frames_per_task.split(",")]
         for name in args.sources.split(","):
-            fps = bench_frames_per_task(name, args.repeats, sizes)
+            fps = bench_frames_per_task(name, args.repeats, sizes, args.episodes)
             print(f"{name:8s} 1 job, frames per task: " + ", ".join(f"{k}: {v:.1f} fr/s" for k, v in fps.items()))
             results.append({"source": name, "frames_per_task_fps": fps})
     plain = [] if args.codecs or args.frames_per_task else args.sources.split(",")
     for name, store in [(n, st) for n in plain for st in args.stores.split(",")]:
-        r = bench_source(name, args.repeats, store)
+        r = bench_source(name, args.repeats, store, args.episodes)
         if r is None:
             continue
         print(

@@ -74,6 +74,7 @@ class _Run:
     encoder: FrameEncoder | None = None
     pool: object | None = None
     skipped: list[SkippedInput] = field(default_factory=list)
+    first: tuple[str, OpenedEpisode] | None = None  # the episode opened for the layout (key, opened): not opened twice
 
 
 def _decode_chunk(source: Source, encoder: FrameEncoder, opened: OpenedEpisode, frames: list[int]):
@@ -305,15 +306,18 @@ def _init_worker(source: Source) -> None:
 def _opened(run: _Run, items: list[EpisodeInput]) -> list[OpenedEpisode | InputError]:
     """The episodes opened in order: in the pool when there is one (reading low-dim data is a quarter
     of a CALVIN frame's work: done in the parent it held two jobs far below twice one)."""
+    known = dict([run.first]) if run.first else {}
+    todo = [it for it in items if it.key not in known]
     if run.pool is None:
-        return [_try_open(run.source, it) for it in items]
-    times = active()
-    results = []
-    for value, worker_times in run.pool.map(_open_task, [(it, times is not None) for it in items]):
-        if worker_times is not None:
-            times.merge(worker_times, prefix="workers/")
-        results.append(value)
-    return results
+        opened = {it.key: _try_open(run.source, it) for it in todo}
+    else:
+        times = active()
+        opened = {}
+        for it, (value, worker_times) in zip(todo, run.pool.map(_open_task, [(it, times is not None) for it in todo])):
+            if worker_times is not None:
+                times.merge(worker_times, prefix="workers/")
+            opened[it.key] = value
+    return [known.get(it.key) or opened[it.key] for it in items]
 
 
 def _kept(run: _Run, item: EpisodeInput, opened: OpenedEpisode | InputError) -> OpenedEpisode | None:
@@ -477,7 +481,7 @@ def _convert_into(
                     raise
                 except Exception as exc:  # noqa: BLE001 - e.g. a first image that cv2 cannot read
                     raise _foreign(item.path, "cannot be read", exc) from None
-                lay = run.layout
+                lay, run.first = run.layout, (item.key, first)
                 run.encoder = FrameEncoder(lay.cameras, lay.n_arms, lay.joint_dim, lay.extras, seed=opts.seed)
                 break
         if run.layout is None:

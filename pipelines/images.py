@@ -13,8 +13,9 @@ from geomola.errors import InputError
 cv2.setNumThreads(1)  # converters parallelise over processes; nested threads only contend
 
 
-def read_image(path: Path) -> np.ndarray:
-    """An 8-bit image file as RGB (H, W, 3) uint8; InputError when missing or undecodable."""
+def read_image(path: Path, bgr: bool = False) -> np.ndarray:
+    """An 8-bit image file as RGB (H, W, 3) uint8 (as OpenCV decodes it, BGR, with `bgr`); InputError when
+    missing or undecodable."""
     with stage("read"):
         try:
             data = np.fromfile(path, np.uint8)
@@ -23,7 +24,7 @@ def read_image(path: Path) -> np.ndarray:
         except OSError as exc:
             raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
     with stage("decode"):
-        return decode_image_bytes(data, path)
+        return decode_image_bytes(data, path, bgr)
 
 
 def png_size(path: Path) -> tuple[int, int]:
@@ -38,9 +39,9 @@ def png_size(path: Path) -> tuple[int, int]:
     return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
 
 
-def decode_image_bytes(data: np.ndarray, path: str | Path) -> np.ndarray:
-    """Decode an encoded image buffer (PNG, JPEG) to RGB uint8; `path` names it in errors."""
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if bgr is None:
+def decode_image_bytes(data: np.ndarray, path: str | Path, bgr: bool = False) -> np.ndarray:
+    """Decode an encoded image buffer (PNG, JPEG) to RGB uint8 (BGR with `bgr`); `path` names it in errors."""
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
         raise InputError(path, "cannot be decoded (truncated or not an image)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return image if bgr else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

@@ -19,7 +19,7 @@ import numpy as np
 from geomola.data.frames import CameraFrame, EpisodeMeta, Frame
 from geomola.data.stage_times import stage
 from geomola.errors import InputError
-from geomola.geometry import decode_rlbench_depth_png, rlbench_depth_to_metres, rlbench_to_opencv
+from geomola.geometry import rlbench_depth_bgr_to_metres, rlbench_to_opencv
 from geomola.pipelines.base import DatasetLayout, EpisodeInput, OpenedEpisode, frame_at
 from geomola.pipelines.images import png_size, read_image
 from geomola.pipelines.keyposes import peract_keyposes
@@ -269,14 +269,12 @@ class RLBenchSource:
             cams = {}
             for cam in context.cameras:
                 rgb_png, depth_png = ep / f"{cam}_rgb" / f"{t}.png", ep / f"{cam}_depth" / f"{t}.png"
-                rgb, depth_rgb = read_image(rgb_png), read_image(depth_png)
+                rgb, depth_bgr = read_image(rgb_png), read_image(depth_png, bgr=True)
                 with stage("decode"):
-                    d01 = decode_rlbench_depth_png(depth_rgb)
-                    if d01.shape != rgb.shape[:2]:
-                        raise _size_mismatch(ep, cam, t, rgb.shape[:2], d01.shape)
-                    metres = rlbench_depth_to_metres(d01, context.near[cam][t], context.far[cam][t])
-                    # A pixel at the far plane saw nothing: it has no valid point.
-                    metres = np.where(d01 < 1.0, metres, np.float32(np.nan)).astype(np.float32)
+                    if depth_bgr.shape[:2] != rgb.shape[:2]:
+                        raise _size_mismatch(ep, cam, t, rgb.shape[:2], depth_bgr.shape[:2])
+                    # A pixel at the far plane saw nothing: it has no valid point (NaN).
+                    metres = rlbench_depth_bgr_to_metres(depth_bgr, context.near[cam][t], context.far[cam][t])
                 cams[cam] = CameraFrame(
                     rgb=rgb,
                     intrinsics=context.intrinsics[cam][t],

@@ -8,6 +8,7 @@ from geomola.geometry.backproject import (
     calvin_deproject_reference,
     decode_rlbench_depth_png,
     encode_rlbench_depth_png,
+    rlbench_depth_bgr_to_metres,
     rlbench_depth_to_metres,
 )
 from geomola.geometry.cameras import (
@@ -80,6 +81,7 @@ __all__ = [
     "backproject_np",
     "backproject_torch",
     "rlbench_depth_to_metres",
+    "rlbench_depth_bgr_to_metres",
     "decode_rlbench_depth_png",
     "encode_rlbench_depth_png",
     "calvin_deproject_reference",

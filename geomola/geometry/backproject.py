@@ -118,6 +118,20 @@ def decode_rlbench_depth_png(rgb_uint8: np.ndarray) -> np.ndarray:
     return (value.astype(np.float64) / _RLBENCH_DEPTH_SCALE).astype(np.float32)
 
 
+def rlbench_depth_bgr_to_metres(bgr: np.ndarray, near: float, far: float) -> np.ndarray:
+    """float32 metres from an RLBench depth PNG as OpenCV decodes it (BGR), NaN at the far plane (nothing seen).
+
+    The 24-bit code R 65536 + G 256 + B is exact in float32, so metres = near + code (far - near) / (2^24 - 1)
+    is one float32 multiply-add (decode_rlbench_depth_png and rlbench_depth_to_metres in float64 agree
+    to float32 rounding, at a third of the passes)."""
+    code = (bgr[..., 2].astype(np.uint32) << 16) | (bgr[..., 1].astype(np.uint32) << 8) | bgr[..., 0]
+    metres = code.astype(np.float32)
+    metres *= np.float32((far - near) / _RLBENCH_DEPTH_SCALE)
+    metres += np.float32(near)
+    metres[code >= _RLBENCH_DEPTH_SCALE] = np.nan
+    return metres
+
+
 def encode_rlbench_depth_png(d01: Any) -> np.ndarray:
     """Inverse of decode_rlbench_depth_png, rounding as RLBench does: floor(d (2^24-1) + 0.5), clipped."""
     d = np.asarray(d01, dtype=np.float64)
@@ -203,9 +217,9 @@ def pixel_points(depth: np.ndarray, flat: np.ndarray, width: int, K: np.ndarray,
     depth is not finite or <= 0 (the scene samples of a dataset that stores depth)."""
     d = np.asarray(depth, np.float64)
     v, u = np.divmod(np.asarray(flat, np.int64), width)
-    grid = np.stack([u, v, np.ones_like(u)], axis=-1).astype(np.float64)
     E = np.asarray(c2w, np.float64)
-    rays = grid @ (E[:3, :3] @ _inverse_intrinsics(NP, np.asarray(K, np.float64))).T
+    M = E[:3, :3] @ np.linalg.inv(np.asarray(K, np.float64))  # the world ray of (u, v) is u M0 + v M1 + M2
+    rays = u[:, None] * M[:, 0] + (v[:, None] * M[:, 1] + M[:, 2])
     points = np.where((np.isfinite(d) & (d > 0))[:, None], d[:, None] * rays + E[:3, 3], np.nan)
     return points.astype(np.float32)
 

@@ -182,3 +182,20 @@ def test_real_rlbench_depth_png_round_trips():
     d = decode_rlbench_depth_png(rgb)
     assert 0.0 < d.min() and d.max() <= 1.0
     np.testing.assert_array_equal(encode_rlbench_depth_png(d), rgb)
+
+
+def test_rlbench_depth_bgr_to_metres_agrees_with_the_float64_path():
+    from geomola.geometry import rlbench_depth_bgr_to_metres
+
+    rng = np.random.default_rng(3)
+    d01 = rng.uniform(0, 1, (6, 7))
+    d01[0, 0] = 1.0  # the far plane: nothing seen
+    rgb = encode_rlbench_depth_png(d01)
+    near, far = 0.01, 4.5
+    expected = rlbench_depth_to_metres(decode_rlbench_depth_png(rgb).astype(np.float64), near, far)
+    got = rlbench_depth_bgr_to_metres(rgb[..., ::-1], near, far)
+    assert got.dtype == np.float32 and np.isnan(got[0, 0]) and np.isnan(got).sum() == 1
+    ok = ~np.isnan(got)
+    np.testing.assert_allclose(got[ok], expected[ok], rtol=3e-7, atol=1e-7)
+    code = (rgb[1, 2].astype(np.int64) * [65536, 256, 1]).sum()  # one pixel by hand
+    assert np.isclose(got[1, 2], near + code / (2**24 - 1) * (far - near), rtol=3e-7)

@@ -71,8 +71,8 @@ def test_a_conversion_reports_its_stages(tmp_path, jobs):
     if jobs == 2:
         assert times.calls["interprocess"] >= 2 and times.calls["workers/interprocess"] >= 2
         assert "decode" not in times.calls  # the parent decodes nothing
-        assert times.calls["workers/keyposes"] == 2  # and opens only the first episode (for the layout)
-        assert times.calls["keyposes"] == 1
+        assert times.calls["keyposes"] == 1  # the parent opens only the first episode (for the layout)
+        assert times.calls["workers/keyposes"] == 1  # and the workers only the other: none is opened twice
     untimed = tmp_path / "untimed"
     convert(AlohaSource(), raw, untimed, ConvertOptions(jobs=jobs, show_progress=False))
     assert stage_times.active() is None

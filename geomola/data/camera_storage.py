@@ -1,5 +1,6 @@
 """What the store keeps of one camera frame: the resize to the stored size, and its 3D points as a
-world pointmap or as depth beside the cameras (the dataset's choice, `CameraSpec.geometry`).
+world pointmap or as depth beside the cameras (the dataset's choice, `CameraSpec.geometry`); and how
+a reader of stored depth gets the world pointmap back (`DepthPointmaps`).
 
 Both the resize and the back-projection happen here, in the converter's workers, so a source only
 decodes: RGB, depth in metres (NaN where invalid) and the cameras. A pointmap is back-projected at
@@ -9,8 +10,11 @@ depth is resized (nearest) with the intrinsics scaled, and readers derive the po
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import cv2
 import numpy as np
+import torch
 
 from geomola.data.frames import CameraFrame
 from geomola.errors import InputError
@@ -63,3 +67,60 @@ def stored_camera(cf: CameraFrame, cam: CameraSpec, source: str, index: int) -> 
         points = cv2.resize(points, (w, h), interpolation=cv2.INTER_NEAREST)
     out[cam.geometry] = points
     return out
+
+
+class DepthPointmaps:
+    """World pointmaps from stored depth and each frame's camera, as fast as reading a stored pointmap.
+
+    A pixel (u, v) at depth d lies at R K^-1 (d u, d v, d) + t: the three channels (d u, d v, d) are two
+    multiplies by cached column and row grids and one interleave (cv2.merge), and the camera is one
+    cv2.transform by the 3 x 4 matrix [R K^-1 | t] (OpenCV's SIMD loops, where numpy's and torch's
+    broadcasts over a trailing axis of 3 are two to four times slower). NaN depth gives NaN points.
+    """
+
+    def __init__(self, max_entries: int = 8):
+        self.max_entries = max_entries
+        self._grids: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._cameras: OrderedDict[bytes, np.ndarray] = OrderedDict()
+
+    def _grid(self, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) float32 column and row indices."""
+        grid = self._grids.get((height, width))
+        if grid is None:
+            u = np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float32), (height, width)))
+            v = np.ascontiguousarray(np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width)))
+            grid = (u, v)
+            if len(self._grids) >= self.max_entries:
+                self._grids.popitem(last=False)
+            self._grids[(height, width)] = grid
+        return grid
+
+    def __call__(self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+        """(F, H, W, 3) float32 world points of depth (F, H, W) (any float dtype) under K (F, 3, 3), c2w (F, 4, 4)."""
+        frames, height, width = depth.shape
+        u, v = self._grid(height, width)
+        metres = torch.from_numpy(np.ascontiguousarray(depth)).float().numpy()
+        out = np.empty((frames, height, width, 3), np.float32)
+        for f in range(frames):
+            d = metres[f]
+            cv2.transform(cv2.merge((d * u, d * v, d)), self._camera(K[f], c2w[f]), dst=out[f])
+        return out
+
+    def _camera(self, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+        """camera_matrix, kept for the last `max_entries` cameras (a static camera's is made once)."""
+        key = np.asarray(K).tobytes() + np.asarray(c2w).tobytes()
+        matrix = self._cameras.get(key)
+        if matrix is None:
+            matrix = camera_matrix(K, c2w)
+            if len(self._cameras) >= self.max_entries:
+                self._cameras.popitem(last=False)
+            self._cameras[key] = matrix
+        return matrix
+
+
+def camera_matrix(K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """The 3 x 4 float32 [R K^-1 | t] taking (d u, d v, d) to world points (K upper triangular, as OpenCV's)."""
+    (fx, s, cx), (_, fy, cy) = np.asarray(K, np.float64)[:2]
+    inverse = np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], [0, 1 / fy, -cy / fy], [0, 0, 1]])
+    E = np.asarray(c2w, np.float64)
+    return np.concatenate([E[:3, :3] @ inverse, E[:3, 3:4]], axis=1).astype(np.float32)

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from geomola.data.camera_storage import DepthPointmaps
 from geomola.data.store import ShardReader, half_to_float
 from geomola.errors import InputError
-from geomola.geometry.backproject import DepthPointmaps
 from geomola.schemas.models import CameraSpec, EpisodeRecord, Manifest, Statistics
 
 MANIFEST_NAME = "manifest.json"

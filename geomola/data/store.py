@@ -19,12 +19,19 @@ import numcodecs
 import numpy as np
 import torch
 import zarr
-from zarr.codecs import BloscCodec, Crc32cCodec
 
 from geomola.data.camera_storage import geometry_array, geometry_shape, stored_camera
 from geomola.data.checksums import CRC_BYTES, ChecksumMismatch, has_chunk_checksums, seal, unseal
 from geomola.data.frames import EpisodeMeta, Frame
 from geomola.data.stage_times import stage
+from geomola.data.zarr_files import (
+    array_metadata,
+    sharded_codecs,
+    write_array,
+    write_group,
+    write_groups_above,
+    write_json,
+)
 from geomola.errors import InputError
 from geomola.geometry.backproject import pixel_points
 from geomola.schemas.models import CameraSpec, EpisodeRecord, ShardMeta
@@ -33,6 +40,8 @@ BLOCK_FRAMES = 32
 SCENE_SAMPLES_PER_FRAME = 256
 IMAGE_BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
 LOWDIM_BLOSC = {"cname": "zstd", "clevel": 3, "shuffle": "shuffle"}
+LOWDIM_CHUNK_ROWS = 4096
+SCENE_CHUNK_ROWS = 65536
 _EMPTY = np.iinfo(np.uint64).max
 
 
@@ -304,38 +313,26 @@ class ShardWriter:
         if self.num_frames % self.block:
             for name in self.image_names:
                 self._write_block(name, self.blocks_written, self.pending[name])
-        group = zarr.open_group(str(self.tmp_path), mode="a", zarr_format=3)
-        lowdim_codec = (BloscCodec(**LOWDIM_BLOSC), Crc32cCodec())
+        root, n = self.tmp_path, self.num_frames
         for name, (shape, dtype) in self.encoder.shapes.items():
+            write_groups_above(root, name)
             if is_image_array(name):
-                group.create_array(
-                    name,
-                    shape=(self.num_frames, *shape),
-                    dtype=dtype,
-                    chunks=(1, *shape),
-                    shards=(self.block, *shape),
-                    compressors=(BloscCodec(**IMAGE_BLOSC), Crc32cCodec()),
-                    fill_value=0,
-                )
+                codecs = sharded_codecs(dtype, shape, IMAGE_BLOSC)
+                write_json(root / name / "zarr.json", array_metadata((n, *shape), dtype, (self.block, *shape), codecs))
             else:
-                data = np.stack(self.low_dim[name]) if self.num_frames else np.zeros((0, *shape), dtype)
-                group.create_array(
-                    name,
-                    data=data.astype(dtype),
-                    chunks=(max(1, min(4096, self.num_frames)), *shape),
-                    compressors=lowdim_codec,
-                )
+                data = np.stack(self.low_dim[name]) if n else np.zeros((0, *shape), dtype)
+                write_array(root / name, data.astype(dtype), min(LOWDIM_CHUNK_ROWS, n), **LOWDIM_BLOSC)
         embeddings = [e for e in self.lang_embeddings if e is not None]
         if embeddings:
             table = np.zeros((len(self.records), np.asarray(embeddings[0]).size), np.float32)
             for i, e in enumerate(self.lang_embeddings):
                 if e is not None:
                     table[i] = np.asarray(e, np.float32).reshape(-1)
-            group.create_array("lang_embedding", data=table, compressors=lowdim_codec)
+            write_array(root / "lang_embedding", table, len(table), **LOWDIM_BLOSC)
         samples = np.concatenate(self.scene_samples) if self.scene_samples else np.zeros((0, 3), np.float32)
-        group.create_array("scene_sample", data=samples, compressors=lowdim_codec)
-        meta = ShardMeta(episodes=self.records, num_frames=self.num_frames, skipped=skipped or [])
-        group.attrs["geomola"] = meta.model_dump(mode="json")
+        write_array(root / "scene_sample", samples.astype(np.float32), SCENE_CHUNK_ROWS, **LOWDIM_BLOSC)
+        meta = ShardMeta(episodes=self.records, num_frames=n, skipped=skipped or [])
+        write_group(root, {"geomola": meta.model_dump(mode="json")})
         if self.final_path.exists():
             shutil.rmtree(self.final_path)
         os.replace(self.tmp_path, self.final_path)

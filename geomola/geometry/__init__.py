@@ -1,7 +1,6 @@
 """Geometry: OpenCV cameras, back-projection, rotations (xyzw quaternions, Euler, 6D), FPS, crops."""
 
 from geomola.geometry.backproject import (
-    DepthPointmaps,
     RayCache,
     backproject_np,
     backproject_torch,
@@ -76,7 +75,6 @@ __all__ = [
     "project_points",
     "invert_rigid",
     # back-projection and depth encodings
-    "DepthPointmaps",
     "RayCache",
     "backproject_np",
     "backproject_torch",

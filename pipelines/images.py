@@ -13,7 +13,7 @@ from geomola.errors import InputError
 cv2.setNumThreads(1)  # converters parallelise over processes; nested threads only contend
 
 
-def read_image(path: Path, bgr: bool = False) -> np.ndarray:
+def read_image(path: str | Path, bgr: bool = False) -> np.ndarray:
     """An 8-bit image file as RGB (H, W, 3) uint8 (as OpenCV decodes it, BGR, with `bgr`); InputError when
     missing or undecodable."""
     with stage("read"):

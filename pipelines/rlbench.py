@@ -146,10 +146,10 @@ class RLBenchSource:
                 folder = ep_dir / f"{cam}_{kind}"
                 if not folder.is_dir():
                     raise InputError(folder, f"is missing (camera {cam!r} was asked for)")
-                count = len([p for p in folder.iterdir() if p.suffix == ".png"])
-                if count < n:
-                    raise InputError(folder, f"has {count} PNGs but low_dim_obs.pkl has {n} observations")
-                missing = [t for t in range(n) if not (folder / f"{t}.png").is_file()]
+                pngs = {e.name for e in os.scandir(folder) if e.name.endswith(".png")}
+                if len(pngs) < n:
+                    raise InputError(folder, f"has {len(pngs)} PNGs but low_dim_obs.pkl has {n} observations")
+                missing = [t for t in range(n) if f"{t}.png" not in pngs]
                 if missing:
                     raise InputError(folder / f"{missing[0]}.png", "is missing")
         ctx = self._context(ep_dir, observations)
@@ -268,7 +268,7 @@ class RLBenchSource:
         for t in frames:
             cams = {}
             for cam in context.cameras:
-                rgb_png, depth_png = ep / f"{cam}_rgb" / f"{t}.png", ep / f"{cam}_depth" / f"{t}.png"
+                rgb_png, depth_png = f"{ep}/{cam}_rgb/{t}.png", f"{ep}/{cam}_depth/{t}.png"  # str: no Path per file
                 rgb, depth_bgr = read_image(rgb_png), read_image(depth_png, bgr=True)
                 with stage("decode"):
                     if depth_bgr.shape[:2] != rgb.shape[:2]:

@@ -81,7 +81,7 @@ class DepthPointmaps:
     def __init__(self, max_entries: int = 8):
         self.max_entries = max_entries
         self._grids: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._cameras: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._cameras = CameraMatrices(max_entries)
 
     def _grid(self, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) float32 column and row indices."""
@@ -103,19 +103,35 @@ class DepthPointmaps:
         out = np.empty((frames, height, width, 3), np.float32)
         for f in range(frames):
             d = metres[f]
-            cv2.transform(cv2.merge((d * u, d * v, d)), self._camera(K[f], c2w[f]), dst=out[f])
+            cv2.transform(cv2.merge((d * u, d * v, d)), self._cameras(K[f], c2w[f]), dst=out[f])
         return out
 
-    def _camera(self, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-        """camera_matrix, kept for the last `max_entries` cameras (a static camera's is made once)."""
+
+class CameraMatrices:
+    """camera_matrix per (K, c2w), kept for the last `max_entries` cameras (a static camera's is made once)."""
+
+    def __init__(self, max_entries: int = 8):
+        self.max_entries = max_entries
+        self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
+
+    def __call__(self, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
         key = np.asarray(K).tobytes() + np.asarray(c2w).tobytes()
-        matrix = self._cameras.get(key)
+        matrix = self._cache.get(key)
         if matrix is None:
             matrix = camera_matrix(K, c2w)
-            if len(self._cameras) >= self.max_entries:
-                self._cameras.popitem(last=False)
-            self._cameras[key] = matrix
+            if len(self._cache) >= self.max_entries:
+                self._cache.popitem(last=False)
+            self._cache[key] = matrix
         return matrix
+
+
+def sampled_points(depth: np.ndarray, flat: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """World points (N, 3) float32 of the pixels at row-major indices `flat` of stored depth (H, W), under the
+    camera's [R K^-1 | t] (the points a reader derives there; NaN where the depth is NaN)."""
+    v, u = np.divmod(flat, depth.shape[1])
+    d = depth.reshape(-1)[flat].astype(np.float32)
+    scaled = np.stack([d * u, d * v, d])  # (3, N)
+    return (matrix[:, :3] @ scaled + matrix[:, 3:]).T
 
 
 def camera_matrix(K: np.ndarray, c2w: np.ndarray) -> np.ndarray:

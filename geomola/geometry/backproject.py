@@ -210,15 +210,3 @@ class RayCache:
             np.multiply(depth, planar[axis], out=coord)
             coord += origin[axis]
         return points
-
-
-def pixel_points(depth: np.ndarray, flat: np.ndarray, width: int, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """World points (N, 3) float32 of N pixels given by flat row-major index and their depth; NaN where the
-    depth is not finite or <= 0 (the scene samples of a dataset that stores depth)."""
-    d = np.asarray(depth, np.float64)
-    v, u = np.divmod(np.asarray(flat, np.int64), width)
-    E = np.asarray(c2w, np.float64)
-    M = E[:3, :3] @ np.linalg.inv(np.asarray(K, np.float64))  # the world ray of (u, v) is u M0 + v M1 + M2
-    rays = u[:, None] * M[:, 0] + (v[:, None] * M[:, 1] + M[:, 2])
-    points = np.where((np.isfinite(d) & (d > 0))[:, None], d[:, None] * rays + E[:3, 3], np.nan)
-    return points.astype(np.float32)

@@ -504,6 +504,8 @@ class ShardReader:
             return self.read_part(name, slice(None))
         shape, dtype, step = layout
         out = np.empty(shape, dtype)
+        if out.size == 0:  # e.g. joints of a source without joints: no chunks
+            return out
         buffer = np.empty((step, *shape[1:]), dtype)
         for k, start in enumerate(range(0, shape[0], step)):
             end = min(start + step, shape[0])

@@ -103,7 +103,7 @@ def write_array(folder: Path, data: np.ndarray, chunk_rows: int, cname: str, cle
     write_json(folder / "zarr.json", array_metadata(data.shape, str(data.dtype), chunks, codecs))
     codec = numcodecs.Blosc(cname=cname, clevel=clevel, shuffle=_SHUFFLES[shuffle], blocksize=0)
     tail = ["0"] * (data.ndim - 1)
-    for k in range(math.ceil(data.shape[0] / chunk_rows)):
+    for k in range(math.ceil(data.shape[0] / chunk_rows) if data.size else 0):  # no bytes, no chunks (as zarr)
         chunk = data[k * chunk_rows : (k + 1) * chunk_rows]
         if len(chunk) < chunk_rows:
             chunk = np.concatenate([chunk, np.zeros((chunk_rows - len(chunk), *data.shape[1:]), data.dtype)])

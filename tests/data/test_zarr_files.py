@@ -19,7 +19,13 @@ def _files(folder):
 
 @pytest.mark.parametrize(
     ("shape", "dtype", "rows"),
-    [((5000, 1, 7), "float32", 4096), ((12, 3), "float32", 12), ((9, 2), "uint8", 4), ((0, 7), "float32", 1)],
+    [
+        ((5000, 1, 7), "float32", 4096),
+        ((12, 3), "float32", 12),
+        ((9, 2), "uint8", 4),
+        ((0, 7), "float32", 1),
+        ((9, 0), "float32", 9),  # joints of a source without joints
+    ],
 )
 def test_chunks_are_byte_identical_to_zarrs_and_it_reads_them(tmp_path, shape, dtype, rows):
     rng = np.random.default_rng(0)

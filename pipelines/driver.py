@@ -126,7 +126,7 @@ def _unspill(frames: list[EncodedFrame]) -> list[EncodedFrame]:
     if not frames or frames[0].spill is None:
         return frames
     path = Path(frames[0].spill)
-    data = path.read_bytes()
+    data = memoryview(path.read_bytes())  # slices share it: no copy per image
     path.unlink()
     for frame in frames:
         frame.images = {name: data[o : o + n] for name, (o, n) in frame.images.items()}
@@ -444,15 +444,16 @@ def convert(source: Source, raw: Path, out: Path, opts: ConvertOptions | None = 
         raise InputError(raw, "does not exist")
     check_paths(raw, out)
     with folder_lock(out, "conversion"), heap_fragmentation_limited(), recording(opts.times):
-        recover_swap(out, MANIFEST_NAME)
-        try:
-            items = source.discover(raw)
-        except OSError as exc:
-            raise _foreign(getattr(exc, "filename", None) or raw, "cannot be listed", exc) from None
-        if not items:
-            raise InputError(raw, f"holds no {source.name} episodes")
-        plan = _plan(source, items, opts)
-        work, resuming = _prepare_out(out, plan, opts.overwrite)
+        with stage("plan"):  # discovery, the plan with the raw files' fingerprints, the output folder
+            recover_swap(out, MANIFEST_NAME)
+            try:
+                items = source.discover(raw)
+            except OSError as exc:
+                raise _foreign(getattr(exc, "filename", None) or raw, "cannot be listed", exc) from None
+            if not items:
+                raise InputError(raw, f"holds no {source.name} episodes")
+            plan = _plan(source, items, opts)
+            work, resuming = _prepare_out(out, plan, opts.overwrite)
         manifest = _convert_into(source, raw, work, items, plan, resuming, opts)
         if work != out:
             swap_in(work, out)

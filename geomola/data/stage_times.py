@@ -13,11 +13,13 @@ from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 
 STAGES = (
+    "plan",
     "read",
     "decode",
     "backproject",
     "half",
     "compress",
+    "encode",
     "write",
     "statistics",
     "keyposes",

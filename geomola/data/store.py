@@ -81,7 +81,7 @@ def is_image_array(name: str) -> bool:
 class EncodedFrame:
     """A frame checked against the layout, images already compressed (done in worker processes)."""
 
-    images: dict[str, bytes]
+    images: dict[str, bytes | memoryview]
     low_dim: dict[str, np.ndarray]
     scene_sample: np.ndarray
     spill: str | None = None  # set while the image bytes wait in a worker's spill file
@@ -119,6 +119,10 @@ class FrameEncoder:
 
     def encode(self, frame: Frame, source: str, index: int) -> EncodedFrame:
         """Check shapes (InputError naming `source` and the frame), compress images, sample points."""
+        with stage("encode"):  # what the stages inside leave: layout checks, resizing, dtypes
+            return self._encode(frame, source, index)
+
+    def _encode(self, frame: Frame, source: str, index: int) -> EncodedFrame:
         values = self._flatten(frame, source, index)
         if set(values) != set(self.shapes):
             missing, unknown = sorted(set(self.shapes) - set(values)), sorted(set(values) - set(self.shapes))
@@ -270,6 +274,10 @@ class ShardWriter:
 
     def _append(self, frame: EncodedFrame) -> None:
         """Buffer one encoded frame; write every image block as soon as it is full."""
+        with stage("write"):
+            self._buffer(frame)
+
+    def _buffer(self, frame: EncodedFrame) -> None:
         for name, value in frame.low_dim.items():
             self.low_dim[name].append(value)
         for name, data in frame.images.items():
@@ -496,12 +504,11 @@ class ShardReader:
         return out
 
     def _read_whole(self, name: str) -> np.ndarray:
-        """A whole low-dim array, straight from its chunk files when they are in ShardWriter's layout (2 ms less
-        per array than zarr's path: a fresh dataset's first poses or cameras), else through zarr; either way
-        each chunk's crc32c is checked and a bad chunk is an InputError naming it and its rows."""
-        layout = self._plain_layout(name)
-        if layout is None:
-            return self.read_part(name, slice(None))
+        """A whole low-dim array (see read_part)."""
+        return self.read_part(name, slice(None))
+
+    def _read_plain(self, name: str, layout: tuple[tuple[int, ...], np.dtype, int]) -> np.ndarray:
+        """A whole array in ShardWriter's low-dim layout, straight from its chunk files, each chunk's crc32c checked."""
         shape, dtype, step = layout
         out = np.empty(shape, dtype)
         if out.size == 0:  # e.g. joints of a source without joints: no chunks
@@ -542,8 +549,13 @@ class ShardReader:
         return InputError(chunk, f"{name} chunk of {rows}: {why} (the file is corrupt)")
 
     def read_part(self, name: str, selection) -> np.ndarray:
-        """`array(name)[selection]` through zarr, uncached (e.g. scene_sample, lang_embedding); a chunk failing its
-        crc32c or decoding is an InputError naming the chunk file, the array and its frames."""
+        """`array(name)[selection]`, uncached (e.g. scene_sample, lang_embedding): straight from the chunk files in
+        ShardWriter's low-dim layout (2 ms less per array than zarr's path: a fresh dataset's first poses or
+        cameras, the scene statistics), else through zarr; a chunk failing its crc32c or decoding is an
+        InputError naming the chunk file, the array and its frames."""
+        layout = self._plain_layout(name)
+        if layout is not None:
+            return self._read_plain(name, layout)[selection]
         arr = self.array(name)
         try:
             return np.asarray(arr[selection])

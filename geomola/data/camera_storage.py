@@ -75,35 +75,46 @@ class DepthPointmaps:
     A pixel (u, v) at depth d lies at R K^-1 (d u, d v, d) + t: the three channels (d u, d v, d) are two
     multiplies by cached column and row grids and one interleave (cv2.merge), and the camera is one
     cv2.transform by the 3 x 4 matrix [R K^-1 | t] (OpenCV's SIMD loops, where numpy's and torch's
-    broadcasts over a trailing axis of 3 are two to four times slower). NaN depth gives NaN points.
+    broadcasts over a trailing axis of 3 are two to four times slower). The intermediates live in scratch
+    buffers kept per image size: fresh ones, freed at the end of each call, made glibc trim and fault the
+    heap in again every frame (1.5 ms per 240 x 320 frame instead of 0.1). NaN depth gives NaN points.
     """
 
     def __init__(self, max_entries: int = 8):
         self.max_entries = max_entries
-        self._grids: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._scratch: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
         self._cameras = CameraMatrices(max_entries)
 
-    def _grid(self, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W) float32 column and row indices."""
-        grid = self._grids.get((height, width))
-        if grid is None:
-            u = np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float32), (height, width)))
-            v = np.ascontiguousarray(np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width)))
-            grid = (u, v)
-            if len(self._grids) >= self.max_entries:
-                self._grids.popitem(last=False)
-            self._grids[(height, width)] = grid
-        return grid
+    def _buffers(self, height: int, width: int) -> dict[str, np.ndarray]:
+        """Column and row grids and scratch space for one image size."""
+        buffers = self._scratch.get((height, width))
+        if buffers is None:
+            plane = (height, width)
+            buffers = {
+                "u": np.ascontiguousarray(np.broadcast_to(np.arange(width, dtype=np.float32), plane)),
+                "v": np.ascontiguousarray(np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], plane)),
+                "d": np.empty(plane, np.float32),
+                "du": np.empty(plane, np.float32),
+                "dv": np.empty(plane, np.float32),
+                "duv1": np.empty((*plane, 3), np.float32),
+            }
+            if len(self._scratch) >= self.max_entries:
+                self._scratch.popitem(last=False)
+            self._scratch[(height, width)] = buffers
+        return buffers
 
     def __call__(self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
         """(F, H, W, 3) float32 world points of depth (F, H, W) (any float dtype) under K (F, 3, 3), c2w (F, 4, 4)."""
         frames, height, width = depth.shape
-        u, v = self._grid(height, width)
-        metres = torch.from_numpy(np.ascontiguousarray(depth)).float().numpy()
+        b = self._buffers(height, width)
+        d, depth_t = torch.from_numpy(b["d"]), torch.from_numpy(np.ascontiguousarray(depth))
         out = np.empty((frames, height, width, 3), np.float32)
         for f in range(frames):
-            d = metres[f]
-            cv2.transform(cv2.merge((d * u, d * v, d)), self._cameras(K[f], c2w[f]), dst=out[f])
+            d.copy_(depth_t[f])  # any float dtype to float32
+            np.multiply(b["d"], b["u"], out=b["du"])
+            np.multiply(b["d"], b["v"], out=b["dv"])
+            cv2.merge((b["du"], b["dv"], b["d"]), dst=b["duv1"])
+            cv2.transform(b["duv1"], self._cameras(K[f], c2w[f]), dst=out[f])
         return out
 
 

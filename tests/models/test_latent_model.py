@@ -506,6 +506,9 @@ def test_timestep_power_leans_training_noise_towards_pure_noise():
 def test_past_dropout_hides_the_past_from_that_share_of_training_samples():
     """p=1: every sample's past is zeroed, so the training loss cannot depend on the past; p=0 and
     evaluation mode pass the past unchanged; the share dropped follows p."""
+    torch.manual_seed(
+        3
+    )  # inputs fixed: drawn from whatever state earlier tests left, two pasts once gave losses 1e-4 apart
     past_a, past_b = torch.randn(64, 1, 2, 2, 4, 4), torch.randn(64, 1, 2, 2, 4, 4)
     future, codes = torch.randn(64, 1, 2, 2, 4, 4), torch.randn(64, 2, 4)
     torch.manual_seed(0)

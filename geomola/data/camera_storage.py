@@ -19,6 +19,7 @@ import torch
 from geomola.data.frames import CameraFrame
 from geomola.errors import InputError
 from geomola.geometry import scale_intrinsics
+from geomola.geometry.backproject import camera_matrix, masked_depth
 from geomola.schemas.models import CameraSpec
 
 GEOMETRIES = ("pointmap", "depth")
@@ -55,8 +56,7 @@ def stored_camera(cf: CameraFrame, cam: CameraSpec, source: str, index: int) -> 
                 source,
                 f"frame {index}: camera {cam.name!r} comes as a point cloud without depth; store pointmaps (--store pointmap)",
             )
-        depth = np.asarray(cf.depth, np.float32)
-        points = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(np.nan))  # as back-projection reads it
+        points = masked_depth(cf.depth)  # the pixels back-projection would leave without a point
     else:
         points = cf.world_points()
     if (h, w) != (H, W):  # unresized, a mismatch is the layout check's to name
@@ -143,11 +143,3 @@ def sampled_points(depth: np.ndarray, flat: np.ndarray, matrix: np.ndarray) -> n
     d = depth.reshape(-1)[flat].astype(np.float32)
     scaled = np.stack([d * u, d * v, d])  # (3, N)
     return (matrix[:, :3] @ scaled + matrix[:, 3:]).T
-
-
-def camera_matrix(K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """The 3 x 4 float32 [R K^-1 | t] taking (d u, d v, d) to world points (K upper triangular, as OpenCV's)."""
-    (fx, s, cx), (_, fy, cy) = np.asarray(K, np.float64)[:2]
-    inverse = np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], [0, 1 / fy, -cy / fy], [0, 0, 1]])
-    E = np.asarray(c2w, np.float64)
-    return np.concatenate([E[:3, :3] @ inverse, E[:3, 3:4]], axis=1).astype(np.float32)

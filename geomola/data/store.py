@@ -370,6 +370,7 @@ class ShardReader:
         self._arrays: dict[str, zarr.Array] = {}
         self._low_dim: dict[str, np.ndarray] = {}
         self._fast: dict[str, tuple[int, tuple[int, ...], np.dtype, bool] | None] = {}
+        self._plain: dict[str, tuple[tuple[int, ...], np.dtype, int] | None] = {}
         self._index: dict[tuple[str, int], tuple[Path, np.ndarray]] = {}  # per block: its file and chunk index
 
     def __getstate__(self) -> dict:
@@ -528,7 +529,12 @@ class ShardReader:
 
     def _plain_layout(self, name: str) -> tuple[tuple[int, ...], np.dtype, int] | None:
         """(shape, dtype, rows per chunk) of a low-dim array chunked along its first axis only with ShardWriter's
-        codecs (bytes, blosc, crc32c), read from its zarr.json; None for any other layout."""
+        codecs (bytes, blosc, crc32c), read from its zarr.json once; None for any other layout."""
+        if name not in self._plain:
+            self._plain[name] = self._read_plain_layout(name)
+        return self._plain[name]
+
+    def _read_plain_layout(self, name: str) -> tuple[tuple[int, ...], np.dtype, int] | None:
         try:
             meta = json.loads((self.path / name / "zarr.json").read_text())
             codecs = [c["name"] for c in meta["codecs"]]

@@ -197,12 +197,8 @@ class RayCache:
         self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, valid: np.ndarray | None = None
     ) -> np.ndarray:
         """Pointmap (H, W, 3) float32 of one depth image; NaN where invalid (as backproject_np)."""
-        depth = np.asarray(depth, np.float32)
+        depth = masked_depth(depth, valid)  # NaN depth gives NaN points
         planar = self._planar(K, c2w, *depth.shape)
-        ok = np.isfinite(depth) & (depth > 0)
-        if valid is not None:
-            ok &= valid
-        depth = np.where(ok, depth, np.float32(np.nan))  # NaN depth gives NaN points
         origin = np.asarray(c2w, np.float32)[:3, 3]
         points = np.empty((*depth.shape, 3), np.float32)
         for axis in range(3):
@@ -210,3 +206,19 @@ class RayCache:
             np.multiply(depth, planar[axis], out=coord)
             coord += origin[axis]
         return points
+
+
+def masked_depth(depth: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """float32 depth with NaN where it is not finite, <= 0 or not `valid`: the pixels that have no point."""
+    depth = np.asarray(depth, np.float32)
+    ok = np.isfinite(depth) & (depth > 0)
+    if valid is not None:
+        ok &= valid
+    return np.where(ok, depth, np.float32(np.nan))
+
+
+def camera_matrix(K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """The 3 x 4 float32 [R K^-1 | t] taking (d u, d v, d) to world points: pixel (u, v) at depth d."""
+    E = np.asarray(c2w, np.float64)
+    ray_to_world = E[:3, :3] @ _inverse_intrinsics(NP, np.asarray(K, np.float64))
+    return np.concatenate([ray_to_world, E[:3, 3:4]], axis=1).astype(np.float32)

@@ -22,7 +22,7 @@ from geomola.errors import InputError
 from geomola.geometry import backproject_np
 from geomola.pipelines.aloha import AlohaSource
 from geomola.pipelines.calvin import CalvinSource
-from geomola.pipelines.driver import ConvertOptions, convert
+from geomola.pipelines.driver import PLAN_NAME, ConvertOptions, _plan, convert
 from geomola.pipelines.rlbench import RLBenchSource
 from tests.fixtures.aloha_writer import write_aloha_dataset
 from tests.fixtures.calvin_writer import write_calvin_split
@@ -139,13 +139,22 @@ def test_point_cloud_source_cannot_store_depth(tmp_path):
 
 
 def test_store_is_part_of_the_plan_so_a_resume_keeps_it(tmp_path):
+    """A killed depth conversion (plan written, shards done, no manifest) resumes with --store depth only."""
     raw = tmp_path / "raw" / "transfer_cube"
-    write_aloha_dataset(raw, n_episodes=1, T=3)
-    _convert(AlohaSource(), raw, tmp_path / "ds", store="depth")
-    with pytest.raises(InputError, match="already holds a finished dataset"):
-        _convert(AlohaSource(), raw, tmp_path / "ds")
-    ds = _convert(AlohaSource(), raw, tmp_path / "ds", overwrite=True)
-    assert ds.manifest.cameras[0].geometry == "pointmap"
+    write_aloha_dataset(raw, n_episodes=3, T=3)
+    opts = dict(store="depth", episodes_per_shard=1)
+    _convert(AlohaSource(), raw, tmp_path / "ds", **opts)
+    shard = tmp_path / "ds" / "shards" / "shard-00000.zarr"
+    written = shard.stat().st_mtime_ns
+    source = AlohaSource()
+    killed = _plan(source, source.discover(raw), ConvertOptions(show_progress=False, **opts))  # as convert plans
+    (tmp_path / "ds" / "manifest.json").unlink()
+    (tmp_path / "ds" / PLAN_NAME).write_text(json.dumps(killed))
+    with pytest.raises(InputError, match="an unfinished conversion with other inputs or options"):
+        _convert(AlohaSource(), raw, tmp_path / "ds", episodes_per_shard=1)  # pointmaps: another plan
+    ds = _convert(AlohaSource(), raw, tmp_path / "ds", **opts)
+    assert ds.manifest.cameras[0].geometry == "depth" and len(ds) == 3
+    assert shard.stat().st_mtime_ns == written  # resumed: the completed shard was kept, not written again
 
 
 def test_cli_store_depth_and_info(tmp_path):
